@@ -1,0 +1,211 @@
+"""The ``hil`` command line.
+
+    hil run CONFIG [--lockstep] [--seed N] [--ticks N | --duration S] [--stop-when-balanced N]
+                   [--max-failures N] [--fresh | --resume] [--summary PATH] [--quiet]
+    hil experiment beam-learning --seeds N [--filter kalman|differencing] [--learner KIND]
+                   --summary PATH --plots DIR [--config PATH] [--jobs N]
+
+Exit codes: 0 done, 1 runtime error (backend, checkpoint), 2 bad config or usage, 130 interrupted
+before the loop started.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from hil.errors import ConfigError, HilError
+
+EXIT_OK = 0
+EXIT_ERROR = 1
+EXIT_CONFIG = 2
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write ``data`` as JSON to ``path`` via a temp file and rename, so a reader never sees half."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2, sort_keys=False, default=_json_default)
+            f.write("\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _json_default(value: Any) -> Any:
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    return str(value)
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="hil", description="Hardware-in-the-loop learning control service.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run a rig from its config file")
+    run.add_argument("config", type=Path, help="rig config (TOML), e.g. deploy/beam-sim.toml")
+    run.add_argument(
+        "--lockstep", action="store_true", help="virtual time, as fast as the CPU allows (simulated backends)"
+    )
+    run.add_argument(
+        "--seed", type=int, default=0, help="seed of the simulated rig and the learner (default 0)"
+    )
+    limit = run.add_mutually_exclusive_group()
+    limit.add_argument("--ticks", type=_positive_int, help="stop after N ticks")
+    limit.add_argument(
+        "--duration", type=_positive_float, metavar="S", help="stop after S seconds of loop time"
+    )
+    run.add_argument(
+        "--stop-when-balanced", type=_positive_int, metavar="N", help="stop after N ticks without a failure"
+    )
+    run.add_argument("--max-failures", type=_positive_int, metavar="N", help="stop after N failures")
+    fresh = run.add_mutually_exclusive_group()
+    fresh.add_argument(
+        "--fresh", action="store_true", help="start learning from scratch (old checkpoints are archived)"
+    )
+    fresh.add_argument(
+        "--resume", action="store_true", help="in lockstep, continue from this seed's checkpoint"
+    )
+    run.add_argument("--summary", type=Path, metavar="PATH", help="write the run summary JSON here")
+    run.add_argument("--quiet", action="store_true", help="no progress line")
+
+    exp = sub.add_parser("experiment", help="reproduce a paper's experiment")
+    exp_sub = exp.add_subparsers(dest="experiment", required=True)
+    bl = exp_sub.add_parser("beam-learning", help="seed 000 Figs. 12 and 13 over several seeds, in lockstep")
+    bl.add_argument("--seeds", type=_positive_int, default=10, help="number of seeds, 0..N-1 (default 10)")
+    bl.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
+    bl.add_argument("--config", type=Path, default=Path("deploy/beam-sim.toml"), help="rig config")
+    bl.add_argument("--filter", choices=("kalman", "differencing"), help="override the config's estimator")
+    bl.add_argument("--learner", choices=("srv-boxes", "ase-ace"), help="override the config's learner")
+    bl.add_argument("--stop-when-balanced", type=_positive_int, default=12000, metavar="N")
+    bl.add_argument("--max-failures", type=_positive_int, default=3000, metavar="N")
+    bl.add_argument("--summary", type=Path, required=True, metavar="PATH", help="summary JSON")
+    bl.add_argument("--plots", type=Path, metavar="DIR", help="write fig12.png and fig13.png here")
+    bl.add_argument("--jobs", type=_positive_int, default=min(2, os.cpu_count() or 1), help="parallel seeds")
+    bl.add_argument("--quiet", action="store_true")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``hil`` console script. Returns the process exit code."""
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "run":
+            return cmd_run(args)
+        if args.command == "experiment" and args.experiment == "beam-learning":
+            from hil.experiments.beam_learning import cmd_beam_learning
+
+            return cmd_beam_learning(args)
+    except ConfigError as exc:
+        print(f"hil: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except HilError as exc:
+        print(f"hil: error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    return EXIT_CONFIG
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from hil.clock import MonotonicClock, VirtualClock
+    from hil.config import load_config
+    from hil.rig import build_rig
+    from hil.session import RunOptions, Session
+
+    config = load_config(args.config)
+    clock = VirtualClock() if args.lockstep else MonotonicClock()
+    rig = build_rig(config, clock=clock, seed=args.seed)
+    if args.lockstep and not rig.simulated:
+        raise ConfigError(args.config, "backend.kind", "--lockstep needs a simulated backend")
+    checkpoint_dir = config.checkpoint.path(config.rig.id)
+    if args.lockstep:
+        # A lockstep run is a reproducible experiment: it keeps its own checkpoints per seed and
+        # starts fresh unless asked to resume, so that "same seed, same summary" holds.
+        checkpoint_dir = checkpoint_dir / f"lockstep-seed{args.seed}"
+        resume = bool(args.resume)
+    else:
+        resume = not args.fresh
+    if args.fresh:
+        archived = archive_checkpoints(checkpoint_dir)
+        if archived is not None:
+            print(f"hil: --fresh: previous checkpoints moved to {archived}", file=sys.stderr)
+    progress = None if args.quiet else sys.stderr
+    options = RunOptions(
+        seed=args.seed,
+        lockstep=args.lockstep,
+        max_ticks=args.ticks,
+        duration_s=args.duration,
+        stop_when_balanced=args.stop_when_balanced,
+        max_failures=args.max_failures,
+        resume=resume,
+        progress=progress,
+    )
+    session = Session(rig, clock, options, checkpoint_dir=checkpoint_dir)
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        session.stop()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        summary = session.run()
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if args.summary is not None:
+        write_json_atomic(args.summary, summary)
+    loop = summary["loop"]
+    print(
+        f"hil: {summary['rig']}: {summary['stop_reason'] or 'stopped'} after {summary['ticks']} ticks, "
+        f"{summary['failures']} failures, longest run {summary['longest_run_ticks']} ticks, "
+        f"{summary['ticks_per_s']:.0f} ticks/s, compute p99 {loop['compute_us']['p99']} us, "
+        f"lateness p99 {loop['lateness_us']['p99']} us, overruns {loop['overruns']}",
+        file=sys.stderr,
+    )
+    return EXIT_OK if summary["fault"] is None else EXIT_ERROR
+
+
+def archive_checkpoints(directory: Path) -> Path | None:
+    """Move existing checkpoint files into ``directory/archive-N`` (nothing learned is deleted)."""
+    if not directory.is_dir():
+        return None
+    files = [p for p in directory.iterdir() if p.is_file() and p.suffix == ".ckpt"]
+    if not files:
+        return None
+    n = 1
+    while (directory / f"archive-{n}").exists():
+        n += 1
+    target = directory / f"archive-{n}"
+    target.mkdir()
+    for p in files:
+        p.rename(target / p.name)
+    return target
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,294 @@
+"""Rig configuration: one TOML file per rig, loaded into frozen dataclasses.
+
+Every section below is a table in the file (``[rig]``, ``[backend]``, ``[backend.physics]``, ...).
+Every key has a default except ``rig.id``, so a config only says what differs; unknown keys, wrong
+types and out-of-range values are refused with one line naming the file and the dotted key
+(:class:`hil.errors.ConfigError`), and the CLI exits with code 2. ``deploy/beam-sim.toml`` is the
+annotated example.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from hil.tomlconf import build, choices, field_range, load_toml
+
+# -- the beam rig (DESIGN.md "The rigs", seed 000 Fig. 9) ------------------------------------------
+
+
+@dataclass(frozen=True)
+class BeamPhysics:
+    """Physical parameters of the ball-on-beam rig."""
+
+    end_m: float = field(default=0.19, metadata=field_range(0.01, 1.0))
+    """Ball end bumpers at +-end_m; the ball touching one is a failure (eq. 19)."""
+    strip_half_length_m: float = field(default=0.2032, metadata=field_range(0.01, 1.0))
+    """Half length of the pressure strip (the 16 in beam): the position sensor's range."""
+    bumper_deg: float = field(default=20.0, metadata=field_range(1.0, 60.0))
+    """Beam bumpers at +-bumper_deg (inelastic)."""
+    tau_s: float = field(default=0.1, metadata=field_range(0.001, 10.0))
+    """Motor time constant of th'' = (K u - th') / tau."""
+    rate_at_full_rad_s: float = field(default=2.0, metadata=field_range(0.01, 100.0))
+    """Steady-state beam rate at full voltage; K = rate_at_full / voltage_max."""
+    voltage_max_V: float = field(default=10.0, metadata=field_range(0.1, 100.0))
+    """Amplifier saturation (full command)."""
+    g_m_s2: float = field(default=9.81, metadata=field_range(0.0, 100.0))
+    ball_damping_per_s: float = field(default=0.05, metadata=field_range(0.0, 100.0))
+    """Rolling resistance c of x'' = ... - c x' (a steel ball on aluminium rolls with little loss)."""
+    roughness_m_s_sqrt_s: float = field(default=0.01, metadata=field_range(0.0, 10.0))
+    """Beam-surface irregularities as a velocity random walk: left alone, the ball's velocity
+    diffuses by this many m/s after 1 s (a real ball never sits perfectly still on a real beam)."""
+    substep_s: float = field(default=0.005, metadata=field_range(1e-5, 0.05))
+    """Longest integration sub-step."""
+
+
+@dataclass(frozen=True)
+class BeamNoise:
+    """Sensor models of the beam (DESIGN.md): noise, outliers, quantisation."""
+
+    position_sigma_m: float = field(default=0.002, metadata=field_range(0.0, 0.1))
+    outlier_probability: float = field(default=0.01, metadata=field_range(0.0, 1.0))
+    outlier_max_m: float = field(default=0.030, metadata=field_range(0.0, 0.5))
+    """Outliers are uniform in +-outlier_max_m around the true position (the ball jumps)."""
+    position_quantum_m: float = field(default=1e-4, metadata=field_range(0.0, 0.01))
+    """ADC step of the pressure strip (12 bits over the 0.41 m strip)."""
+    angle_sigma_rad: float = field(default=math.radians(0.2), metadata=field_range(0.0, 0.1))
+    angle_quantum_rad: float = field(default=1e-4, metadata=field_range(0.0, 0.01))
+
+
+@dataclass(frozen=True)
+class BeamInitial:
+    """Where the simulated ball and beam start (a real rig starts where it is)."""
+
+    position_m: float = field(default=0.0, metadata=field_range(-1.0, 1.0))
+    position_spread_m: float = field(default=0.1, metadata=field_range(0.0, 1.0))
+    """The start position is drawn uniformly from position_m +- position_spread_m."""
+    velocity_m_s: float = field(default=0.0, metadata=field_range(-10.0, 10.0))
+    angle_deg: float = field(default=0.0, metadata=field_range(-60.0, 60.0))
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """A fault scheduled into a simulated backend (see :class:`hil.backend.Fault`)."""
+
+    kind: str = field(metadata=choices("offset", "stuck", "dropout", "noise_burst", "frame_loss"))
+    sensor: str | None = None
+    start_s: float = field(default=0.0, metadata=field_range(0.0))
+    duration_s: float = field(default=math.inf, metadata=field_range(0.0, allow_nonfinite=True))
+    magnitude: float = 0.0
+
+
+@dataclass(frozen=True)
+class SimBackendConfig:
+    """``[backend]`` of an analytic simulated rig."""
+
+    kind: Literal["sim"] = "sim"
+    model: Literal["beam"] = "beam"
+    physics: BeamPhysics = field(default_factory=BeamPhysics)
+    noise: BeamNoise = field(default_factory=BeamNoise)
+    initial: BeamInitial = field(default_factory=BeamInitial)
+    faults: tuple[FaultConfig, ...] = ()
+
+
+# The beam simulator is configured by this class; the alias reads better at the call site.
+BeamSimConfig = SimBackendConfig
+
+
+# -- filter ----------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class KalmanConfig:
+    """``[filter]``: the estimator. ``kind = "differencing"`` selects seed 000's finite differences."""
+
+    kind: Literal["kalman", "differencing"] = "kalman"
+    position_sigma_m: float = field(default=0.002, metadata=field_range(1e-6, 1.0))
+    """Measurement noise assumed for the ball position (R)."""
+    angle_sigma_rad: float = field(default=math.radians(0.2), metadata=field_range(1e-7, 1.0))
+    ball_accel_sigma_m_s2: float = field(default=0.3, metadata=field_range(1e-6, 100.0))
+    """Process noise: unmodelled ball acceleration (nonlinearity, roughness, bumps)."""
+    beam_accel_sigma_rad_s2: float = field(default=3.0, metadata=field_range(1e-6, 1000.0))
+    """Process noise: unmodelled beam acceleration (bumper impacts, motor load)."""
+    gate_sigma: float = field(default=4.0, metadata=field_range(1.0, 100.0))
+    """Innovations beyond this many standard deviations are rejected as outliers."""
+    gate_max_rejects: int = field(default=4, metadata=field_range(0, 1000))
+    """After this many consecutive rejections a measurement is accepted to re-synchronise."""
+
+
+# -- task ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BeamTaskConfig:
+    """``[task]``: reinforcement, failure and recovery of the ball balancer (seed 000)."""
+
+    kind: Literal["beam-balance"] = "beam-balance"
+    fail_position_m: float = field(default=0.19, metadata=field_range(0.01, 1.0))
+    """|x| >= fail_position_m (or an end-contact switch) is a failure: r = -1 (eq. 19)."""
+    action_gain_V: float = field(default=10.0, metadata=field_range(0.0, 100.0))
+    """The learner's action is multiplied by this gain to give the motor voltage (seed 000)."""
+    recovery_angle_deg: float = field(default=3.0, metadata=field_range(0.0, 60.0))
+    """After a failure the beam is tilted toward the opposite side, to this angle ..."""
+    recovery_gain_V_per_rad: float = field(default=60.0, metadata=field_range(0.0, 1e5))
+    """... by a proportional servo on the beam angle (V per rad of angle error) ..."""
+    recovery_voltage_V: float = field(default=4.0, metadata=field_range(0.0, 100.0))
+    """... whose command is limited to +-recovery_voltage_V ..."""
+    recovery_exit_m: float = field(default=0.15, metadata=field_range(0.0, 1.0))
+    """... until the ball is back inside |x| < recovery_exit_m; then the learner takes over."""
+    recovery_timeout_s: float = field(default=10.0, metadata=field_range(0.1, 3600.0))
+    """A recovery that takes longer is a fault (the ball is stuck): the rig goes to its safe state."""
+
+
+# -- learners --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BoxesConfig:
+    """The boxes hidden layer: equal-length segments of each filtered state variable's range."""
+
+    ranges: tuple[tuple[float, float], ...] = (
+        (-0.19, 0.19),  # ball position, m
+        (-0.3, 0.3),  # ball velocity, m/s
+        (-0.105, 0.105),  # beam angle, rad (+-6 deg)
+        (-1.0, 1.0),  # beam rate, rad/s
+    )
+    segments: tuple[int, ...] = (5, 6, 3, 2)  # seed 000: 5 x 6 x 3 x 2 = 180 boxes
+
+    def validate(self) -> None:
+        if len(self.ranges) != len(self.segments):
+            raise ValueError(("segments", f"{len(self.segments)} counts for {len(self.ranges)} ranges"))
+        for i, (lo, hi) in enumerate(self.ranges):
+            if not hi > lo:
+                raise ValueError((f"ranges[{i}]", f"empty range ({lo}, {hi})"))
+        for i, n in enumerate(self.segments):
+            if n < 1:
+                raise ValueError((f"segments[{i}]", "must be >= 1"))
+
+
+@dataclass(frozen=True)
+class SRVBoxesConfig:
+    """``[learner]`` with ``kind = "srv-boxes"``: SRV over boxes in an actor-critic (seed 000)."""
+
+    kind: Literal["srv-boxes"] = "srv-boxes"
+    boxes: BoxesConfig = field(default_factory=BoxesConfig)
+    alpha: float = field(default=0.5, metadata=field_range(0.0, 1e6))
+    beta: float = field(default=0.5, metadata=field_range(0.0, 1e6))
+    gamma: float = field(default=0.95, metadata=field_range(0.0, 1.0, lo_open=True, hi_open=True))
+    lambda_actor: float = field(default=0.9, metadata=field_range(0.0, 1.0, hi_open=True))
+    lambda_critic: float = field(default=0.8, metadata=field_range(0.0, 1.0, hi_open=True))
+    sigma_scale: float = field(default=1.0, metadata=field_range(0.0, 100.0))
+    sigma_min: float = field(default=0.0, metadata=field_range(0.0, 100.0))
+    sigma_max: float = field(default=math.inf, metadata=field_range(0.0, allow_nonfinite=True))
+    mean_limit: float = field(default=math.inf, metadata=field_range(0.0, allow_nonfinite=True))
+
+
+@dataclass(frozen=True)
+class ASEACEConfig:
+    """``[learner]`` with ``kind = "ase-ace"``: Barto, Sutton & Anderson (1983), two actions."""
+
+    kind: Literal["ase-ace"] = "ase-ace"
+    boxes: BoxesConfig = field(default_factory=BoxesConfig)
+    alpha: float = field(default=1000.0, metadata=field_range(0.0, 1e9))
+    beta: float = field(default=0.5, metadata=field_range(0.0, 1e6))
+    delta: float = field(default=0.9, metadata=field_range(0.0, 1.0, hi_open=True))
+    gamma: float = field(default=0.95, metadata=field_range(0.0, 1.0, lo_open=True, hi_open=True))
+    lambda_: float = field(default=0.8, metadata=field_range(0.0, 1.0, hi_open=True))
+    noise_sigma: float = field(default=0.01, metadata=field_range(0.0, 100.0))
+    action_magnitude: float = field(default=0.3, metadata=field_range(0.0, 100.0))
+    """The two actions are +-action_magnitude (times the task's action gain)."""
+
+
+LearnerConfig = SRVBoxesConfig | ASEACEConfig
+
+
+# -- safety, checkpoints, rig ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """``[safety]``: the supervisor's limits (the last word before the wire)."""
+
+    voltage_limit_V: float = field(default=10.0, metadata=field_range(0.0, 1000.0))
+    """Commands are clamped to +-voltage_limit_V."""
+    slew_V_per_s: float = field(default=400.0, metadata=field_range(0.0, 1e6, lo_open=True))
+    """Largest change of the command per second (400 V/s = 20 V per 50 ms tick)."""
+    bumper_margin_deg: float = field(default=0.5, metadata=field_range(0.0, 10.0))
+    """Within this of a bumper, no command may push the beam further into it."""
+    stale_after_s: float = field(default=0.15, metadata=field_range(0.0, 60.0, lo_open=True))
+    """Sensor data older than this gives the safe command."""
+    angle_plausible_deg: float = field(default=25.0, metadata=field_range(0.0, 180.0))
+    """An angle reading beyond this (past the bumpers) is implausible: safe command."""
+    position_plausible_m: float = field(default=0.25, metadata=field_range(0.0, 10.0))
+    """A position reading beyond this (off the strip) is implausible: safe command."""
+    implausible_trip_ticks: int = field(default=3, metadata=field_range(1, 10000))
+    """Consecutive ticks of missing or implausible data before the supervisor trips (a single
+    dropped sample is bridged by the filter)."""
+
+
+@dataclass(frozen=True)
+class CheckpointConfig:
+    """``[checkpoint]``: where and how often learned state is saved."""
+
+    directory: str = "var/checkpoints/{rig_id}"
+    """Relative paths are taken from the current directory; ``{rig_id}`` is replaced."""
+    every_s: float = field(default=60.0, metadata=field_range(0.0, 1e9, lo_open=True))
+    """Loop time between periodic checkpoints (virtual time in lockstep)."""
+    keep: int = field(default=3, metadata=field_range(1, 1000))
+
+    def path(self, rig_id: str) -> Path:
+        return Path(self.directory.replace("{rig_id}", rig_id))
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    """``[rig]``: identity and timing."""
+
+    id: str
+    kind: Literal["beam"] = "beam"
+    period_s: float = field(default=0.05, metadata=field_range(0.0, 10.0, lo_open=True))
+    description: str = ""
+
+    def validate(self) -> None:
+        if not self.id or any(c in self.id for c in "/*?$# "):
+            raise ValueError(
+                ("id", f"must be a non-empty name without '/', '*', '?', '$', '#' or spaces: {self.id!r}")
+            )
+
+
+@dataclass(frozen=True)
+class HilConfig:
+    """A whole rig config file."""
+
+    rig: RigConfig
+    backend: SimBackendConfig = field(default_factory=SimBackendConfig)
+    filter: KalmanConfig = field(default_factory=KalmanConfig)
+    task: BeamTaskConfig = field(default_factory=BeamTaskConfig)
+    learner: LearnerConfig = field(default_factory=SRVBoxesConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+
+    def digest(self) -> str:
+        """Short SHA-256 of the effective configuration (what telemetry and checkpoints quote)."""
+        blob = json.dumps(asdict(self), sort_keys=True, default=str).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def load_config(path: str | Path) -> HilConfig:
+    """Load and validate a rig config file.
+
+    Raises:
+        ConfigError: naming the file and the key, for any unreadable file, TOML syntax error,
+            unknown key, wrong type or out-of-range value.
+    """
+    table = load_toml(Path(path))
+    return build(HilConfig, table, file=path)
+
+
+def config_from_dict(table: dict[str, Any], *, source: str = "<dict>") -> HilConfig:
+    """Build a config from an already-parsed table (tests, experiments)."""
+    return build(HilConfig, table, file=source)

@@ -1,0 +1,61 @@
+"""PNG plots of the paper's figures (matplotlib, headless Agg backend)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+# Trace columns written by Session._record.
+T, X_TRUE, V_TRUE, TH_TRUE, X_EST, V_EST, TH_EST, W_EST, X_RAW, REQUEST, COMMAND, RECOVERING = range(12)
+
+
+def _pyplot():  # type: ignore[no-untyped-def]
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_fig12(episodes: Mapping[int, Sequence[int]], path: Path, title: str) -> None:
+    """Seed 000 Fig. 12: number of steps before each failure, against the failure number."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4.5), dpi=110)
+    for seed, ticks in episodes.items():
+        ax.plot(range(1, len(ticks) + 1), ticks, lw=0.8, alpha=0.8, label=f"seed {seed}")
+    ax.set_yscale("log")
+    ax.set_xlabel("failure number")
+    ax.set_ylabel("steps before failure (50 ms)")
+    ax.set_title(f"Steps before each failure (seed 000 Fig. 12) - {title}")
+    ax.grid(True, which="both", alpha=0.3)
+    if len(episodes) <= 12:
+        ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_fig13(trace: Sequence[Sequence[float]], path: Path, title: str) -> None:
+    """Seed 000 Fig. 13: ball position and velocity after learning, started near an end."""
+    plt = _pyplot()
+    steps = list(range(len(trace)))
+    fig, (ax_x, ax_v) = plt.subplots(2, 1, figsize=(8, 5.5), dpi=110, sharex=True)
+    ax_x.plot(steps, [r[X_TRUE] for r in trace], lw=1.2, label="true")
+    ax_x.plot(steps, [r[X_EST] for r in trace], lw=0.8, ls="--", label="estimated")
+    ax_x.scatter(steps, [r[X_RAW] for r in trace], s=2, c="grey", label="sensor")
+    ax_x.axhline(0.19, c="r", lw=0.6)
+    ax_x.axhline(-0.19, c="r", lw=0.6)
+    ax_x.set_ylabel("ball position (m)")
+    ax_x.legend(fontsize=7, loc="upper right")
+    ax_v.plot(steps, [r[V_TRUE] for r in trace], lw=1.2, label="true")
+    ax_v.plot(steps, [r[V_EST] for r in trace], lw=0.8, ls="--", label="estimated")
+    ax_v.set_ylabel("ball velocity (m/s)")
+    ax_v.set_xlabel("steps (50 ms)")
+    ax_v.legend(fontsize=7, loc="upper right")
+    for ax in (ax_x, ax_v):
+        ax.grid(True, alpha=0.3)
+    ax_x.set_title(f"After learning, ball placed near the end (seed 000 Fig. 13) - {title}")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,291 @@
+"""State estimation from noisy sensor readings.
+
+The beam's ball position (pressure strip, sigma 2 mm, 1 % outliers up to +-30 mm) and beam angle
+(potentiometer, sigma 0.2 deg) are measured; the two velocities are not. Two estimators give the
+4-vector [ball position m, ball velocity m/s, beam angle rad, beam rate rad/s]:
+
+* :class:`BeamKalmanFilter` - a filterpy ``KalmanFilter`` on the beam's linearised model with the
+  held motor voltage as control input, and innovation gating that rejects the outliers;
+* :class:`DifferencingFilter` - seed 000's own estimator: "Both velocities are calculated by
+  evaluating the differences of the positions at successive increments of time."
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import KalmanFilter
+
+if TYPE_CHECKING:
+    from hil.backend import Reading
+    from hil.config import BeamPhysics, KalmanConfig
+
+STATE_NAMES = ("ball_position_m", "ball_velocity_m_s", "beam_angle_rad", "beam_rate_rad_s")
+
+
+@dataclass(slots=True)
+class State:
+    """The filtered state of one tick.
+
+    Attributes:
+        t: time of the reading it was estimated from, s.
+        x: estimates in ``STATE_NAMES`` order (SI units).
+        variance: estimate variances (diagonal of the covariance), NaN where unknown.
+        reading: the raw reading, for the task (contact switches) and safety (plausibility).
+        rejected: measurement components rejected this tick (gated outliers or missing values).
+    """
+
+    t: float
+    x: np.ndarray
+    variance: np.ndarray
+    reading: Reading
+    rejected: int = 0
+
+
+class Filter(abc.ABC):
+    """Turns a reading (and the command held since the last one) into a :class:`State`."""
+
+    @abc.abstractmethod
+    def update(self, reading: Reading, command_V: float) -> State:
+        """Estimate the state at ``reading.t``; ``command_V`` is the voltage held since the last tick."""
+
+    @abc.abstractmethod
+    def reset(self) -> None:
+        """Forget everything; the next reading initialises the estimate."""
+
+    @abc.abstractmethod
+    def state_dict(self) -> dict[str, Any]:
+        """Filter state for a checkpoint (plain arrays and floats)."""
+
+    @abc.abstractmethod
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore ``state_dict``."""
+
+    #: outliers rejected since start (gated measurement components)
+    rejected_total: int = 0
+
+
+def _expm(a: np.ndarray) -> np.ndarray:
+    """Matrix exponential by scaling and squaring of a Taylor series (small, well-scaled matrices)."""
+    norm = float(np.max(np.sum(np.abs(a), axis=1)))
+    squarings = max(0, math.ceil(math.log2(norm)) + 1) if norm > 0.5 else 0
+    a = a / (2.0**squarings)
+    result = np.eye(a.shape[0])
+    term = np.eye(a.shape[0])
+    for k in range(1, 20):
+        term = term @ a / k
+        result = result + term
+    for _ in range(squarings):
+        result = result @ result
+    return result
+
+
+def _inverse_2x2(s: np.ndarray) -> np.ndarray:
+    """Inverse of a 2x2 matrix, or of a 1x1 one (when a single component is updated).
+
+    Raises:
+        numpy.linalg.LinAlgError: if the matrix is singular.
+    """
+    if s.shape == (1, 1):
+        return np.array([[1.0 / s[0, 0]]])
+    a, b = s[0]
+    c, d = s[1]
+    det = a * d - b * c
+    if det == 0.0:
+        raise np.linalg.LinAlgError("singular innovation covariance")
+    return np.array([[d / det, -b / det], [-c / det, a / det]])
+
+
+def beam_model(physics: BeamPhysics, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact discretisation (zero-order hold) of the beam linearised about the level beam.
+
+    Continuous model (DESIGN.md, sin th ~ th, the small x th'^2 term dropped):
+    x' = v, v' = -(5/7) g th, th' = w, w' = (K u - w) / tau.
+
+    Returns:
+        (F, B): 4x4 state transition and 4x1 input matrix for voltage u in V over ``dt_s`` seconds.
+    """
+    k = physics.rate_at_full_rad_s / physics.voltage_max_V
+    tau = physics.tau_s
+    a = np.zeros((5, 5))
+    a[0, 1] = 1.0
+    a[1, 2] = -(5.0 / 7.0) * physics.g_m_s2
+    a[2, 3] = 1.0
+    a[3, 3] = -1.0 / tau
+    a[3, 4] = k / tau
+    phi = _expm(a * dt_s)
+    return phi[:4, :4].copy(), phi[:4, 4:5].copy()
+
+
+class BeamKalmanFilter(Filter):
+    """Linear Kalman filter (filterpy) for the beam, gating outliers on the innovation.
+
+    A measurement component whose innovation exceeds ``gate_sigma`` standard deviations of its
+    innovation covariance is rejected for this tick (the ball "jumped" on the strip). After
+    ``gate_max_rejects`` consecutive rejections of the same component it is accepted anyway, so a
+    real step (or a filter that has lost track) re-synchronises instead of coasting forever.
+    Known constraints are projected after each update: the beam cannot move into a bumper it rests
+    on, and the ball cannot move into an end it touches.
+
+    Args:
+        config: noise and gating parameters.
+        physics: the rig's physical parameters (model and bumper positions).
+        period_s: the loop period, s.
+    """
+
+    def __init__(self, config: KalmanConfig, physics: BeamPhysics, period_s: float) -> None:
+        self.config = config
+        self.physics = physics
+        self.period_s = period_s
+        kf = KalmanFilter(dim_x=4, dim_z=2, dim_u=1)
+        kf.F, kf.B = beam_model(physics, period_s)
+        kf.H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+        kf.R = np.diag([config.position_sigma_m**2, config.angle_sigma_rad**2])
+        q = np.zeros((4, 4))
+        q[0:2, 0:2] = Q_discrete_white_noise(2, dt=period_s, var=config.ball_accel_sigma_m_s2**2)
+        q[2:4, 2:4] = Q_discrete_white_noise(2, dt=period_s, var=config.beam_accel_sigma_rad_s2**2)
+        kf.Q = q
+        # filterpy lets the inverse be swapped; S is 2x2 here, where the closed form is exact and
+        # several times cheaper than the general LAPACK call (the filter runs every tick).
+        kf.inv = _inverse_2x2
+        self.kf = kf
+        self._u = np.zeros((1, 1))
+        self._z = np.zeros((2, 1))
+        self._gate2 = config.gate_sigma**2
+        self._bumper = math.radians(physics.bumper_deg)
+        self._end = physics.end_m
+        self.reset()
+
+    def reset(self) -> None:
+        self._initialised = False
+        self._consecutive = [0, 0]
+        self.rejected_total = 0
+
+    def _initialise(self, reading: Reading) -> None:
+        pos, ang = float(reading.values[0]), float(reading.values[1])
+        kf = self.kf
+        kf.x = np.array(
+            [[pos if math.isfinite(pos) else 0.0], [0.0], [ang if math.isfinite(ang) else 0.0], [0.0]]
+        )
+        c = self.config
+        kf.P = np.diag([c.position_sigma_m**2 * 4, 0.25, c.angle_sigma_rad**2 * 4, 1.0])
+        self._initialised = True
+
+    def update(self, reading: Reading, command_V: float) -> State:
+        kf = self.kf
+        values = reading.values
+        if not self._initialised:
+            self._initialise(reading)
+        else:
+            self._u[0, 0] = command_V
+            kf.predict(u=self._u)
+        z0, z1 = float(values[0]), float(values[1])
+        x = kf.x
+        p = kf.P
+        r = kf.R
+        ok0 = self._accept(0, z0, z0 - x[0, 0], p[0, 0] + r[0, 0])
+        ok1 = self._accept(1, z1, z1 - x[2, 0], p[2, 2] + r[1, 1])
+        if ok0 and ok1:
+            z = self._z
+            z[0, 0] = z0
+            z[1, 0] = z1
+            # Passing H skips filterpy's reshape of z (z is already a column): a third of update's cost.
+            kf.update(z, H=kf.H)
+        elif ok0:
+            kf.update_sequential(0, z0)
+        elif ok1:
+            kf.update_sequential(1, z1)
+        self._project(values)
+        rejected = (not ok0) + (not ok1)
+        self.rejected_total += rejected
+        return State(reading.t, kf.x[:, 0].copy(), kf.P.diagonal().copy(), reading, rejected)
+
+    def _accept(self, i: int, z: float, innovation: float, s: float) -> bool:
+        """Gate one measurement component on its normalised innovation."""
+        if not math.isfinite(z):
+            return False
+        if innovation * innovation <= self._gate2 * s:
+            self._consecutive[i] = 0
+            return True
+        self._consecutive[i] += 1
+        if self._consecutive[i] > self.config.gate_max_rejects:
+            self._consecutive[i] = 0
+            return True
+        return False
+
+    def _project(self, values: np.ndarray) -> None:
+        """Enforce what the rig's geometry makes certain (bumpers and end stops)."""
+        x = self.kf.x
+        if x[2, 0] >= self._bumper:
+            x[2, 0] = self._bumper
+            x[3, 0] = min(x[3, 0], 0.0)
+        elif x[2, 0] <= -self._bumper:
+            x[2, 0] = -self._bumper
+            x[3, 0] = max(x[3, 0], 0.0)
+        if len(values) > 3:
+            if values[3] > 0.5:  # right end contact: the ball is at +end and cannot go further
+                x[0, 0] = self._end
+                x[1, 0] = min(x[1, 0], 0.0)
+            elif values[2] > 0.5:
+                x[0, 0] = -self._end
+                x[1, 0] = max(x[1, 0], 0.0)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "kind": "kalman",
+            "initialised": self._initialised,
+            "x": self.kf.x.copy(),
+            "P": self.kf.P.copy(),
+            "rejected_total": self.rejected_total,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("kind") != "kalman":
+            raise ValueError(f"filter state is for {state.get('kind')!r}, not 'kalman'")
+        self.kf.x = np.array(state["x"], dtype=float).reshape(4, 1)
+        self.kf.P = np.array(state["P"], dtype=float).reshape(4, 4)
+        self._initialised = bool(state["initialised"])
+        self.rejected_total = int(state.get("rejected_total", 0))
+
+
+class DifferencingFilter(Filter):
+    """Seed 000's estimator: positions as read, velocities by finite differences over one period."""
+
+    def __init__(self, period_s: float) -> None:
+        self.period_s = period_s
+        self.reset()
+
+    def reset(self) -> None:
+        self._prev: tuple[float, float] | None = None
+        self.rejected_total = 0
+
+    def update(self, reading: Reading, command_V: float) -> State:
+        pos, ang = float(reading.values[0]), float(reading.values[1])
+        rejected = 0
+        prev = (pos, ang) if self._prev is None else self._prev
+        # A missing value keeps the previous one (a differencing controller has nothing better).
+        if not math.isfinite(pos):
+            pos, rejected = prev[0], rejected + 1
+        if not math.isfinite(ang):
+            ang, rejected = prev[1], rejected + 1
+        dt = self.period_s
+        x = np.array((pos, (pos - prev[0]) / dt, ang, (ang - prev[1]) / dt))
+        self._prev = (pos, ang)
+        self.rejected_total += rejected
+        return State(reading.t, x, np.full(4, math.nan), reading, rejected)
+
+    def state_dict(self) -> dict[str, Any]:
+        prev = self._prev if self._prev is not None else (math.nan, math.nan)
+        return {"kind": "differencing", "prev": np.array(prev), "rejected_total": self.rejected_total}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("kind") != "differencing":
+            raise ValueError(f"filter state is for {state.get('kind')!r}, not 'differencing'")
+        prev = np.asarray(state["prev"], dtype=float)
+        self._prev = None if not np.all(np.isfinite(prev)) else (float(prev[0]), float(prev[1]))
+        self.rejected_total = int(state.get("rejected_total", 0))

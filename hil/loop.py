@@ -1,0 +1,104 @@
+"""The fixed-period loop: absolute deadlines, overrun skipping, per-tick timing.
+
+Deadlines are ``start + k * period`` on the clock, never "now + period", so timing errors do not
+accumulate. A tick that ends after the next deadline has overrun: the loop skips every slot that
+has already passed, counts them as missed, and resumes at the next future slot; it never bursts
+ticks to catch up (a burst would hand the rig commands computed for moments already gone).
+
+On a :class:`~hil.clock.VirtualClock` (lockstep) the same code runs: sleeping jumps to the
+deadline, lateness is zero by construction and the compute time is still measured for real.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from hil.clock import Clock
+from hil.stats import Histogram
+
+STAGES = ("read", "filter", "learn", "safety", "write", "publish")
+
+
+@dataclass
+class LoopStats:
+    """What the loop measured. Durations in us."""
+
+    period_s: float
+    ticks: int = 0
+    overruns: int = 0  # missed slots (a tick that overran by 2.5 periods misses 2 or 3)
+    overrun_ticks: int = 0  # ticks that ended after the next deadline
+    lateness: Histogram = field(default_factory=Histogram)
+    compute: Histogram = field(default_factory=Histogram)
+    stages: dict[str, Histogram] = field(default_factory=lambda: {s: Histogram() for s in STAGES})
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "period_ms": round(self.period_s * 1e3, 3),
+            "ticks": self.ticks,
+            "lateness_us": self.lateness.summary(),
+            "compute_us": self.compute.summary(),
+            "stages_us": {k: h.summary() for k, h in self.stages.items() if h.count},
+            "overruns": self.overruns,
+            "overrun_ticks": self.overrun_ticks,
+        }
+
+
+TickFunction = Callable[[int, float], bool]
+"""``tick(k, deadline_s) -> keep_going``: runs one control cycle for slot ``k``."""
+
+
+class FixedRateLoop:
+    """Runs a tick function at a fixed period on an injected clock.
+
+    Args:
+        period_s: the sample period, s.
+        clock: real (:class:`~hil.clock.MonotonicClock`) or virtual time.
+    """
+
+    def __init__(self, period_s: float, clock: Clock) -> None:
+        if not period_s > 0:
+            raise ValueError(f"period_s must be > 0, got {period_s}")
+        self.period_s = period_s
+        self.clock = clock
+        self.stats = LoopStats(period_s)
+        self._stop = False
+
+    def stop(self) -> None:
+        """Ask the loop to stop after the tick in progress (safe from a signal handler)."""
+        self._stop = True
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop
+
+    def run(self, tick: TickFunction) -> None:
+        """Run ``tick`` once per period until it returns False or :meth:`stop` is called."""
+        clock = self.clock
+        period = self.period_s
+        stats = self.stats
+        lateness = stats.lateness
+        compute = stats.compute
+        perf = time.perf_counter
+        start = clock.now()
+        k = 0
+        while not self._stop:
+            deadline = start + k * period
+            clock.sleep_until(deadline)
+            lateness.record((clock.now() - deadline) * 1e6)
+            c0 = perf()
+            keep_going = tick(k, deadline)
+            compute.record((perf() - c0) * 1e6)
+            stats.ticks += 1
+            k += 1
+            if not keep_going:
+                break
+            behind = clock.now() - (start + k * period)
+            if behind > 0:
+                # Overran into slot k (and maybe more): skip to the first slot still in the future.
+                missed = math.floor(behind / period) + 1
+                stats.overruns += missed
+                stats.overrun_ticks += 1
+                k += missed

@@ -1,0 +1,166 @@
+"""The safety supervisor: the last word before the wire.
+
+Given the command the controller asks for and the state it was computed from, it returns the
+command that may be written, and the trips that shaped it. In order of precedence:
+
+1. latched e-stop (needs an explicit :meth:`SafetySupervisor.clear`)  -> safe command
+2. non-finite request (NaN/inf from a learner)                        -> safe command
+3. stale sensor data (frame older than ``stale_after_s``)              -> safe command
+4. missing or implausible sensor data for ``implausible_trip_ticks``   -> safe command
+   consecutive ticks, or a non-finite state estimate
+5. clamp to +-``voltage_limit_V``
+6. no push further into a beam bumper the beam is resting on
+7. slew-rate limit against the last command written
+
+The safe command (0 V, amplifier disabled) is always allowed immediately: removing power never
+needs a ramp. Each trip is counted by kind. Apart from the e-stop latch, the implausible-data
+counter and the last command (for the slew limit), the supervisor is a pure function of its
+inputs, so it is tested without a rig.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+from hil.config import BeamPhysics, SafetyConfig
+from hil.filters import State
+
+TRIP_KINDS = (
+    "estop",
+    "nonfinite_action",
+    "stale",
+    "implausible",
+    "nonfinite_state",
+    "clamp",
+    "bumper",
+    "slew",
+)
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    """The supervisor's verdict for one tick.
+
+    Attributes:
+        command_V: the voltage that may be written, V.
+        enable: False when the safe command (amplifier off) is to be written.
+        trips: kinds of the trips that shaped this command, in precedence order.
+    """
+
+    command_V: float
+    enable: bool
+    trips: tuple[str, ...] = ()
+
+    @property
+    def safe(self) -> bool:
+        """True when this is the safe command."""
+        return not self.enable
+
+
+SAFE = Decision(0.0, False)
+
+
+class SafetySupervisor:
+    """Limits for the beam rig.
+
+    Args:
+        config: the limits.
+        physics: the rig's geometry (bumper angle, strip length).
+        period_s: loop period, s (the slew limit per tick is ``slew_V_per_s * period_s``).
+    """
+
+    def __init__(self, config: SafetyConfig, physics: BeamPhysics, period_s: float) -> None:
+        self.config = config
+        self.period_s = period_s
+        self._limit = config.voltage_limit_V
+        self._max_step = config.slew_V_per_s * period_s
+        self._bumper = math.radians(physics.bumper_deg - config.bumper_margin_deg)
+        self._angle_ok = math.radians(config.angle_plausible_deg)
+        self._position_ok = config.position_plausible_m
+        self._last = 0.0
+        self._bad_ticks = 0
+        self._estop_reason: str | None = None
+        self.trips: Counter[str] = Counter()
+
+    # -- e-stop ----------------------------------------------------------------------------------
+    @property
+    def estopped(self) -> bool:
+        """True while the e-stop is latched."""
+        return self._estop_reason is not None
+
+    @property
+    def estop_reason(self) -> str | None:
+        return self._estop_reason
+
+    def estop(self, reason: str = "operator") -> None:
+        """Latch the e-stop: only the safe command until :meth:`clear`."""
+        if self._estop_reason is None:
+            self._estop_reason = reason
+
+    def clear(self) -> bool:
+        """Release a latched e-stop. Returns True if one was latched."""
+        was = self._estop_reason is not None
+        self._estop_reason = None
+        return was
+
+    # -- the check -------------------------------------------------------------------------------
+    def check(self, request_V: float, state: State) -> Decision:
+        """The command that may be written for ``request_V`` given ``state``."""
+        if self._estop_reason is not None:
+            return self._safe("estop")
+        if not math.isfinite(request_V):
+            return self._safe("nonfinite_action")
+        reading = state.reading
+        if reading.frame_age_s > self.config.stale_after_s:
+            return self._safe("stale")
+        if self._implausible(state):
+            self._bad_ticks += 1
+            if self._bad_ticks >= self.config.implausible_trip_ticks:
+                return self._safe("implausible")
+        else:
+            self._bad_ticks = 0
+        x = state.x
+        if not (math.isfinite(x[2]) and math.isfinite(x[0])):
+            return self._safe("nonfinite_state")
+
+        trips: list[str] = []
+        u = request_V
+        if u > self._limit:
+            u = self._limit
+            trips.append("clamp")
+        elif u < -self._limit:
+            u = -self._limit
+            trips.append("clamp")
+        angle = x[2]
+        if (angle >= self._bumper and u > 0.0) or (angle <= -self._bumper and u < 0.0):
+            u = 0.0  # the beam rests on a bumper: never drive the motor into a stall against it
+            trips.append("bumper")
+        step = u - self._last
+        if step > self._max_step:
+            u = self._last + self._max_step
+            trips.append("slew")
+        elif step < -self._max_step:
+            u = self._last - self._max_step
+            trips.append("slew")
+        self._last = u
+        if trips:
+            self.trips.update(trips)
+            return Decision(u, True, tuple(trips))
+        return Decision(u, True)
+
+    def _implausible(self, state: State) -> bool:
+        values = state.reading.values
+        pos, ang = values[0], values[1]
+        # NaN compares False, so "not (|v| <= limit)" catches missing values too.
+        return not (abs(pos) <= self._position_ok and abs(ang) <= self._angle_ok)
+
+    def _safe(self, kind: str) -> Decision:
+        self.trips[kind] += 1
+        self._last = 0.0
+        return Decision(0.0, False, (kind,))
+
+    def note_written(self, command_V: float) -> None:
+        """Tell the supervisor what was actually written outside :meth:`check` (the recovery)."""
+        self._last = command_V

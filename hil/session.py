@@ -1,0 +1,430 @@
+"""One run of a rig: the tick of DESIGN.md, stop conditions, checkpoints and the summary.
+
+Per tick (each stage timed)::
+
+    read    reading = backend.read()
+    filter  state = filter.update(reading, held command)
+    learn   evaluation = task.evaluate(state); learner.learn(...) for the last action;
+            then the next request: the task's recovery voltage or learner.act(state) * gain
+    safety  decision = safety.check(request, state)
+    write   backend.write(command)
+    publish (telemetry: nothing subscribes yet; the stage is timed so later issues slot in)
+
+A failure (eq. 19) ends an episode: its length in ticks is recorded (seed 000 Fig. 12), the learner
+ends its episode, and the task's recovery drives the ball out of the failure zone before the
+learner takes over again. The run is "balanced" once the learner has kept the ball off the ends
+for ``stop_when_balanced`` consecutive ticks.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from hil.backend import Command
+from hil.checkpoint import CheckpointStore
+from hil.clock import Clock
+from hil.errors import CheckpointError, CorruptCheckpointError, HilError, LearnerStateError
+from hil.filters import State
+from hil.loop import FixedRateLoop
+from hil.rig import Rig
+from hil.tasks.beam import RecoveryTimeout
+from learners.base import LearnerStateError as _LearnerStateMismatch
+
+
+@dataclass
+class RunOptions:
+    """How long to run and what to do along the way.
+
+    Attributes:
+        seed: seeds the simulated backend and the learner.
+        lockstep: virtual time, as fast as the CPU allows (simulated backends only).
+        max_ticks: stop after this many ticks.
+        duration_s: stop after this much loop time (rig time in lockstep), s.
+        stop_when_balanced: stop once the learner has run this many ticks without a failure.
+        max_failures: stop after this many failures.
+        resume: load the newest checkpoint before starting.
+        checkpoints: whether to write checkpoints at all.
+        progress: stream for the live progress line (None: quiet).
+        progress_every_s: wall time between progress updates, s.
+        record_trace: keep a per-tick trace (true and estimated state, command) for plots.
+    """
+
+    seed: int = 0
+    lockstep: bool = False
+    max_ticks: int | None = None
+    duration_s: float | None = None
+    stop_when_balanced: int | None = None
+    max_failures: int | None = None
+    resume: bool = True
+    checkpoints: bool = True
+    progress: TextIO | None = None
+    progress_every_s: float = 0.5
+    record_trace: bool = False
+
+
+@dataclass
+class Progress:
+    """Learning progress; saved in checkpoints so a restarted daemon continues its counts."""
+
+    ticks: int = 0
+    failures: int = 0
+    run_ticks: int = 0  # learner-controlled ticks since the last failure
+    longest_run_ticks: int = 0
+    episode_ticks: list[int] = field(default_factory=list)  # steps before each failure (Fig. 12)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "ticks": self.ticks,
+            "failures": self.failures,
+            "run_ticks": self.run_ticks,
+            "longest_run_ticks": self.longest_run_ticks,
+            "episode_ticks": np.asarray(self.episode_ticks, dtype=np.int64),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Progress:
+        return cls(
+            ticks=int(d["ticks"]),
+            failures=int(d["failures"]),
+            run_ticks=int(d["run_ticks"]),
+            longest_run_ticks=int(d["longest_run_ticks"]),
+            episode_ticks=[int(v) for v in np.asarray(d["episode_ticks"]).tolist()],
+        )
+
+
+class Session:
+    """Runs a :class:`~hil.rig.Rig` on a loop until a stop condition; see the module docstring.
+
+    Args:
+        rig: the assembled rig.
+        clock: the loop's clock (the one the backend was built with).
+        options: stop conditions and extras.
+        checkpoint_dir: where checkpoints go (None: no checkpoints).
+        on_event: called with (kind, detail) for failures, trips, checkpoints, mode changes.
+    """
+
+    def __init__(
+        self,
+        rig: Rig,
+        clock: Clock,
+        options: RunOptions,
+        checkpoint_dir: Path | None = None,
+        on_event: Callable[[str, dict[str, Any]], None] | None = None,
+    ) -> None:
+        self.rig = rig
+        self.clock = clock
+        self.options = options
+        self.loop = FixedRateLoop(rig.config.rig.period_s, clock)
+        self.progress = Progress()
+        self.session_failures = 0
+        self.session_ticks = 0
+        self.balanced = False
+        self.stop_reason = ""
+        self.events: list[tuple[float, str, dict[str, Any]]] = []
+        self._on_event = on_event
+        self._gain = rig.config.task.action_gain_V
+        self._held_V = 0.0  # the voltage on the wire since the last write (the filter's input)
+        self._pending = False  # the learner acted last tick and awaits its reinforcement
+        self._fault: str | None = None
+        self.trace: list[tuple[float, ...]] = []
+        self.checkpoints: CheckpointStore | None = None
+        self.checkpoint_info: dict[str, Any] = {
+            "resumed_from": None,
+            "last": None,
+            "written": 0,
+            "corrupt": [],
+        }
+        if checkpoint_dir is not None and options.checkpoints:
+            self.checkpoints = CheckpointStore(
+                checkpoint_dir, keep=rig.config.checkpoint.keep, on_corrupt=self._report_corrupt
+            )
+        self._next_checkpoint_s = math.inf
+        self._wall_start = 0.0
+        self._wall_end = 0.0
+        self._last_progress = 0.0
+
+    # -- events ----------------------------------------------------------------------------------
+    def event(self, kind: str, **detail: Any) -> None:
+        """Record an event (and pass it to ``on_event``)."""
+        self.events.append((self.clock.now(), kind, detail))
+        if self._on_event is not None:
+            self._on_event(kind, detail)
+
+    def _report_corrupt(self, err: CorruptCheckpointError) -> None:
+        self.checkpoint_info["corrupt"].append({"path": err.path, "reason": err.reason})
+        self.event("checkpoint_corrupt", path=err.path, reason=err.reason)
+        if self.options.progress is not None:
+            print(f"hil: warning: {err}; using the previous checkpoint", file=self.options.progress)
+
+    # -- checkpoints -----------------------------------------------------------------------------
+    def payload(self) -> dict[str, Any]:
+        """What a checkpoint holds: learner and filter state, learning progress, identity."""
+        cfg = self.rig.config
+        return {
+            "meta": {"rig": cfg.rig.id, "learner": self.rig.learner.kind, "config": cfg.digest()},
+            "learner": self.rig.learner.state_dict(),
+            "filter": self.rig.filter.state_dict(),
+            "progress": self.progress.to_dict(),
+        }
+
+    def resume(self) -> bool:
+        """Load the newest valid checkpoint, if any. Returns True when one was loaded.
+
+        Raises:
+            LearnerStateError: if the checkpoint belongs to another learner or layout.
+        """
+        if self.checkpoints is None:
+            return False
+        found = self.checkpoints.load_latest()
+        if found is None:
+            return False
+        payload, info = found
+        try:
+            self.rig.learner.load_state_dict(payload["learner"])
+        except _LearnerStateMismatch as exc:
+            raise LearnerStateError(f"{info.path}: {exc} (use --fresh to start over)") from exc
+        self.rig.filter.load_state_dict(payload["filter"])
+        self.progress = Progress.from_dict(payload["progress"])
+        self.checkpoint_info["resumed_from"] = str(info.path)
+        self.event("resumed", path=str(info.path), ticks=self.progress.ticks, failures=self.progress.failures)
+        return True
+
+    def save_checkpoint(self, reason: str) -> None:
+        """Write a checkpoint now; a failure to write is reported, never fatal to the loop."""
+        if self.checkpoints is None:
+            return
+        try:
+            info = self.checkpoints.save(self.payload(), created_s=self.clock.now())
+        except CheckpointError as exc:
+            self.event("checkpoint_failed", reason=reason, error=str(exc))
+            if self.options.progress is not None:
+                print(f"\nhil: warning: checkpoint not written: {exc}", file=self.options.progress)
+            return
+        self.checkpoint_info["last"] = str(info.path)
+        self.checkpoint_info["written"] += 1
+        self.event("checkpoint", reason=reason, path=str(info.path))
+
+    # -- the tick --------------------------------------------------------------------------------
+    def tick(self, k: int, deadline_s: float) -> bool:
+        rig = self.rig
+        stages = self.loop.stats.stages
+        ns = time.perf_counter_ns
+        t0 = ns()
+        reading = rig.backend.read()
+        t1 = ns()
+        state = rig.filter.update(reading, self._held_V)
+        t2 = ns()
+        request = self._decide(state)
+        t3 = ns()
+        decision = rig.safety.check(request, state)
+        if decision.trips and decision.safe and self._pending:
+            # Something other than the learner's action goes on the wire: no credit either way.
+            rig.learner.interrupt()
+            self._pending = False
+        t4 = ns()
+        rig.backend.write(Command(np.array((decision.command_V,)), decision.enable))
+        self._held_V = decision.command_V if decision.enable else 0.0
+        t5 = ns()
+        if self.options.record_trace:
+            self._record(state, request, decision.command_V)
+        t6 = ns()
+        stages["read"].record((t1 - t0) * 1e-3)
+        stages["filter"].record((t2 - t1) * 1e-3)
+        stages["learn"].record((t3 - t2) * 1e-3)
+        stages["safety"].record((t4 - t3) * 1e-3)
+        stages["write"].record((t5 - t4) * 1e-3)
+        stages["publish"].record((t6 - t5) * 1e-3)
+        self.progress.ticks += 1
+        self.session_ticks += 1
+        return self._keep_going(state.t)
+
+    def _decide(self, state: State) -> float:
+        """Learn from the last action, then choose the next request (V)."""
+        rig = self.rig
+        task = rig.task
+        progress = self.progress
+        evaluation = task.evaluate(state)
+        if self._pending:
+            rig.learner.learn(evaluation.reinforcement, state.x, evaluation.failure)
+            self._pending = False
+            if evaluation.failure:
+                progress.failures += 1
+                self.session_failures += 1
+                progress.episode_ticks.append(progress.run_ticks)
+                self.event(
+                    "failure", index=progress.failures, ticks=progress.run_ticks, cause=evaluation.cause
+                )
+                progress.run_ticks = 0
+                task.begin_recovery(evaluation, state.t)
+            else:
+                progress.run_ticks += 1
+                if progress.run_ticks > progress.longest_run_ticks:
+                    progress.longest_run_ticks = progress.run_ticks
+        elif evaluation.failure and not task.recovering:
+            task.begin_recovery(evaluation, state.t)  # e.g. started (or placed) in a failure zone
+        if task.recovering:
+            try:
+                voltage = task.recovery_voltage(state)
+            except RecoveryTimeout as exc:
+                self._fault = str(exc)
+                rig.safety.estop(f"recovery timeout: {exc}")
+                self.event("fault", reason=str(exc))
+                return 0.0
+            if voltage is not None:
+                return voltage
+            self.event("recovered", t=state.t)
+        if rig.safety.estopped:
+            return 0.0
+        action = rig.learner.act(state.x)
+        self._pending = True
+        return float(action[0]) * self._gain
+
+    def _record(self, state: State, request: float, command: float) -> None:
+        backend = self.rig.backend
+        truth = backend.truth if hasattr(backend, "truth") else {}
+        self.trace.append(
+            (
+                state.t,
+                truth.get("ball_position_m", math.nan),
+                truth.get("ball_velocity_m_s", math.nan),
+                truth.get("beam_angle_rad", math.nan),
+                float(state.x[0]),
+                float(state.x[1]),
+                float(state.x[2]),
+                float(state.x[3]),
+                float(state.reading.values[0]),
+                request,
+                command,
+                1.0 if self.rig.task.recovering else 0.0,
+            )
+        )
+
+    def _keep_going(self, t: float) -> bool:
+        opts = self.options
+        p = self.progress
+        if opts.stop_when_balanced is not None and p.run_ticks >= opts.stop_when_balanced:
+            self.balanced = True
+            self.stop_reason = "balanced"
+            return False
+        if opts.max_failures is not None and self.session_failures >= opts.max_failures:
+            self.stop_reason = "max_failures"
+            return False
+        if opts.max_ticks is not None and self.session_ticks >= opts.max_ticks:
+            self.stop_reason = "ticks"
+            return False
+        # The tick at t covers [t, t + period): a 10 s run at 50 ms is ticks 0..199.
+        if opts.duration_s is not None and t + self.loop.period_s - self._t_start >= opts.duration_s - 1e-9:
+            self.stop_reason = "duration"
+            return False
+        if self._fault is not None and opts.lockstep:
+            self.stop_reason = "fault"
+            return False
+        if self._checkpoint_clock() >= self._next_checkpoint_s:
+            self.save_checkpoint("periodic")
+            self._next_checkpoint_s = self._checkpoint_clock() + self.rig.config.checkpoint.every_s
+        if opts.progress is not None:
+            now = time.perf_counter()
+            if now - self._last_progress >= opts.progress_every_s:
+                self._last_progress = now
+                self._print_progress(now)
+        return True
+
+    def _print_progress(self, now: float) -> None:
+        p = self.progress
+        wall = max(now - self._wall_start, 1e-9)
+        line = (
+            f"\rticks {p.ticks:>9}  failures {p.failures:>5}  run {p.run_ticks:>6}  "
+            f"longest {p.longest_run_ticks:>6}  {self.session_ticks / wall:>8.0f} ticks/s"
+        )
+        stream = self.options.progress
+        assert stream is not None
+        stream.write(line)
+        stream.flush()
+
+    # -- the run ---------------------------------------------------------------------------------
+    def run(self) -> dict[str, Any]:
+        """Open the backend, run until a stop condition, put the rig in its safe state, summarise."""
+        rig = self.rig
+        if self.options.resume:
+            self.resume()
+        rig.backend.open()
+        try:
+            self._t_start = self.clock.now()
+            self._next_checkpoint_s = self._checkpoint_clock() + rig.config.checkpoint.every_s
+            self._wall_start = time.perf_counter()
+            self.loop.run(self.tick)
+            if self.loop.stopping and not self.stop_reason:
+                self.stop_reason = "signal"
+        except HilError as exc:
+            self.stop_reason = "error"
+            self._fault = str(exc)
+            self.event("fault", reason=str(exc))
+            raise
+        finally:
+            self._wall_end = time.perf_counter()
+            rig.backend.safe()
+            rig.backend.close()
+            self.save_checkpoint("exit")
+            if self.options.progress is not None:
+                self._print_progress(self._wall_end)
+                self.options.progress.write("\n")
+                self.options.progress.flush()
+        return self.summary()
+
+    def _checkpoint_clock(self) -> float:
+        """Periodic checkpoints follow loop time on a rig, but wall time in lockstep: virtual time
+        runs hundreds of times faster, and a checkpoint per virtual minute would spend the run
+        on fsync while protecting nothing more."""
+        return time.perf_counter() if self.options.lockstep else self.clock.now()
+
+    def stop(self) -> None:
+        """Stop after the tick in progress (safe to call from a signal handler)."""
+        self.loop.stop()
+
+    def summary(self) -> dict[str, Any]:
+        """The run summary (the keys of issue #2 and a few more)."""
+        cfg = self.rig.config
+        wall = max(self._wall_end - self._wall_start, 1e-9)
+        loop = self.loop.stats.to_dict()
+        p = self.progress
+        return {
+            "rig": cfg.rig.id,
+            "backend": cfg.backend.kind + (f":{cfg.backend.model}" if hasattr(cfg.backend, "model") else ""),
+            "learner": self.rig.learner.kind,
+            "filter": cfg.filter.kind,
+            "seed": self.options.seed,
+            "mode": "lockstep" if self.options.lockstep else "realtime",
+            "ticks": self.session_ticks,
+            "failures": self.session_failures,
+            "balanced": self.balanced,
+            "longest_run_ticks": p.longest_run_ticks,
+            "final_run_ticks": p.run_ticks,
+            "stop_reason": self.stop_reason,
+            "fault": self._fault,
+            "wall_s": round(wall, 3),
+            "ticks_per_s": round(self.session_ticks / wall, 1),
+            "rig_time_s": round(self.session_ticks * cfg.rig.period_s, 3),
+            "loop": loop,
+            "safety": {
+                "trips": int(sum(self.rig.safety.trips.values())),
+                "by_kind": dict(self.rig.safety.trips),
+            },
+            "filter_rejected": self.rig.filter.rejected_total,
+            "totals": {"ticks": p.ticks, "failures": p.failures},
+            "episode_ticks": list(p.episode_ticks[-self.session_failures :]) if self.session_failures else [],
+            "checkpoint": dict(self.checkpoint_info),
+            "config_digest": cfg.digest(),
+        }
+
+
+def default_progress_stream() -> TextIO | None:
+    """stderr when it is a terminal, else None (no carriage-return noise in logs)."""
+    return sys.stderr if sys.stderr.isatty() else None

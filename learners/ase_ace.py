@@ -1,0 +1,126 @@
+"""Two-action ASE/ACE of Barto, Sutton & Anderson (1983): the baseline seed 000 improved on.
+
+Associative search element (the actor), over the same boxes as the SRV learner:
+    y(t)     = f(sum_i w_i x_i + noise(t)),  f(s) = +1 if s >= 0 else -1,  noise ~ N(0, noise_sigma)
+    w_i(t+1) = w_i(t) + alpha r_hat(t) e_i(t)
+    e_i(t+1) = delta e_i(t) + (1 - delta) y(t) x_i(t)
+Adaptive critic element:
+    p(t)        = sum_i v_i x_i(t)
+    r_hat(t)    = r(t) + gamma p(t) - p(t-1)          (p(t) = 0 on failure)
+    v_i(t+1)    = v_i(t) + beta r_hat(t) x_bar_i(t)
+    x_bar_i(t+1) = lambda x_bar_i(t) + (1 - lambda) x_i(t)
+Defaults are the 1983 paper's: alpha 1000, beta 0.5, delta 0.9, gamma 0.95, lambda 0.8, sigma 0.01.
+The action is +-action_magnitude (the rig multiplies it by its command gain).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from learners.base import Learner
+from learners.boxes import Boxes
+
+_BLOCK = 4096
+
+
+class ASEACE(Learner):
+    """Barto, Sutton & Anderson's two-action actor-critic over a boxes layer."""
+
+    kind = "ase-ace"
+    version = 1
+
+    def __init__(
+        self,
+        boxes: Boxes,
+        rng: np.random.Generator,
+        *,
+        alpha: float = 1000.0,
+        beta: float = 0.5,
+        delta: float = 0.9,
+        gamma: float = 0.95,
+        lambda_: float = 0.8,
+        noise_sigma: float = 0.01,
+        action_magnitude: float = 1.0,
+    ) -> None:
+        if not 0.0 < gamma < 1.0:
+            raise ValueError(f"gamma must be in (0, 1), got {gamma}")
+        self.boxes = boxes
+        self.rng = rng
+        self.alpha = float(alpha)
+        self.beta = float(beta)
+        self.delta = float(delta)
+        self.gamma = float(gamma)
+        self.lambda_ = float(lambda_)
+        self.noise_sigma = float(noise_sigma)
+        self.action_magnitude = float(action_magnitude)
+        n = boxes.size
+        self.w = np.zeros(n)  # ASE weights
+        self.v = np.zeros(n)  # ACE weights
+        self.e = np.zeros(n)  # ASE eligibility
+        self.x_bar = np.zeros(n)  # ACE trace
+        self._noise: list[float] = []
+        self._noise_i = _BLOCK
+        self._p_prev: float | None = None
+        self._indexed: np.ndarray | None = None
+        self._indexed_box = 0
+
+    def _gauss(self) -> float:
+        if self._noise_i >= _BLOCK:
+            self._noise = self.rng.standard_normal(_BLOCK).tolist()
+            self._noise_i = 0
+        g = self._noise[self._noise_i]
+        self._noise_i += 1
+        return g
+
+    def _box_of(self, x: np.ndarray) -> int:
+        # learn(x_next) and the following act(x_next) get the same array: index it once.
+        if x is not self._indexed:
+            self._indexed = x
+            self._indexed_box = self.boxes.index(x)
+        return self._indexed_box
+
+    def act(self, x: np.ndarray) -> np.ndarray:
+        j = self._box_of(x)
+        y = 1.0 if self.w[j] + self.noise_sigma * self._gauss() >= 0.0 else -1.0
+        self.e[j] += (1.0 - self.delta) * y  # e(t+1) = delta e(t) + (1 - delta) y x (decay after update)
+        self.x_bar[j] += 1.0 - self.lambda_
+        self._p_prev = float(self.v[j])
+        return np.array([y * self.action_magnitude])
+
+    def learn(self, reinforcement: float, x_next: np.ndarray, failure: bool) -> None:
+        if self._p_prev is None:
+            return
+        p = 0.0 if failure else float(self.v[self._box_of(x_next)])
+        r_hat = reinforcement + self.gamma * p - self._p_prev
+        if r_hat != 0.0:
+            self.w += (self.alpha * r_hat) * self.e
+            self.v += (self.beta * r_hat) * self.x_bar
+        if failure:
+            self.end_episode()
+        else:
+            self.e *= self.delta
+            self.x_bar *= self.lambda_
+            self._p_prev = None
+
+    def end_episode(self) -> None:
+        self.e[:] = 0.0
+        self.x_bar[:] = 0.0
+        self._p_prev = None
+
+    def parameters(self) -> dict[str, np.ndarray]:
+        return {"w": self.w, "v": self.v}
+
+    def hyperparameters(self) -> dict[str, Any]:
+        return {
+            "ranges": np.array(self.boxes.ranges),
+            "segments": np.array(self.boxes.segments),
+            "alpha": self.alpha,
+            "beta": self.beta,
+            "delta": self.delta,
+            "gamma": self.gamma,
+            "lambda": self.lambda_,
+            "noise_sigma": self.noise_sigma,
+            "action_magnitude": self.action_magnitude,
+        }

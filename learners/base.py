@@ -1,0 +1,113 @@
+"""The learner contract (DESIGN.md "Contracts").
+
+A learner maps an observation vector to an action and learns on-line from the reinforcement that
+followed. It never sees the backend, the clock or the config file: everything it needs arrives as
+numpy arrays and floats, and its randomness comes from an injected ``numpy.random.Generator``.
+Only numpy is imported here, so ``learners/`` stays usable on its own.
+
+Per tick the loop calls, in this order::
+
+    a_n = learner.act(x_n)                       # choose (and remember) the action for x_n
+    learner.learn(r_{n+1}, x_{n+1}, failure)     # the reinforcement that followed, and the next state
+
+``failure=True`` ends the episode (traces are cleared; the next ``act`` starts afresh).
+``interrupt()`` drops the pending transition without learning from it, for when something other
+than the learner drove the rig (a recovery manoeuvre, a safety hold).
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Any
+
+import numpy as np
+
+StateDict = dict[str, Any]
+
+
+class LearnerStateError(ValueError):
+    """A state_dict does not fit this learner (kind, version or shapes differ).
+
+    ``learners/`` imports only numpy, so this is a ValueError here; ``hil`` re-raises it as
+    :class:`hil.errors.LearnerStateError`.
+    """
+
+
+class Learner(abc.ABC):
+    """An on-line learner: ``act``, ``learn``, and a versioned ``state_dict``."""
+
+    #: registry name of the learner (``"srv-boxes"``), stored in every state_dict.
+    kind: str = ""
+    #: version of the state_dict layout; bump it when the layout changes.
+    version: int = 1
+
+    @abc.abstractmethod
+    def act(self, x: np.ndarray) -> np.ndarray:
+        """The action for observation ``x`` (a 1-d float array); remembered for ``learn``."""
+
+    @abc.abstractmethod
+    def learn(self, reinforcement: float, x_next: np.ndarray, failure: bool) -> None:
+        """Learn from the reinforcement that followed the last action and the state it led to."""
+
+    def interrupt(self) -> None:
+        """Forget the pending transition without learning from it (default: end the episode)."""
+        self.end_episode()
+
+    @abc.abstractmethod
+    def end_episode(self) -> None:
+        """Clear eligibility traces and the remembered previous prediction."""
+
+    @abc.abstractmethod
+    def parameters(self) -> dict[str, np.ndarray]:
+        """The learned arrays by name (views, not copies)."""
+
+    @abc.abstractmethod
+    def hyperparameters(self) -> dict[str, Any]:
+        """The hyper-parameters that shaped learning (plain floats, ints, strings, tuples)."""
+
+    def stats(self) -> dict[str, float]:
+        """A few numbers worth showing while learning (override to add more)."""
+        return {}
+
+    def state_dict(self) -> StateDict:
+        """Everything learned, as plain numpy arrays and Python scalars (copies)."""
+        return {
+            "kind": self.kind,
+            "version": self.version,
+            "hyper": dict(self.hyperparameters()),
+            "arrays": {k: np.array(v, copy=True) for k, v in self.parameters().items()},
+            "extra": self._extra_state(),
+        }
+
+    def load_state_dict(self, state: StateDict) -> None:
+        """Restore what ``state_dict`` returned.
+
+        Raises:
+            LearnerStateError: if the kind, version or an array's shape does not match.
+        """
+        if state.get("kind") != self.kind:
+            raise LearnerStateError(f"state is for learner {state.get('kind')!r}, not {self.kind!r}")
+        if state.get("version") != self.version:
+            raise LearnerStateError(
+                f"{self.kind} state version {state.get('version')!r} is not the supported {self.version}"
+            )
+        own = self.parameters()
+        arrays = state.get("arrays", {})
+        if set(arrays) != set(own):
+            raise LearnerStateError(f"{self.kind} state has arrays {sorted(arrays)}, expected {sorted(own)}")
+        for name, target in own.items():
+            value = np.asarray(arrays[name])
+            if value.shape != target.shape:
+                raise LearnerStateError(
+                    f"{self.kind} array {name!r} has shape {value.shape}, expected {target.shape}"
+                )
+            target[...] = value
+        self._load_extra_state(state.get("extra", {}))
+        self.end_episode()
+
+    def _extra_state(self) -> dict[str, Any]:
+        """Scalar state beyond the arrays (counters); override with ``_load_extra_state``."""
+        return {}
+
+    def _load_extra_state(self, extra: dict[str, Any]) -> None:
+        return None

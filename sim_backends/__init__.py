@@ -1,0 +1,27 @@
+"""Simulated rigs behind hil's backend contract: analytic numpy models (and, later, pybullet).
+
+Backends are created through :func:`create_analytic`, registered in :mod:`hil.backend` as ``"sim"``.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from hil.backend import SimulatedBackend
+    from hil.clock import Clock
+
+
+def create_analytic(config: Any, *, clock: Clock, seed: int = 0) -> SimulatedBackend:
+    """The analytic simulator named by ``config.model``.
+
+    Raises:
+        BackendError: for an unknown model.
+    """
+    from hil.errors import BackendError
+
+    if config.model == "beam":
+        from sim_backends.beam import BeamSim
+
+        return BeamSim(config, clock=clock, seed=seed)
+    raise BackendError(f"no analytic simulator for model {config.model!r}")

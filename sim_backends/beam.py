@@ -1,0 +1,255 @@
+"""Analytic ball-on-beam rig (seed 000, Fig. 9; parameters in DESIGN.md "The rigs").
+
+Physics, integrated with fixed sub-steps of at most ``substep_s``:
+
+* motor (first order in beam rate, DESIGN.md): th'' = (K u - th') / tau, K = rate_at_full / u_max,
+  solved exactly over each sub-step because u is held constant (zero-order hold);
+* beam bumpers at +-bumper_rad, inelastic: the beam stops dead and stays while pushed into them;
+* ball rolling without slipping (solid sphere, hence 5/7): x'' = (5/7)(x th'^2 - g sin th) - c x',
+  semi-implicit Euler with the beam angle and rate at the sub-step midpoint, plus a small velocity
+  random walk for the beam's surface irregularities (so the ball never rests perfectly still);
+* end bumpers at +-end_m, inelastic: the ball stops there (end-contact switch closes).
+
+Sensors (what the firmware would report): pressure-strip ball position with Gaussian noise, a
+fraction of outliers uniformly spread over +-outlier_max_m (the ball jumps), quantised to the ADC
+step; potentiometer beam angle with Gaussian noise, quantised; the two end-contact switches. The
+velocities are not measured, as on the paper's rig.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from hil.backend import BackendSpec, ChannelSpec, Command, Fault, Reading, SimulatedBackend
+from hil.errors import BackendError
+
+if TYPE_CHECKING:
+    from hil.clock import Clock
+    from hil.config import BeamSimConfig
+
+BALL_FACTOR = 5.0 / 7.0  # solid sphere rolling without slipping: m / (m + I/r^2)
+
+SENSOR_NAMES = ("ball_position_m", "beam_angle_rad", "left_contact", "right_contact")
+POSITION, ANGLE, LEFT, RIGHT = range(4)
+
+# Random numbers are drawn in blocks: one numpy call per few thousand ticks instead of three per tick.
+_BLOCK = 4096
+
+
+class BeamSim(SimulatedBackend):
+    """The ball-on-beam rig as an analytic model behind the backend contract.
+
+    Args:
+        config: physical, sensor and initial-state parameters.
+        clock: the loop's clock; the physics is advanced to ``clock.now()`` on every read and write.
+        seed: seed of the sensor-noise and initial-state generator.
+    """
+
+    def __init__(self, config: BeamSimConfig, *, clock: Clock, seed: int = 0) -> None:
+        self.config = config
+        self._clock = clock
+        p = config.physics
+        self._k = p.rate_at_full_rad_s / p.voltage_max_V  # rad/s per V, steady-state beam rate gain
+        self._tau = p.tau_s
+        self._g = p.g_m_s2
+        self._end = p.end_m
+        self._bumper = math.radians(p.bumper_deg)
+        self._damping = p.ball_damping_per_s
+        self._umax = p.voltage_max_V
+        self.spec = BackendSpec(
+            sensors=(
+                ChannelSpec("ball_position_m", "m", -p.strip_half_length_m, p.strip_half_length_m),
+                ChannelSpec("beam_angle_rad", "rad", -self._bumper - 0.05, self._bumper + 0.05),
+                ChannelSpec("left_contact", "1", 0.0, 1.0),
+                ChannelSpec("right_contact", "1", 0.0, 1.0),
+            ),
+            actuators=(ChannelSpec("motor_voltage_V", "V", -p.voltage_max_V, p.voltage_max_V, 0.0),),
+        )
+        self._faults: list[Fault] = []
+        self._stuck: dict[int, float] = {}
+        self._opened = False
+        self.reset(seed)
+
+    # -- contract ------------------------------------------------------------------------------
+    def open(self) -> None:
+        self._opened = True
+        self._t = self._clock.now()
+
+    def close(self) -> None:
+        if self._opened:
+            self.safe()
+        self._opened = False
+
+    def safe(self) -> None:
+        self._sync()
+        self._u = 0.0
+
+    def read(self) -> Reading:
+        if not self._opened:
+            raise BackendError("beam sim: read() before open()")
+        self._sync()
+        return self._sample()
+
+    def write(self, command: Command) -> None:
+        if not self._opened:
+            raise BackendError("beam sim: write() before open()")
+        self._sync()  # the previous command acted until this very moment (zero-order hold)
+        u = float(command.values[0]) if command.enable else 0.0
+        if not math.isfinite(u):
+            # Firmware would reject such a frame; keep the previous voltage and say so.
+            raise BackendError(f"beam sim: non-finite motor voltage {u!r}")
+        self._u = min(max(u, -self._umax), self._umax)  # the amplifier saturates
+
+    def reset(self, seed: int | None = None) -> None:
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        init = self.config.initial
+        x0 = init.position_m
+        if init.position_spread_m > 0:
+            x0 += float(self._rng.uniform(-init.position_spread_m, init.position_spread_m))
+        self._x = min(max(x0, -self._end), self._end)
+        self._v = init.velocity_m_s
+        self._th = math.radians(init.angle_deg)
+        self._w = 0.0
+        self._u = 0.0
+        self._t = self._clock.now()
+        self._last_values: np.ndarray | None = None
+        self._last_t = self._t
+        self._stuck.clear()
+        self._refill()
+
+    def inject(self, fault: Fault) -> None:
+        if fault.kind != "frame_loss":
+            if fault.sensor is None:
+                raise ValueError(f"fault {fault.kind!r} needs a sensor name")
+            self.spec.sensor_index(fault.sensor)  # raises KeyError for an unknown sensor
+        self._faults.append(fault)
+
+    @property
+    def truth(self) -> dict[str, float]:
+        return {
+            "t": self._t,
+            "ball_position_m": self._x,
+            "ball_velocity_m_s": self._v,
+            "beam_angle_rad": self._th,
+            "beam_rate_rad_s": self._w,
+            "motor_voltage_V": self._u,
+        }
+
+    # -- physics -------------------------------------------------------------------------------
+    def _sync(self) -> None:
+        dt = self._clock.now() - self._t
+        if dt > 0:
+            self.advance(dt)
+
+    def advance(self, dt_s: float) -> None:
+        """Integrate ``dt_s`` seconds with the held voltage, in equal sub-steps <= ``substep_s``."""
+        if dt_s <= 0:
+            return
+        n = max(1, math.ceil(dt_s / self.config.physics.substep_s - 1e-9))
+        h = dt_s / n
+        tau = self._tau
+        e = math.exp(-h / tau)
+        w_ss = self._k * self._u  # steady-state beam rate for this voltage, rad/s
+        drift = w_ss * h
+        relax = tau * (1.0 - e)
+        g = self._g
+        end = self._end
+        bumper = self._bumper
+        c = self._damping
+        kick = self.config.physics.roughness_m_s_sqrt_s * math.sqrt(h)
+        walk = self._walk
+        x, v, th, w = self._x, self._v, self._th, self._w
+        for _ in range(n):
+            # Exact solution of th'' = (K u - th')/tau over h with u constant.
+            w1 = w_ss + (w - w_ss) * e
+            th1 = th + drift + (w - w_ss) * relax
+            if th1 >= bumper:
+                th1, w1 = bumper, 0.0  # inelastic bumper: the beam stops dead
+            elif th1 <= -bumper:
+                th1, w1 = -bumper, 0.0
+            thm = 0.5 * (th + th1)
+            wm = 0.5 * (w + w1)
+            a = BALL_FACTOR * (x * wm * wm - g * math.sin(thm)) - c * v
+            v += a * h
+            if kick:
+                if self._walk_i >= _BLOCK:
+                    walk = self._walk = self._rng.standard_normal(_BLOCK).tolist()
+                    self._walk_i = 0
+                v += kick * walk[self._walk_i]
+                self._walk_i += 1
+            x += v * h
+            if x >= end:
+                x = end
+                if v > 0:
+                    v = 0.0  # inelastic end bumper
+            elif x <= -end:
+                x = -end
+                if v < 0:
+                    v = 0.0
+            th, w = th1, w1
+        self._x, self._v, self._th, self._w = x, v, th, w
+        self._t += dt_s
+
+    # -- sensors -------------------------------------------------------------------------------
+    def _refill(self) -> None:
+        self._normals = self._rng.standard_normal((_BLOCK, 2)).tolist()
+        self._uniforms = self._rng.random((_BLOCK, 2)).tolist()
+        self._draw = 0
+        self._walk = self._rng.standard_normal(_BLOCK).tolist()
+        self._walk_i = 0
+
+    def _sample(self) -> Reading:
+        noise = self.config.noise
+        if self._draw >= _BLOCK:
+            self._refill()
+        n_pos, n_ang = self._normals[self._draw]
+        u_out, u_mag = self._uniforms[self._draw]
+        self._draw += 1
+        pos = self._x + noise.position_sigma_m * n_pos
+        if u_out < noise.outlier_probability:
+            pos += (2.0 * u_mag - 1.0) * noise.outlier_max_m  # the ball jumps on the pressure strip
+        ang = self._th + noise.angle_sigma_rad * n_ang
+        q = noise.position_quantum_m
+        if q > 0:
+            pos = round(pos / q) * q
+        q = noise.angle_quantum_rad
+        if q > 0:
+            ang = round(ang / q) * q
+        lim = self.spec.sensors[POSITION].hi
+        pos = min(max(pos, -lim), lim)
+        left = 1.0 if self._x <= -self._end else 0.0
+        right = 1.0 if self._x >= self._end else 0.0
+        values = np.array((pos, ang, left, right))
+        if not self._faults:
+            self._last_values, self._last_t = values, self._t
+            return Reading(self._t, values)
+        return self._apply_faults(values)
+
+    def _apply_faults(self, values: np.ndarray) -> Reading:
+        t = self._t
+        faults: set[str] = set()
+        for f in self._faults:
+            if not f.active(t):
+                if f.kind == "stuck" and f.sensor is not None:
+                    self._stuck.pop(self.spec.sensor_index(f.sensor), None)
+                continue
+            faults.add(f.kind)
+            if f.kind == "frame_loss":
+                if self._last_values is not None and self._rng.random() < f.magnitude:
+                    return Reading(self._last_t, self._last_values, t - self._last_t, frozenset(faults))
+                continue
+            i = self.spec.sensor_index(f.sensor or "")
+            if f.kind == "offset":
+                values[i] += f.magnitude
+            elif f.kind == "stuck":
+                values[i] = self._stuck.setdefault(i, values[i])
+            elif f.kind == "dropout":
+                values[i] = math.nan
+            elif f.kind == "noise_burst":
+                values[i] += f.magnitude * float(self._rng.standard_normal())
+        self._last_values, self._last_t = values, t
+        return Reading(t, values, 0.0, frozenset(faults))

@@ -1,0 +1,182 @@
+"""The ``hil`` command line: config errors, lockstep runs, SIGTERM and resume in real time."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.checkpoint import CheckpointStore
+from hil.cli import main
+from hil.clock import MonotonicClock
+from hil.config import load_config
+from hil.rig import build_rig
+from hil.session import RunOptions, Session
+
+ROOT = Path(__file__).resolve().parents[2]
+BEAM_SIM = ROOT / "deploy" / "beam-sim.toml"
+
+
+def write_config(tmp_path: Path, extra: str = "", name: str = "rig.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(
+        f'[rig]\nid = "cli-test"\n\n[checkpoint]\ndirectory = "{tmp_path / "ckpt"}"\nevery_s = 0.5\n' + extra
+    )
+    return path
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ("[rig]\nid = 'x'\nperiod_s = 'fast'\n", "rig.period_s"),
+        ("[rig]\nid = 'x'\n[learner]\nalpah = 1.0\n", "learner.alpah"),
+        ("[rig]\nid = 'x'\n[learner]\nkind = 'srv-boxes'\ngamma = 1.5\n", "learner.gamma"),
+        ("[rig]\nid = 'x'\n[backend.noise]\nposition_sigma_m = -1\n", "backend.noise.position_sigma_m"),
+        ("[rig]\nperiod_s = 0.05\n", "rig.id"),
+        ("[rig\nid = 'x'\n", ""),
+    ],
+)
+def test_bad_config_is_one_line_naming_file_and_key_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], text: str, key: str
+) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    assert main(["run", str(path), "--lockstep", "--ticks", "5"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert str(path) in err
+    assert key in err
+
+
+def test_missing_config_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["run", str(tmp_path / "nope.toml"), "--lockstep", "--ticks", "5"]) == 2
+    assert "nope.toml" in capsys.readouterr().err
+
+
+def test_lockstep_run_writes_summary(tmp_path: Path) -> None:
+    cfg = write_config(tmp_path)
+    out = tmp_path / "out.json"
+    rc = main(
+        ["run", str(cfg), "--lockstep", "--seed", "1", "--ticks", "2000", "--quiet", "--summary", str(out)]
+    )
+    assert rc == 0
+    s = json.loads(out.read_text())
+    assert s["ticks"] == 2000 and s["seed"] == 1 and s["mode"] == "lockstep"
+    assert s["checkpoint"]["last"] is not None
+    assert Path(s["checkpoint"]["last"]).parent == tmp_path / "ckpt" / "lockstep-seed1"
+    # A second lockstep run with the same seed starts fresh (reproducible) unless --resume.
+    out2 = tmp_path / "out2.json"
+    assert (
+        main(
+            [
+                "run",
+                str(cfg),
+                "--lockstep",
+                "--seed",
+                "1",
+                "--ticks",
+                "2000",
+                "--quiet",
+                "--summary",
+                str(out2),
+            ]
+        )
+        == 0
+    )
+    s2 = json.loads(out2.read_text())
+    assert s2["failures"] == s["failures"] and s2["checkpoint"]["resumed_from"] is None
+    out3 = tmp_path / "out3.json"
+    assert (
+        main(
+            [
+                "run",
+                str(cfg),
+                "--lockstep",
+                "--seed",
+                "1",
+                "--ticks",
+                "10",
+                "--resume",
+                "--quiet",
+                "--summary",
+                str(out3),
+            ]
+        )
+        == 0
+    )
+    assert json.loads(out3.read_text())["totals"]["ticks"] == 2010
+
+
+def test_fresh_archives_previous_checkpoints(tmp_path: Path) -> None:
+    cfg = write_config(tmp_path)
+    assert main(["run", str(cfg), "--lockstep", "--ticks", "50", "--quiet"]) == 0
+    assert main(["run", str(cfg), "--lockstep", "--ticks", "50", "--quiet", "--fresh"]) == 0
+    archived = list((tmp_path / "ckpt" / "lockstep-seed0" / "archive-1").glob("*.ckpt"))
+    assert archived, "--fresh must keep what was learned, out of the way"
+
+
+def _wait_for(predicate, timeout_s: float, what: str) -> None:  # type: ignore[no-untyped-def]
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.02)
+
+
+def test_sigterm_then_restart_resumes_saved_learner(tmp_path: Path) -> None:
+    """Real time: SIGTERM stops cleanly (exit 0, summary, final checkpoint); a restart resumes it."""
+    cfg = write_config(tmp_path)
+    ckpt_dir = tmp_path / "ckpt"
+    summary = tmp_path / "summary.json"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hil.cli", "run", str(cfg), "--quiet", "--summary", str(summary)],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        # The first periodic checkpoint (every 0.5 s of loop time) proves the loop is running.
+        _wait_for(
+            lambda: bool(list(ckpt_dir.glob("*.ckpt"))) or proc.poll() is not None, 30.0, "a checkpoint"
+        )
+        assert proc.poll() is None, proc.communicate()
+        sent = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=10.0)
+        stopped_in = time.monotonic() - sent
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err
+    assert stopped_in < 1.0 + 0.5  # one second, plus process teardown on a loaded CI machine
+    s = json.loads(summary.read_text())
+    assert s["stop_reason"] == "signal" and s["mode"] == "realtime" and s["ticks"] > 0
+    final = CheckpointStore(ckpt_dir).load_latest()
+    assert final is not None
+    payload, info = final
+    assert s["checkpoint"]["last"] == str(info.path)
+    assert payload["progress"]["ticks"] == s["ticks"]
+
+    # Restart (in-process, real time): the learner is exactly what was saved at SIGTERM.
+    config = load_config(cfg)
+    clock = MonotonicClock()
+    session = Session(
+        build_rig(config, clock=clock, seed=0), clock, RunOptions(max_ticks=1), checkpoint_dir=ckpt_dir
+    )
+    assert session.resume()
+    restored = session.rig.learner.state_dict()
+    for name, array in payload["learner"]["arrays"].items():
+        np.testing.assert_array_equal(restored["arrays"][name], array)
+    assert session.progress.ticks == s["ticks"]
+    assert session.checkpoint_info["resumed_from"] == str(info.path)
