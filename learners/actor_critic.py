@@ -28,9 +28,11 @@ from typing import Any
 import numpy as np
 
 from learners.base import Learner
+from learners.base import flush_underflow as _flush_underflow
 from learners.boxes import Boxes
 
 _BLOCK = 4096
+_FLUSH_EVERY = 128
 
 
 class SRVBoxesActorCritic(Learner):
@@ -52,6 +54,7 @@ class SRVBoxesActorCritic(Learner):
 
     kind = "srv-boxes"
     version = 1
+    structure = ("ranges", "segments")
 
     def __init__(
         self,
@@ -95,7 +98,7 @@ class SRVBoxesActorCritic(Learner):
         self._q_prev: float | None = None
         self._sigma = 0.0
         self._box = 0
-        self._indexed: np.ndarray | None = None
+        self._indexed: tuple[float, ...] = ()
         self._indexed_box = 0
 
     def _gauss(self) -> float:
@@ -107,10 +110,11 @@ class SRVBoxesActorCritic(Learner):
         return g
 
     def _box_of(self, x: np.ndarray) -> int:
-        # learn(x_next) and the following act(x_next) get the same array: index it once.
-        if x is not self._indexed:
-            self._indexed = x
-            self._indexed_box = self.boxes.index(x)
+        # learn(x_next) and the following act(x_next) see the same state: index it once.
+        key = tuple(x.tolist())
+        if key != self._indexed:
+            self._indexed = key
+            self._indexed_box = self.boxes.index(key)
         return self._indexed_box
 
     def act(self, x: np.ndarray) -> np.ndarray:
@@ -147,6 +151,8 @@ class SRVBoxesActorCritic(Learner):
             self.actor_trace *= self.lambda_actor  # eq. (23): decay
             self.critic_trace *= self.lambda_critic
             self._q_prev = None
+            if self.updates % _FLUSH_EVERY == 0:
+                _flush_underflow(self.actor_trace, self.critic_trace)
 
     def end_episode(self) -> None:
         self.actor_trace[:] = 0.0

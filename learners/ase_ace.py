@@ -20,9 +20,11 @@ from typing import Any
 import numpy as np
 
 from learners.base import Learner
+from learners.base import flush_underflow as _flush_underflow
 from learners.boxes import Boxes
 
 _BLOCK = 4096
+_FLUSH_EVERY = 128
 
 
 class ASEACE(Learner):
@@ -30,6 +32,7 @@ class ASEACE(Learner):
 
     kind = "ase-ace"
     version = 1
+    structure = ("ranges", "segments")
 
     def __init__(
         self,
@@ -63,8 +66,9 @@ class ASEACE(Learner):
         self._noise: list[float] = []
         self._noise_i = _BLOCK
         self._p_prev: float | None = None
-        self._indexed: np.ndarray | None = None
+        self._indexed: tuple[float, ...] = ()
         self._indexed_box = 0
+        self._steps = 0
 
     def _gauss(self) -> float:
         if self._noise_i >= _BLOCK:
@@ -75,10 +79,11 @@ class ASEACE(Learner):
         return g
 
     def _box_of(self, x: np.ndarray) -> int:
-        # learn(x_next) and the following act(x_next) get the same array: index it once.
-        if x is not self._indexed:
-            self._indexed = x
-            self._indexed_box = self.boxes.index(x)
+        # learn(x_next) and the following act(x_next) see the same state: index it once.
+        key = tuple(x.tolist())
+        if key != self._indexed:
+            self._indexed = key
+            self._indexed_box = self.boxes.index(key)
         return self._indexed_box
 
     def act(self, x: np.ndarray) -> np.ndarray:
@@ -103,6 +108,9 @@ class ASEACE(Learner):
             self.e *= self.delta
             self.x_bar *= self.lambda_
             self._p_prev = None
+            self._steps += 1
+            if self._steps % _FLUSH_EVERY == 0:
+                _flush_underflow(self.e, self.x_bar)
 
     def end_episode(self) -> None:
         self.e[:] = 0.0

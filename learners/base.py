@@ -24,6 +24,20 @@ import numpy as np
 
 StateDict = dict[str, Any]
 
+UNDERFLOW = 1e-150
+"""Trace entries below this are set to zero: they could never change a weight measurably, and
+decaying them further would reach subnormal floats, whose arithmetic is ~100 times slower."""
+
+
+def _show(value: Any) -> str:
+    return repr(np.asarray(value).tolist()) if value is not None else "nothing"
+
+
+def flush_underflow(*traces: np.ndarray) -> None:
+    """Zero the entries of each array whose magnitude is below :data:`UNDERFLOW`, in place."""
+    for trace in traces:
+        trace[np.abs(trace) < UNDERFLOW] = 0.0
+
 
 class LearnerStateError(ValueError):
     """A state_dict does not fit this learner (kind, version or shapes differ).
@@ -40,6 +54,9 @@ class Learner(abc.ABC):
     kind: str = ""
     #: version of the state_dict layout; bump it when the layout changes.
     version: int = 1
+    #: hyper-parameters that give the learned arrays their meaning; a state learned with other
+    #: values is refused on load (learning rates may change between runs, these may not).
+    structure: tuple[str, ...] = ()
 
     @abc.abstractmethod
     def act(self, x: np.ndarray) -> np.ndarray:
@@ -95,13 +112,23 @@ class Learner(abc.ABC):
         arrays = state.get("arrays", {})
         if set(arrays) != set(own):
             raise LearnerStateError(f"{self.kind} state has arrays {sorted(arrays)}, expected {sorted(own)}")
-        for name, target in own.items():
-            value = np.asarray(arrays[name])
-            if value.shape != target.shape:
+        hyper = state.get("hyper", {})
+        mine = self.hyperparameters()
+        for key in self.structure:
+            # Same shapes are not enough: 6x5 boxes have as many weights as 5x6 boxes, meaning others.
+            if key not in hyper or not np.array_equal(np.asarray(hyper[key]), np.asarray(mine[key])):
                 raise LearnerStateError(
-                    f"{self.kind} array {name!r} has shape {value.shape}, expected {target.shape}"
+                    f"{self.kind} state was learned with {key}={_show(hyper.get(key))}, "
+                    f"this learner has {key}={_show(mine[key])}"
                 )
-            target[...] = value
+        values = {name: np.asarray(arrays[name]) for name in own}
+        for name, target in own.items():  # check everything before changing anything
+            if values[name].shape != target.shape:
+                raise LearnerStateError(
+                    f"{self.kind} array {name!r} has shape {values[name].shape}, expected {target.shape}"
+                )
+        for name, target in own.items():
+            target[...] = values[name]
         self._load_extra_state(state.get("extra", {}))
         self.end_episode()
 

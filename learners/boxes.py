@@ -28,6 +28,8 @@ class Boxes:
         if len(ranges) != len(segments):
             raise ValueError(f"{len(ranges)} ranges but {len(segments)} segment counts")
         for (lo, hi), n in zip(ranges, segments, strict=True):
+            if not (np.isfinite(lo) and np.isfinite(hi)):
+                raise ValueError(f"range ({lo}, {hi}) must be finite: segments are of equal length")
             if not hi > lo:
                 raise ValueError(f"empty range ({lo}, {hi})")
             if n < 1:
@@ -43,28 +45,32 @@ class Boxes:
             stride *= n
         strides.reverse()
         self._dims = tuple(
-            (lo, n / (hi - lo), n, s)
+            (lo, hi, n / (hi - lo), n, s)
             for (lo, hi), n, s in zip(self.ranges, self.segments, strides, strict=True)
         )
 
     def index(self, x: Sequence[float]) -> int:
         """Index of the box holding ``x`` (row-major over the inputs, first input slowest).
 
-        A NaN input falls in segment 0; callers guard NaN before (the safety supervisor does).
+        Values at or beyond a range's ends (including +-inf) fall in its end segments; a NaN
+        input falls in segment 0 (callers guard NaN before: the safety supervisor does).
+
+        Raises:
+            ValueError: if ``x`` does not have one value per range.
         """
         box = 0
-        for (lo, scale, n, stride), value in zip(self._dims, x, strict=False):
-            k = int((value - lo) * scale) if value > lo else 0
-            if k >= n:
-                k = n - 1
-            box += k * stride
+        for (lo, hi, scale, n, stride), value in zip(self._dims, x, strict=True):
+            if value > lo:
+                # min(): just below hi, rounding can make (value - lo) * scale come out as n.
+                box += (min(int((value - lo) * scale), n - 1) if value < hi else n - 1) * stride
         return box
 
     def segment_of(self, dim: int, value: float) -> int:
         """Segment of ``value`` along input ``dim``."""
-        lo, scale, n, _ = self._dims[dim]
-        k = int((value - lo) * scale) if value > lo else 0
-        return min(k, n - 1)
+        lo, hi, scale, n, _ = self._dims[dim]
+        if not value > lo:
+            return 0
+        return min(int((value - lo) * scale), n - 1) if value < hi else n - 1
 
     def one_hot(self, x: Sequence[float]) -> np.ndarray:
         """The hidden layer's output b of seed 000 Fig. 2 (float array, one 1.0)."""
