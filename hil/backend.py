@@ -13,7 +13,7 @@ import importlib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
@@ -62,9 +62,9 @@ class BackendSpec:
         return Command(np.array([a.safe for a in self.actuators], dtype=float), enable=False)
 
 
-@dataclass(frozen=True, slots=True)
-class Reading:
-    """What one ``read()`` returned.
+class Reading(NamedTuple):
+    """What one ``read()`` returned (immutable; a NamedTuple because one is built every tick and a
+    frozen dataclass costs three times as much to construct).
 
     Attributes:
         t: time of the sample on the loop's clock, s.
@@ -79,9 +79,11 @@ class Reading:
     faults: frozenset[str] = frozenset()
 
 
-@dataclass(frozen=True, slots=True)
-class Command:
-    """What one ``write()`` sends: one value per actuator, in ``BackendSpec.actuators`` order."""
+class Command(NamedTuple):
+    """What one ``write()`` sends: one value per actuator, in ``BackendSpec.actuators`` order.
+
+    ``enable=False`` asks the rig to disable its actuators (the safe state).
+    """
 
     values: np.ndarray
     enable: bool = True

@@ -92,9 +92,8 @@ def _inverse_2x2(s: np.ndarray) -> np.ndarray:
         numpy.linalg.LinAlgError: if the matrix is singular.
     """
     if s.shape == (1, 1):
-        return np.array([[1.0 / s[0, 0]]])
-    a, b = s[0]
-    c, d = s[1]
+        return np.array([[1.0 / s.item()]])
+    (a, b), (c, d) = s.tolist()
     det = a * d - b * c
     if det == 0.0:
         raise np.linalg.LinAlgError("singular innovation covariance")
@@ -157,6 +156,8 @@ class BeamKalmanFilter(Filter):
         self._u = np.zeros((1, 1))
         self._z = np.zeros((2, 1))
         self._gate2 = config.gate_sigma**2
+        self._r0 = config.position_sigma_m**2
+        self._r1 = config.angle_sigma_rad**2
         self._bumper = math.radians(physics.bumper_deg)
         self._end = physics.end_m
         self.reset()
@@ -178,18 +179,17 @@ class BeamKalmanFilter(Filter):
 
     def update(self, reading: Reading, command_V: float) -> State:
         kf = self.kf
-        values = reading.values
+        values = reading.values.tolist()  # Python floats: scalar numpy indexing costs ~0.1 us each
         if not self._initialised:
             self._initialise(reading)
         else:
             self._u[0, 0] = command_V
             kf.predict(u=self._u)
-        z0, z1 = float(values[0]), float(values[1])
-        x = kf.x
-        p = kf.P
-        r = kf.R
-        ok0 = self._accept(0, z0, z0 - x[0, 0], p[0, 0] + r[0, 0])
-        ok1 = self._accept(1, z1, z1 - x[2, 0], p[2, 2] + r[1, 1])
+        z0, z1 = values[0], values[1]
+        x0, _, x2, _ = kf.x[:, 0].tolist()
+        p0, _, p2, _ = kf.P.diagonal().tolist()
+        ok0 = self._accept(0, z0, z0 - x0, p0 + self._r0)
+        ok1 = self._accept(1, z1, z1 - x2, p2 + self._r1)
         if ok0 and ok1:
             z = self._z
             z[0, 0] = z0
@@ -200,10 +200,12 @@ class BeamKalmanFilter(Filter):
             kf.update_sequential(0, z0)
         elif ok1:
             kf.update_sequential(1, z1)
-        self._project(values)
+        estimate = kf.x[:, 0].tolist()
+        if self._project(estimate, values):
+            kf.x[:, 0] = estimate
         rejected = (not ok0) + (not ok1)
         self.rejected_total += rejected
-        return State(reading.t, kf.x[:, 0].copy(), kf.P.diagonal().copy(), reading, rejected)
+        return State(reading.t, np.array(estimate), kf.P.diagonal().copy(), reading, rejected)
 
     def _accept(self, i: int, z: float, innovation: float, s: float) -> bool:
         """Gate one measurement component on its normalised innovation."""
@@ -218,22 +220,22 @@ class BeamKalmanFilter(Filter):
             return True
         return False
 
-    def _project(self, values: np.ndarray) -> None:
-        """Enforce what the rig's geometry makes certain (bumpers and end stops)."""
-        x = self.kf.x
-        if x[2, 0] >= self._bumper:
-            x[2, 0] = self._bumper
-            x[3, 0] = min(x[3, 0], 0.0)
-        elif x[2, 0] <= -self._bumper:
-            x[2, 0] = -self._bumper
-            x[3, 0] = max(x[3, 0], 0.0)
+    def _project(self, x: list[float], values: list[float]) -> bool:
+        """Enforce what the rig's geometry makes certain (bumpers and end stops) on estimate ``x``.
+
+        Returns True if ``x`` was changed.
+        """
+        changed = False
+        if x[2] >= self._bumper:
+            x[2], x[3], changed = self._bumper, min(x[3], 0.0), True
+        elif x[2] <= -self._bumper:
+            x[2], x[3], changed = -self._bumper, max(x[3], 0.0), True
         if len(values) > 3:
             if values[3] > 0.5:  # right end contact: the ball is at +end and cannot go further
-                x[0, 0] = self._end
-                x[1, 0] = min(x[1, 0], 0.0)
+                x[0], x[1], changed = self._end, min(x[1], 0.0), True
             elif values[2] > 0.5:
-                x[0, 0] = -self._end
-                x[1, 0] = max(x[1, 0], 0.0)
+                x[0], x[1], changed = -self._end, max(x[1], 0.0), True
+        return changed
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -242,6 +244,7 @@ class BeamKalmanFilter(Filter):
             "x": self.kf.x.copy(),
             "P": self.kf.P.copy(),
             "rejected_total": self.rejected_total,
+            "consecutive_rejects": np.array(self._consecutive, dtype=np.int64),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -251,6 +254,7 @@ class BeamKalmanFilter(Filter):
         self.kf.P = np.array(state["P"], dtype=float).reshape(4, 4)
         self._initialised = bool(state["initialised"])
         self.rejected_total = int(state.get("rejected_total", 0))
+        self._consecutive = [int(v) for v in np.asarray(state.get("consecutive_rejects", (0, 0))).tolist()]
 
 
 class DifferencingFilter(Filter):

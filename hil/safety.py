@@ -9,11 +9,11 @@ command that may be written, and the trips that shaped it. In order of precedenc
 4. missing or implausible sensor data for ``implausible_trip_ticks``   -> safe command
    consecutive ticks, or a non-finite state estimate
 5. clamp to +-``voltage_limit_V``
-6. no push further into a beam bumper the beam is resting on
-7. slew-rate limit against the last command written
+6. slew-rate limit against the last command written
+7. no push further into a beam bumper the beam is resting on (0 V)
 
-The safe command (0 V, amplifier disabled) is always allowed immediately: removing power never
-needs a ramp. Each trip is counted by kind. Apart from the e-stop latch, the implausible-data
+The safe command (0 V, amplifier disabled) and the bumper cut-off are always allowed immediately:
+removing power never needs a ramp. Each trip is counted by kind. Apart from the e-stop latch, the implausible-data
 counter and the last command (for the slew limit), the supervisor is a pure function of its
 inputs, so it is tested without a rig.
 """
@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from hil.config import BeamPhysics, SafetyConfig
 from hil.filters import State
@@ -39,9 +39,8 @@ TRIP_KINDS = (
 )
 
 
-@dataclass(frozen=True, slots=True)
-class Decision:
-    """The supervisor's verdict for one tick.
+class Decision(NamedTuple):
+    """The supervisor's verdict for one tick (immutable).
 
     Attributes:
         command_V: the voltage that may be written, V.
@@ -113,7 +112,7 @@ class SafetySupervisor:
         if not math.isfinite(request_V):
             return self._safe("nonfinite_action")
         reading = state.reading
-        if reading.frame_age_s > self.config.stale_after_s:
+        if not reading.frame_age_s <= self.config.stale_after_s:  # NaN age: unknown, so stale
             return self._safe("stale")
         if self._implausible(state):
             self._bad_ticks += 1
@@ -133,10 +132,6 @@ class SafetySupervisor:
         elif u < -self._limit:
             u = -self._limit
             trips.append("clamp")
-        angle = x[2]
-        if (angle >= self._bumper and u > 0.0) or (angle <= -self._bumper and u < 0.0):
-            u = 0.0  # the beam rests on a bumper: never drive the motor into a stall against it
-            trips.append("bumper")
         step = u - self._last
         if step > self._max_step:
             u = self._last + self._max_step
@@ -144,6 +139,12 @@ class SafetySupervisor:
         elif step < -self._max_step:
             u = self._last - self._max_step
             trips.append("slew")
+        angle = x[2]
+        if (angle >= self._bumper and u > 0.0) or (angle <= -self._bumper and u < 0.0):
+            # The beam rests on a bumper: never drive the motor into a stall against it. This comes
+            # after the slew limit because cutting the push is always allowed, like the safe command.
+            u = 0.0
+            trips.append("bumper")
         self._last = u
         if trips:
             self.trips.update(trips)
@@ -162,5 +163,6 @@ class SafetySupervisor:
         return Decision(0.0, False, (kind,))
 
     def note_written(self, command_V: float) -> None:
-        """Tell the supervisor what was actually written outside :meth:`check` (the recovery)."""
-        self._last = command_V
+        """Tell the supervisor what was actually written outside :meth:`check`: the reference of
+        the next slew step (clamped to the limit, so nothing beyond it can leak through)."""
+        self._last = min(max(command_V, -self._limit), self._limit) if math.isfinite(command_V) else 0.0

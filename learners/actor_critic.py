@@ -88,10 +88,16 @@ class SRVBoxesActorCritic(Learner):
         self.sigma_max = float(sigma_max)
         self.mean_limit = float(mean_limit)
         n = boxes.size
-        self.theta = np.zeros(n)  # actor weights v_i of eq. (17): the mean action of each box
-        self.critic = np.zeros(n)  # critic weights: q of each box
-        self.actor_trace = np.zeros(n)  # T_theta of eq. (23)
-        self.critic_trace = np.zeros(n)  # x_bar of Barto et al. (1983)
+        # Actor and critic share one array (and their traces another) so that each update of
+        # eqs. (22)-(23) is one numpy operation for both networks; the names are row views.
+        self._weights = np.zeros((2, n))
+        self._traces = np.zeros((2, n))
+        self._rates = np.array([[self.alpha], [self.beta]])
+        self._decays = np.array([[self.lambda_actor], [self.lambda_critic]])
+        self.theta = self._weights[0]  # actor weights v_i of eq. (17): the mean action of each box
+        self.critic = self._weights[1]  # critic weights: q of each box
+        self.actor_trace = self._traces[0]  # T_theta of eq. (23)
+        self.critic_trace = self._traces[1]  # x_bar of Barto et al. (1983)
         self.updates = 0
         self._noise: list[float] = []
         self._noise_i = _BLOCK
@@ -140,23 +146,21 @@ class SRVBoxesActorCritic(Learner):
         q_next = 0.0 if failure else float(self.critic[self._box_of(x_next)])
         err = reinforcement + self.gamma * q_next - self._q_prev  # r - r_hat, eq. (21)
         if err != 0.0:
-            self.theta += (self.alpha * err) * self.actor_trace  # eq. (22)
-            self.critic += (self.beta * err) * self.critic_trace
+            # eq. (22): theta += alpha err T_theta, and critic += beta err x_bar, in one operation.
+            self._weights += err * (self._rates * self._traces)
             if self.mean_limit < math.inf:
                 np.clip(self.theta, -self.mean_limit, self.mean_limit, out=self.theta)
         self.updates += 1
         if failure:
             self.end_episode()
         else:
-            self.actor_trace *= self.lambda_actor  # eq. (23): decay
-            self.critic_trace *= self.lambda_critic
+            self._traces *= self._decays  # eq. (23): decay both traces
             self._q_prev = None
             if self.updates % _FLUSH_EVERY == 0:
-                _flush_underflow(self.actor_trace, self.critic_trace)
+                _flush_underflow(self._traces)
 
     def end_episode(self) -> None:
-        self.actor_trace[:] = 0.0
-        self.critic_trace[:] = 0.0
+        self._traces[:] = 0.0
         self._q_prev = None
 
     def parameters(self) -> dict[str, np.ndarray]:

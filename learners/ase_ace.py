@@ -59,10 +59,16 @@ class ASEACE(Learner):
         self.noise_sigma = float(noise_sigma)
         self.action_magnitude = float(action_magnitude)
         n = boxes.size
-        self.w = np.zeros(n)  # ASE weights
-        self.v = np.zeros(n)  # ACE weights
-        self.e = np.zeros(n)  # ASE eligibility
-        self.x_bar = np.zeros(n)  # ACE trace
+        # ASE and ACE share one weight array (and one trace array) so each update is one numpy
+        # operation for both elements; the names are row views.
+        self._weights = np.zeros((2, n))
+        self._traces = np.zeros((2, n))
+        self._rates = np.array([[self.alpha], [self.beta]])
+        self._decays = np.array([[self.delta], [self.lambda_]])
+        self.w = self._weights[0]  # ASE weights
+        self.v = self._weights[1]  # ACE weights
+        self.e = self._traces[0]  # ASE eligibility
+        self.x_bar = self._traces[1]  # ACE trace
         self._noise: list[float] = []
         self._noise_i = _BLOCK
         self._p_prev: float | None = None
@@ -100,21 +106,18 @@ class ASEACE(Learner):
         p = 0.0 if failure else float(self.v[self._box_of(x_next)])
         r_hat = reinforcement + self.gamma * p - self._p_prev
         if r_hat != 0.0:
-            self.w += (self.alpha * r_hat) * self.e
-            self.v += (self.beta * r_hat) * self.x_bar
+            self._weights += r_hat * (self._rates * self._traces)  # w += alpha r_hat e; v += beta r_hat x_bar
         if failure:
             self.end_episode()
         else:
-            self.e *= self.delta
-            self.x_bar *= self.lambda_
+            self._traces *= self._decays  # e *= delta; x_bar *= lambda
             self._p_prev = None
             self._steps += 1
             if self._steps % _FLUSH_EVERY == 0:
-                _flush_underflow(self.e, self.x_bar)
+                _flush_underflow(self._traces)
 
     def end_episode(self) -> None:
-        self.e[:] = 0.0
-        self.x_bar[:] = 0.0
+        self._traces[:] = 0.0
         self._p_prev = None
 
     def parameters(self) -> dict[str, np.ndarray]:

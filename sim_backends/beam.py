@@ -6,7 +6,7 @@ Physics, integrated with fixed sub-steps of at most ``substep_s``:
   solved exactly over each sub-step because u is held constant (zero-order hold);
 * beam bumpers at +-bumper_rad, inelastic: the beam stops dead and stays while pushed into them;
 * ball rolling without slipping (solid sphere, hence 5/7): x'' = (5/7)(x th'^2 - g sin th) - c x',
-  semi-implicit Euler with the beam angle and rate at the sub-step midpoint, plus a small velocity
+  with the acceleration at the sub-step midpoint held over the sub-step, plus a small velocity
   random walk for the beam's surface irregularities (so the ball never rests perfectly still);
 * end bumpers at +-end_m, inelastic: the ball stops there (end-contact switch closes).
 
@@ -156,14 +156,13 @@ class BeamSim(SimulatedBackend):
         w_ss = self._k * self._u  # steady-state beam rate for this voltage, rad/s
         drift = w_ss * h
         relax = tau * (1.0 - e)
-        g = self._g
+        k_gravity = BALL_FACTOR * self._g
         end = self._end
         bumper = self._bumper
         c = self._damping
         kick = self.config.physics.roughness_m_s_sqrt_s * math.sqrt(h)
-        walk = self._walk
         x, v, th, w = self._x, self._v, self._th, self._w
-        for _ in range(n):
+        for rough in self._roughness(n):
             # Exact solution of th'' = (K u - th')/tau over h with u constant.
             w1 = w_ss + (w - w_ss) * e
             th1 = th + drift + (w - w_ss) * relax
@@ -171,17 +170,11 @@ class BeamSim(SimulatedBackend):
                 th1, w1 = bumper, 0.0  # inelastic bumper: the beam stops dead
             elif th1 <= -bumper:
                 th1, w1 = -bumper, 0.0
-            thm = 0.5 * (th + th1)
             wm = 0.5 * (w + w1)
-            a = BALL_FACTOR * (x * wm * wm - g * math.sin(thm)) - c * v
-            v += a * h
-            if kick:
-                if self._walk_i >= _BLOCK:
-                    walk = self._walk = self._rng.standard_normal(_BLOCK).tolist()
-                    self._walk_i = 0
-                v += kick * walk[self._walk_i]
-                self._walk_i += 1
-            x += v * h
+            a = BALL_FACTOR * x * wm * wm - k_gravity * math.sin(0.5 * (th + th1)) - c * v
+            dv = a * h + kick * rough
+            x += (v + 0.5 * dv) * h  # exact for the sub-step's constant acceleration (2nd order overall)
+            v += dv
             if x >= end:
                 x = end
                 if v > 0:
@@ -193,6 +186,15 @@ class BeamSim(SimulatedBackend):
             th, w = th1, w1
         self._x, self._v, self._th, self._w = x, v, th, w
         self._t += dt_s
+
+    def _roughness(self, n: int) -> list[float]:
+        """``n`` standard normal draws for the surface-roughness random walk, from the block."""
+        if self._walk_i + n > len(self._walk):
+            self._walk = self._rng.standard_normal(max(_BLOCK, n)).tolist()
+            self._walk_i = 0
+        i = self._walk_i
+        self._walk_i = i + n
+        return self._walk[i : i + n]
 
     # -- sensors -------------------------------------------------------------------------------
     def _refill(self) -> None:
