@@ -13,9 +13,9 @@ command that may be written, and the trips that shaped it. In order of precedenc
 7. no push further into a beam bumper the beam is resting on (0 V)
 
 The safe command (0 V, amplifier disabled) and the bumper cut-off are always allowed immediately:
-removing power never needs a ramp. Each trip is counted by kind. Apart from the e-stop latch, the implausible-data
-counter and the last command (for the slew limit), the supervisor is a pure function of its
-inputs, so it is tested without a rig.
+removing power never needs a ramp. Each trip is counted by kind. Apart from the e-stop latch, the
+implausible-data counter and the last command (for the slew limit), the supervisor is a pure
+function of its inputs, so it is tested without a rig.
 """
 
 from __future__ import annotations
