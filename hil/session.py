@@ -33,10 +33,12 @@ from hil.checkpoint import CheckpointStore
 from hil.clock import Clock
 from hil.errors import CheckpointError, CorruptCheckpointError, HilError, LearnerStateError
 from hil.filters import State
-from hil.loop import FixedRateLoop
+from hil.loop import STAGES, FixedRateLoop
 from hil.rig import Rig
 from hil.tasks.beam import RecoveryTimeout
 from learners.base import LearnerStateError as _LearnerStateMismatch
+
+STAMP_BATCH = 2048  # ticks of stage time stamps buffered before binning (one list append per tick)
 
 
 @dataclass
@@ -135,6 +137,7 @@ class Session:
         self._pending = False  # the learner acted last tick and awaits its reinforcement
         self._fault: str | None = None
         self.trace: list[tuple[float, ...]] = []
+        self._stamps: list[tuple[int, ...]] = []  # per-tick stage boundaries, ns; binned in batches
         self.checkpoints: CheckpointStore | None = None
         self.checkpoint_info: dict[str, Any] = {
             "resumed_from": None,
@@ -215,7 +218,6 @@ class Session:
     # -- the tick --------------------------------------------------------------------------------
     def tick(self, k: int, deadline_s: float) -> bool:
         rig = self.rig
-        stages = self.loop.stats.stages
         ns = time.perf_counter_ns
         t0 = ns()
         reading = rig.backend.read()
@@ -235,16 +237,23 @@ class Session:
         t5 = ns()
         if self.options.record_trace:
             self._record(state, request, decision.command_V)
-        t6 = ns()
-        stages["read"].record((t1 - t0) * 1e-3)
-        stages["filter"].record((t2 - t1) * 1e-3)
-        stages["learn"].record((t3 - t2) * 1e-3)
-        stages["safety"].record((t4 - t3) * 1e-3)
-        stages["write"].record((t5 - t4) * 1e-3)
-        stages["publish"].record((t6 - t5) * 1e-3)
+        stamps = self._stamps
+        stamps.append((t0, t1, t2, t3, t4, t5, ns()))
+        if len(stamps) >= STAMP_BATCH:
+            self._flush_stage_times()
         self.progress.ticks += 1
         self.session_ticks += 1
         return self._keep_going(state.t)
+
+    def _flush_stage_times(self) -> None:
+        """Bin the buffered stage time stamps (one tuple per tick) into the stage histograms."""
+        if not self._stamps:
+            return
+        stamps = np.asarray(self._stamps, dtype=np.int64)
+        self._stamps.clear()
+        durations_us = np.diff(stamps, axis=1) * 1e-3
+        for i, name in enumerate(STAGES):
+            self.loop.stats.stages[name].record_many(durations_us[:, i])
 
     def _decide(self, state: State) -> float:
         """Learn from the last action, then choose the next request (V)."""
@@ -391,6 +400,7 @@ class Session:
 
     def summary(self) -> dict[str, Any]:
         """The run summary (the keys of issue #2 and a few more)."""
+        self._flush_stage_times()
         cfg = self.rig.config
         wall = max(self._wall_end - self._wall_start, 1e-9)
         loop = self.loop.stats.to_dict()

@@ -44,8 +44,15 @@ class Histogram:
     def _flush(self) -> None:
         if not self._buffer:
             return
-        values = np.maximum(np.asarray(self._buffer, dtype=float), 0.0)
+        values = np.asarray(self._buffer, dtype=float)
         self._buffer.clear()
+        self.record_many(values)
+
+    def record_many(self, values_us: np.ndarray) -> None:
+        """Add many samples at once, us (negative values count as 0)."""
+        if len(values_us) == 0:
+            return
+        values = np.maximum(np.asarray(values_us, dtype=float), 0.0)
         index = values.astype(np.int64)
         high = values >= _LINEAR_US
         if high.any():
