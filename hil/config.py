@@ -176,7 +176,9 @@ class SRVBoxesConfig:
 
     kind: Literal["srv-boxes"] = "srv-boxes"
     boxes: BoxesConfig = field(default_factory=BoxesConfig)
-    alpha: float = field(default=0.5, metadata=field_range(0.0, 1e6))
+    alpha: float = field(default=1.0, metadata=field_range(0.0, 1e6))
+    """Actor learning rate; the seed gives none. 1.0 needed the fewest failures over seeds 0-9
+    (median 114, against 148 at 0.5 and 298 at 0.2, measured with the default rig)."""
     beta: float = field(default=0.5, metadata=field_range(0.0, 1e6))
     gamma: float = field(default=0.95, metadata=field_range(0.0, 1.0, lo_open=True, hi_open=True))
     lambda_actor: float = field(default=0.9, metadata=field_range(0.0, 1.0, hi_open=True))

@@ -10,6 +10,7 @@ per seed, null for a seed that did not balance) and their ``median``.
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import statistics
 import sys
@@ -87,6 +88,28 @@ def run_seed(config: HilConfig, seed: int, stop_when_balanced: int, max_failures
             "failures": fig13["failures"],
             "trace": [list(row) for row in session13.trace],
         },
+        "after_learning": _quality(session13.trace),
+    }
+
+
+def _quality(trace: list[tuple[float, ...]]) -> dict[str, float]:
+    """How well the learned controller balances (Fig. 13 run, learner in charge): RMS true ball
+    position and velocity, mean |command| and mean |change of command| per tick."""
+    from hil.experiments.plots import COMMAND, RECOVERING, V_TRUE, X_TRUE
+
+    rows = [r for r in trace if r[RECOVERING] == 0.0]
+    if len(rows) < 2:
+        return {}
+    n = len(rows)
+    commands = [r[COMMAND] for r in rows]
+    return {
+        "ticks": n,
+        "rms_position_m": round(math.sqrt(sum(r[X_TRUE] ** 2 for r in rows) / n), 5),
+        "rms_velocity_m_s": round(math.sqrt(sum(r[V_TRUE] ** 2 for r in rows) / n), 5),
+        "mean_abs_command_V": round(sum(abs(c) for c in commands) / n, 4),
+        "mean_abs_command_step_V": round(
+            sum(abs(b - a) for a, b in itertools.pairwise(commands)) / (n - 1), 4
+        ),
     }
 
 
@@ -140,6 +163,12 @@ def cmd_beam_learning(args: argparse.Namespace) -> int:
         if math.isfinite(median)
         else f"more than half the seeds did not balance in {args.max_failures}",
         "per_seed": [{k: v for k, v in r.items() if k not in ("fig13", "episode_ticks")} for r in ordered],
+        "after_learning_median": {
+            key: statistics.median(r["after_learning"][key] for r in ordered if r["after_learning"])
+            for key in ("rms_position_m", "rms_velocity_m_s", "mean_abs_command_V", "mean_abs_command_step_V")
+        }
+        if any(r["after_learning"] for r in ordered)
+        else {},
         "episode_ticks": {str(r["seed"]): r["episode_ticks"] for r in ordered},
     }
     write_json_atomic(args.summary, summary)
