@@ -80,6 +80,7 @@ def run_seed(config: HilConfig, seed: int, stop_when_balanced: int, max_failures
         "balanced": summary["balanced"],
         "ticks": summary["ticks"],
         "longest_run_ticks": summary["longest_run_ticks"],
+        "final_run_ticks": summary["final_run_ticks"],
         "ticks_per_s": summary["ticks_per_s"],
         "wall_s": summary["wall_s"],
         "episode_ticks": summary["episode_ticks"],
@@ -177,7 +178,12 @@ def cmd_beam_learning(args: argparse.Namespace) -> int:
 
         args.plots.mkdir(parents=True, exist_ok=True)
         title = f"{config.learner.kind}, {config.filter.kind}"
-        plot_fig12({r["seed"]: r["episode_ticks"] for r in ordered}, args.plots / "fig12.png", title)
+        plot_fig12(
+            {r["seed"]: r["episode_ticks"] for r in ordered},
+            args.plots / "fig12.png",
+            title,
+            final_runs={r["seed"]: r["final_run_ticks"] for r in ordered},
+        )
         plot_fig13(
             ordered[0]["fig13"]["trace"], args.plots / "fig13.png", f"{title}, seed {ordered[0]['seed']}"
         )

@@ -18,16 +18,27 @@ def _pyplot():  # type: ignore[no-untyped-def]
     return plt
 
 
-def plot_fig12(episodes: Mapping[int, Sequence[int]], path: Path, title: str) -> None:
-    """Seed 000 Fig. 12: number of steps before each failure, against the failure number."""
+def plot_fig12(
+    episodes: Mapping[int, Sequence[int]],
+    path: Path,
+    title: str,
+    final_runs: Mapping[int, int] | None = None,
+) -> None:
+    """Seed 000 Fig. 12: number of steps before each failure, against the failure number.
+
+    ``final_runs`` (ticks of the last, unfailed run of each seed) is drawn as a marker after the
+    last failure: the run that ended the experiment by balancing.
+    """
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(8, 4.5), dpi=110)
     for seed, ticks in episodes.items():
-        ax.plot(range(1, len(ticks) + 1), ticks, lw=0.8, alpha=0.8, label=f"seed {seed}")
+        (line,) = ax.plot(range(1, len(ticks) + 1), ticks, lw=0.8, alpha=0.8, label=f"seed {seed}")
+        if final_runs and final_runs.get(seed):
+            ax.plot([len(ticks) + 1], [final_runs[seed]], marker="*", ms=9, color=line.get_color())
     ax.set_yscale("log")
     ax.set_xlabel("failure number")
     ax.set_ylabel("steps before failure (50 ms)")
-    ax.set_title(f"Steps before each failure (seed 000 Fig. 12) - {title}")
+    ax.set_title(f"Steps before each failure (seed 000 Fig. 12) - {title}\n* = the final run, unfailed")
     ax.grid(True, which="both", alpha=0.3)
     if len(episodes) <= 12:
         ax.legend(fontsize=7, ncol=2)
