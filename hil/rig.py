@@ -6,7 +6,6 @@ registered here by name; backends through :mod:`hil.backend`'s registry.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -69,10 +68,10 @@ def build_learner(cfg: LearnerConfig, rng: np.random.Generator) -> Learner:
     return LEARNERS[cfg.kind](cfg, rng)
 
 
-def seed_sequence(seed: int) -> tuple[int, int, int]:
-    """Independent seeds for the backend, the learner and the recovery of one run."""
-    children = np.random.SeedSequence(seed).spawn(3)
-    return tuple(int(c.generate_state(1)[0]) for c in children)  # type: ignore[return-value]
+def seed_sequence(seed: int) -> tuple[int, int]:
+    """Independent seeds for the simulated backend and the learner of one run."""
+    backend, learner = np.random.SeedSequence(seed).spawn(2)
+    return int(backend.generate_state(1)[0]), int(learner.generate_state(1)[0])
 
 
 @dataclass
@@ -97,7 +96,7 @@ def build_rig(config: HilConfig, *, clock: Clock, seed: int) -> Rig:
     Raises:
         BackendError: if the backend cannot be created.
     """
-    backend_seed, learner_seed, _ = seed_sequence(seed)
+    backend_seed, learner_seed = seed_sequence(seed)
     backend = create_backend(config.backend.kind, config.backend, clock=clock, seed=backend_seed)
     if isinstance(backend, SimulatedBackend):
         for f in config.backend.faults:
@@ -111,6 +110,4 @@ def build_rig(config: HilConfig, *, clock: Clock, seed: int) -> Rig:
         filt = DifferencingFilter(period)
     learner = build_learner(config.learner, np.random.default_rng(learner_seed))
     safety = SafetySupervisor(config.safety, physics, period)
-    if not math.isfinite(config.task.action_gain_V):
-        raise ValueError("task.action_gain_V must be finite")
     return Rig(config, backend, filt, BeamBalanceTask(config.task), learner, safety)

@@ -364,7 +364,7 @@ class Session:
         rig = self.rig
         if self.options.resume:
             self.resume()
-        rig.backend.open()
+        rig.backend.open()  # a backend that cannot open raises here, before anything was driven
         try:
             self._t_start = self.clock.now()
             self._next_checkpoint_s = self._checkpoint_clock() + rig.config.checkpoint.every_s
