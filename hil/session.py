@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -130,7 +131,8 @@ class Session:
         self.session_ticks = 0
         self.balanced = False
         self.stop_reason = ""
-        self.events: list[tuple[float, str, dict[str, Any]]] = []
+        # The most recent events (a daemon runs for weeks: the full history goes to telemetry/logs).
+        self.events: deque[tuple[float, str, dict[str, Any]]] = deque(maxlen=1000)
         self._on_event = on_event
         self._gain = rig.config.task.action_gain_V
         self._held_V = 0.0  # the voltage on the wire since the last write (the filter's input)
