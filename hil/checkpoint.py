@@ -650,3 +650,21 @@ def _decode_body_unchecked(body: bytes, header_created: float) -> dict[str, Any]
         if decoder.used != refs:
             raise _Corrupt(f"{len(refs - decoder.used)} unreferenced arrays in the body")
         return payload
+
+
+def read_checkpoint(path: Path) -> dict[str, Any]:
+    """The payload of one checkpoint file (for tools such as ``hil rules``).
+
+    Raises:
+        CheckpointError: if the file cannot be read.
+        CorruptCheckpointError: if it fails its checksum or cannot be decoded.
+    """
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise CheckpointError(f"{path}: cannot read checkpoint: {exc}") from exc
+    try:
+        created, body = _unframe(data)
+        return _decode_body(body, created)
+    except _Corrupt as exc:
+        raise CorruptCheckpointError(path, str(exc)) from exc

@@ -96,6 +96,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--summary", type=Path, metavar="PATH", help="write the run summary JSON here")
     run.add_argument("--quiet", action="store_true", help="no progress line")
 
+    rules = sub.add_parser("rules", help="print a neurofuzzy rule base as seed 001's Table 1")
+    rules.add_argument("checkpoint", type=Path, help="a checkpoint file, or a directory (its newest)")
+    rules.add_argument("--threshold", type=float, default=0.05, help="hide confidences below this")
+
     exp = sub.add_parser("experiment", help="reproduce a paper's experiment")
     exp_sub = exp.add_subparsers(dest="experiment", required=True)
     bl = exp_sub.add_parser("beam-learning", help="seed 000 Figs. 12 and 13 over several seeds, in lockstep")
@@ -110,6 +114,15 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--plots", type=Path, metavar="DIR", help="write fig12.png and fig13.png here")
     bl.add_argument("--jobs", type=_positive_int, default=min(2, os.cpu_count() or 1), help="parallel seeds")
     bl.add_argument("--quiet", action="store_true")
+    gs = exp_sub.add_parser("gripper-sensor-failure", help="seed 001 Figs. 9-12: the force-sensor failure")
+    gs.add_argument("--seed", type=int, default=0, help="seed of the teacher, the tests and the learners")
+    gs.add_argument("--tests", type=_positive_int, default=10, help="tests per learner (default 10)")
+    gs.add_argument("--interactions", type=_positive_int, default=8, help="interactions per test (default 8)")
+    gs.add_argument("--interaction-s", type=_positive_float, default=6.0, help="length of one interaction, s")
+    gs.add_argument("--config", type=Path, default=Path("deploy/gripper-sim.toml"), help="rig config")
+    gs.add_argument("--summary", type=Path, required=True, metavar="PATH", help="summary JSON")
+    gs.add_argument("--plots", type=Path, metavar="DIR", help="write fig9..fig12 PNGs here")
+    gs.add_argument("--quiet", action="store_true")
     return parser
 
 
@@ -119,10 +132,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "run":
             return cmd_run(args)
+        if args.command == "rules":
+            return cmd_rules(args)
         if args.command == "experiment" and args.experiment == "beam-learning":
             from hil.experiments.beam_learning import cmd_beam_learning
 
             return cmd_beam_learning(args)
+        if args.command == "experiment" and args.experiment == "gripper-sensor-failure":
+            from hil.experiments.gripper_sensor_failure import cmd_gripper_sensor_failure
+
+            return cmd_gripper_sensor_failure(args)
     except ConfigError as exc:
         print(f"hil: {exc}", file=sys.stderr)
         return EXIT_CONFIG
@@ -140,7 +159,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     config = load_config(args.config)
     clock = VirtualClock() if args.lockstep else MonotonicClock()
-    rig = build_rig(config, clock=clock, seed=args.seed)
+    rig = build_rig(config, clock=clock, seed=args.seed, lockstep=args.lockstep)
     if args.lockstep and not rig.simulated:
         raise ConfigError(args.config, "backend.kind", "--lockstep needs a simulated backend")
     checkpoint_dir = config.checkpoint.path(config.rig.id)
@@ -188,6 +207,42 @@ def cmd_run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     return EXIT_OK if summary["fault"] is None else EXIT_ERROR
+
+
+def cmd_rules(args: argparse.Namespace) -> int:
+    """Print the learned rule base of a GARIC or hybrid checkpoint (seed 001 Table 1)."""
+    from hil.checkpoint import CheckpointStore, read_checkpoint
+    from learners.fuzzy import NeurofuzzyNetwork, rule_grid, rule_table
+
+    path: Path = args.checkpoint
+    if path.is_dir():
+        found = CheckpointStore(path).load_latest()
+        if found is None:
+            print(f"hil: {path}: no usable checkpoint", file=sys.stderr)
+            return EXIT_ERROR
+        payload, info = found
+        path = info.path
+    else:
+        payload = read_checkpoint(path)
+    learner = payload.get("learner", {})
+    hyper = learner.get("hyper", {})
+    arrays = learner.get("arrays", {})
+    if "w" not in arrays:
+        print(
+            f"hil: {path}: learner {learner.get('kind')!r} has no rule base (not GARIC or hybrid)",
+            file=sys.stderr,
+        )
+        return EXIT_ERROR
+    net = NeurofuzzyNetwork(
+        hyper["slip_centres"], hyper["force_centres"], hyper["output_centres"],
+        output_width=float(hyper["output_width"]), weights=arrays["w"],
+    )  # fmt: skip
+    print(f"# {path} ({learner.get('kind')}): rule confidences >= {args.threshold}")
+    print(rule_grid(net, args.threshold))
+    print()
+    for line in rule_table(net, args.threshold):
+        print(line)
+    return EXIT_OK
 
 
 def archive_checkpoints(directory: Path) -> Path | None:

@@ -120,6 +120,17 @@ class KalmanConfig:
     """After this many consecutive rejections a measurement is accepted to re-synchronise."""
 
 
+@dataclass(frozen=True)
+class RawFilterConfig:
+    """``[filter]`` with ``kind = "raw"``: sensor values as read, a missing value replaced by the
+    last good one (the gripper: its controller uses slip and force as measured, as in seed 001)."""
+
+    kind: Literal["raw"] = "raw"
+
+
+FilterConfig = KalmanConfig | RawFilterConfig
+
+
 # -- task ------------------------------------------------------------------------------------------
 
 
@@ -142,6 +153,58 @@ class BeamTaskConfig:
     """... until the ball is back inside |x| < recovery_exit_m; then the learner takes over."""
     recovery_timeout_s: float = field(default=10.0, metadata=field_range(0.1, 3600.0))
     """A recovery that takes longer is a fault (the ball is stuck): the rig goes to its safe state."""
+
+
+@dataclass(frozen=True)
+class GripperRewards:
+    """Rewards and punishments of seed 001 Fig. 4 (the OCR of the figure is garbled; this is our
+    reading: fixed parts and parts growing with the time t_s (s) spent in the state left, so that
+    leaving a bad state quickly pays more and staying in it costs more).
+
+    r = base + per_s * t_in_previous_state for each transition kind below.
+    """
+
+    ok_k: float = field(default=20.0, metadata=field_range(0.0, 1e6))
+    """Staying in OK: R = k (2500 - F) / (2500 (1 + t_ok)), k = 20 (seed 001, section 5)."""
+    into_ok_from_slipping: float = 5.0
+    into_ok_from_crushing: float = 10.0
+    into_ok_from_not_touching: float = 5.0
+    into_slipping: float = -10.0
+    into_crushing: float = -2.0
+    into_not_touching: float = -10.0
+    """Losing contact without a drop (fingers opened)."""
+    drop: float = -50.0
+    """The failure: the object was dropped (the paper's -inf arcs "should never occur"; a finite
+    punishment keeps eq. (2) finite)."""
+
+
+@dataclass(frozen=True)
+class GripperTaskConfig:
+    """``[task]`` of the gripper (seed 001): the MDP of Fig. 4, drop detection and recovery."""
+
+    kind: Literal["gripper-grasp"] = "gripper-grasp"
+    touch_force_mN: float = field(default=30.0, metadata=field_range(0.0, 2500.0))
+    """Force above this means the fingers touch the object (not_touching below it)."""
+    slip_mm_s: float = field(default=1.0, metadata=field_range(0.0, 80.0))
+    """Slip rate above this is the slipping state."""
+    gripped_force_mN: float = field(default=400.0, metadata=field_range(0.0, 2500.0))
+    """A drop is inferred when the force falls below drop_force_mN after having exceeded this."""
+    drop_force_mN: float = field(default=250.0, metadata=field_range(0.0, 2500.0))
+    alpha: float = field(default=0.85, metadata=field_range(0.0, 1.0))
+    """Transition probability into the desired state (seed 001: 0.85); used for expected rewards."""
+    beta: float = field(default=0.12, metadata=field_range(0.0, 1.0))
+    """Transition probability into an undesired state (seed 001: 0.12)."""
+    rewards: GripperRewards = field(default_factory=GripperRewards)
+    action_gain_V: float = field(default=1.0, metadata=field_range(0.0, 100.0))
+    """command = action_offset_V + action_gain_V * action (GARIC's action is already in volts)."""
+    action_offset_V: float = field(default=0.0, metadata=field_range(-100.0, 100.0))
+    reopen_voltage_V: float = field(default=-1.5, metadata=field_range(-100.0, 0.0))
+    """After a drop the fingers are opened at this voltage ..."""
+    reopen_s: float = field(default=1.0, metadata=field_range(0.0, 60.0))
+    """... for this long, while the experimenter puts the object back; then control resumes."""
+
+
+TaskConfig = BeamTaskConfig | GripperTaskConfig
 
 
 # -- learners --------------------------------------------------------------------------------------
@@ -205,7 +268,61 @@ class ASEACEConfig:
     """The two actions are +-action_magnitude (times the task's action gain)."""
 
 
-LearnerConfig = SRVBoxesConfig | ASEACEConfig
+@dataclass(frozen=True)
+class FuzzyConfig:
+    """The neurofuzzy network of seed 001 Fig. 3 (memberships in the sensors' units)."""
+
+    slip_centres_mm_s: tuple[float, ...] = (0.0, 5.0, 15.0, 35.0, 80.0)  # Z, VS, S, M, L
+    force_centres_mN: tuple[float, ...] = (0.0, 500.0, 1200.0, 2500.0)  # Z, S, M, L
+    output_centres_V: tuple[float, ...] = (-1.5, 0.0, 0.7, 1.5, 2.7, 3.9, 4.5, 5.0)  # NVS..VVL
+    output_width_V: float = field(default=1.2, metadata=field_range(0.01, 100.0))
+
+    def validate(self) -> None:
+        for name in ("slip_centres_mm_s", "force_centres_mN", "output_centres_V"):
+            values = getattr(self, name)
+            if list(values) != sorted(values) or len(set(values)) != len(values):
+                raise ValueError((name, "must be strictly increasing"))
+        if len(self.slip_centres_mm_s) != 5:
+            raise ValueError(("slip_centres_mm_s", "seed 001 has 5 slip terms (Z, VS, S, M, L)"))
+        if len(self.force_centres_mN) != 4:
+            raise ValueError(("force_centres_mN", "seed 001 has 4 force terms (Z, S, M, L)"))
+        if len(self.output_centres_V) != 8:
+            raise ValueError(("output_centres_V", "seed 001 has 8 output terms (NVS ... VVL)"))
+
+
+@dataclass(frozen=True)
+class GARICConfig:
+    """``[learner]`` with ``kind = "garic"``: seed 001 section 6 (ASN, AEN, SAM)."""
+
+    kind: Literal["garic"] = "garic"
+    fuzzy: FuzzyConfig = field(default_factory=FuzzyConfig)
+    eta: float = field(default=0.75, metadata=field_range(0.0, 100.0))
+    """ASN learning rate of eq. (1)."""
+    momentum: float = field(default=0.75, metadata=field_range(0.0, 1.0, hi_open=True))
+    beta1: float = field(default=0.68, metadata=field_range(0.0, 100.0))
+    beta2: float = field(default=0.45, metadata=field_range(0.0, 100.0))
+    gamma: float = field(default=0.47, metadata=field_range(0.0, 1.0, lo_open=True, hi_open=True))
+    initial_rules: str = ""
+    """Path of a rule-base (``hil train-supervised`` output, .npz) to seed the ASN with; empty:
+    random confidences."""
+
+
+@dataclass(frozen=True)
+class HybridConfig(GARICConfig):
+    """``[learner]`` with ``kind = "hybrid"``: GARIC plus the background SLN of seed 001 section 7."""
+
+    kind: Literal["hybrid"] = "hybrid"  # type: ignore[assignment]
+    dataset: str = ""
+    """Labelled dataset (.npz from ``hil teach``) the SLN starts from."""
+    keep_ok_s: float = field(default=3.0, metadata=field_range(0.0, 3600.0))
+    """When the object has been held in OK this long, the last keep_ok_s of samples join the set."""
+    overwrite_tolerance: float = field(default=0.05, metadata=field_range(0.0, 1.0))
+    retrain_lr: float = field(default=0.5, metadata=field_range(0.0, 100.0))
+    retrain_momentum: float = field(default=0.5, metadata=field_range(0.0, 1.0, hi_open=True))
+    retrain_max_epochs: int = field(default=50, metadata=field_range(1, 100000))
+
+
+LearnerConfig = SRVBoxesConfig | ASEACEConfig | GARICConfig | HybridConfig
 
 
 # -- safety, checkpoints, rig ----------------------------------------------------------------------
@@ -215,6 +332,7 @@ LearnerConfig = SRVBoxesConfig | ASEACEConfig
 class SafetyConfig:
     """``[safety]``: the supervisor's limits (the last word before the wire)."""
 
+    kind: Literal["beam"] = "beam"
     voltage_limit_V: float = field(default=10.0, metadata=field_range(0.0, 1000.0))
     """Commands are clamped to +-voltage_limit_V."""
     slew_V_per_s: float = field(default=400.0, metadata=field_range(0.0, 1e6, lo_open=True))
@@ -230,6 +348,21 @@ class SafetyConfig:
     implausible_trip_ticks: int = field(default=3, metadata=field_range(1, 10000))
     """Consecutive ticks of missing or implausible data before the supervisor trips (a single
     dropped sample is bridged by the filter)."""
+
+
+@dataclass(frozen=True)
+class GripperSafetyConfig:
+    """``[safety]`` with ``kind = "gripper"``: limits of the two-finger gripper."""
+
+    kind: Literal["gripper"] = "gripper"
+    voltage_min_V: float = field(default=-1.5, metadata=field_range(-100.0, 0.0))
+    voltage_max_V: float = field(default=5.0, metadata=field_range(0.0, 100.0))
+    slew_V_per_s: float = field(default=600.0, metadata=field_range(0.0, 1e6, lo_open=True))
+    """Largest change per second (600 V/s = 10.2 V per 17 ms tick: the full range in one tick)."""
+    force_limit_mN: float = field(default=2400.0, metadata=field_range(0.0, 1e5))
+    """At or above this measured force, no command may close the fingers further."""
+    stale_after_s: float = field(default=0.06, metadata=field_range(0.0, 60.0, lo_open=True))
+    implausible_trip_ticks: int = field(default=3, metadata=field_range(1, 10000))
 
 
 @dataclass(frozen=True)
@@ -251,7 +384,7 @@ class RigConfig:
     """``[rig]``: identity and timing."""
 
     id: str
-    kind: Literal["beam"] = "beam"
+    kind: Literal["beam", "gripper"] = "beam"
     period_s: float = field(default=0.05, metadata=field_range(0.0, 10.0, lo_open=True))
     description: str = ""
 
@@ -267,17 +400,65 @@ class HilConfig:
     """A whole rig config file."""
 
     rig: RigConfig
-    backend: SimBackendConfig = field(default_factory=SimBackendConfig)
-    filter: KalmanConfig = field(default_factory=KalmanConfig)
-    task: BeamTaskConfig = field(default_factory=BeamTaskConfig)
+    backend: BackendConfig = field(default_factory=SimBackendConfig)
+    filter: FilterConfig = field(default_factory=KalmanConfig)
+    task: TaskConfig = field(default_factory=BeamTaskConfig)
     learner: LearnerConfig = field(default_factory=SRVBoxesConfig)
-    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    safety: SafetyConfigs = field(default_factory=SafetyConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+
+    def validate(self) -> None:
+        rig = self.rig.kind
+        model = getattr(self.backend, "model", rig)
+        if model != rig:
+            raise ValueError(("backend.model", f"is {model!r} but rig.kind is {rig!r}"))
+        task_rig = "beam" if isinstance(self.task, BeamTaskConfig) else "gripper"
+        if task_rig != rig:
+            raise ValueError(
+                ("task.kind", f"is {self.task.kind!r}, a task of the {task_rig} rig, not {rig!r}")
+            )
+        safety_rig = "beam" if isinstance(self.safety, SafetyConfig) else "gripper"
+        if safety_rig != rig:
+            raise ValueError(("safety.kind", f"is {self.safety.kind!r}, not the {rig!r} rig's"))
 
     def digest(self) -> str:
         """Short SHA-256 of the effective configuration (what telemetry and checkpoints quote)."""
         blob = json.dumps(asdict(self), sort_keys=True, default=str).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
+
+
+# Sections a rig kind fills in when the file leaves them (or their kind) out: a gripper config
+# need not repeat `kind = "gripper"` in every table.
+RIG_DEFAULTS: dict[str, dict[str, dict[str, Any]]] = {
+    "beam": {"rig": {"period_s": 0.05}},
+    "gripper": {
+        "rig": {"period_s": 0.017},
+        "backend": {"kind": "sim", "model": "gripper"},
+        "filter": {"kind": "raw"},
+        "task": {"kind": "gripper-grasp"},
+        "learner": {"kind": "garic"},
+        "safety": {"kind": "gripper"},
+    },
+}
+
+
+def _with_rig_defaults(table: dict[str, Any]) -> dict[str, Any]:
+    rig = table.get("rig")
+    kind = rig.get("kind", "beam") if isinstance(rig, dict) else "beam"
+    defaults = RIG_DEFAULTS.get(kind) if isinstance(kind, str) else None
+    if not defaults:
+        return table
+    merged = dict(table)
+    for section, keys in defaults.items():
+        current = merged.get(section, {})
+        if not isinstance(current, dict):
+            continue  # let the builder report the wrong type
+        if section != "rig" and "kind" in current:
+            if section == "backend" and current.get("kind") == "sim" and "model" not in current:
+                merged[section] = {"model": keys.get("model"), **current}
+            continue
+        merged[section] = {**keys, **current}
+    return merged
 
 
 def load_config(path: str | Path) -> HilConfig:
@@ -288,9 +469,16 @@ def load_config(path: str | Path) -> HilConfig:
             unknown key, wrong type or out-of-range value.
     """
     table = load_toml(Path(path))
-    return build(HilConfig, table, file=path)
+    return build(HilConfig, _with_rig_defaults(table), file=path)
 
 
 def config_from_dict(table: dict[str, Any], *, source: str = "<dict>") -> HilConfig:
     """Build a config from an already-parsed table (tests, experiments)."""
-    return build(HilConfig, table, file=source)
+    return build(HilConfig, _with_rig_defaults(table), file=source)
+
+
+# At the end: config_gripper imports FaultConfig from this module.
+from hil.config_gripper import GripperSimConfig  # noqa: E402
+
+BackendConfig = SimBackendConfig | GripperSimConfig
+SafetyConfigs = SafetyConfig | GripperSafetyConfig

@@ -293,3 +293,35 @@ class DifferencingFilter(Filter):
         prev = np.asarray(state["prev"], dtype=float)
         self._prev = None if not np.all(np.isfinite(prev)) else (float(prev[0]), float(prev[1]))
         self.rejected_total = int(state.get("rejected_total", 0))
+
+
+class RawFilter(Filter):
+    """Sensor values as read (the first ``n`` channels); a missing value is replaced by the last
+    good one and counted as rejected. Seed 001's controller works on the raw slip and force."""
+
+    def __init__(self, n: int = 2) -> None:
+        self.n = n
+        self.reset()
+
+    def reset(self) -> None:
+        self._last = np.zeros(self.n)
+        self.rejected_total = 0
+
+    def update(self, reading: Reading, command_V: float) -> State:
+        x = np.array(reading.values[: self.n], dtype=float)
+        bad = ~np.isfinite(x)
+        rejected = int(bad.sum())
+        if rejected:
+            x[bad] = self._last[bad]
+            self.rejected_total += rejected
+        self._last = x
+        return State(reading.t, x, np.full(self.n, math.nan), reading, rejected)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"kind": "raw", "last": self._last.copy(), "rejected_total": self.rejected_total}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("kind") != "raw":
+            raise ValueError(f"filter state is for {state.get('kind')!r}, not 'raw'")
+        self._last = np.array(state["last"], dtype=float).reshape(self.n)
+        self.rejected_total = int(state.get("rejected_total", 0))

@@ -8,16 +8,29 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 
 from hil.backend import Backend, Fault, SimulatedBackend, create_backend
 from hil.clock import Clock
-from hil.config import ASEACEConfig, HilConfig, LearnerConfig, SRVBoxesConfig
-from hil.filters import BeamKalmanFilter, DifferencingFilter, Filter
-from hil.safety import SafetySupervisor
+from hil.config import (
+    ASEACEConfig,
+    GARICConfig,
+    GripperSafetyConfig,
+    GripperTaskConfig,
+    HilConfig,
+    HybridConfig,
+    LearnerConfig,
+    RawFilterConfig,
+    SRVBoxesConfig,
+)
+from hil.filters import BeamKalmanFilter, DifferencingFilter, Filter, RawFilter, State
+from hil.safety import GripperSafetySupervisor, SafetySupervisor
+from hil.tasks import Evaluation
 from hil.tasks.beam import BeamBalanceTask
+from hil.tasks.gripper import GripperGraspTask
 from learners.ase_ace import ASEACE
 from learners.base import Learner
 from learners.boxes import Boxes
@@ -57,9 +70,87 @@ def _ase_ace(cfg: ASEACEConfig, rng: np.random.Generator) -> Learner:
     )
 
 
+def _network(cfg: GARICConfig, rng: np.random.Generator) -> Any:
+    from learners.fuzzy import NeurofuzzyNetwork
+
+    f = cfg.fuzzy
+    net = NeurofuzzyNetwork(
+        slip_centres=f.slip_centres_mm_s,
+        force_centres=f.force_centres_mN,
+        output_centres=f.output_centres_V,
+        output_width=f.output_width_V,
+        rng=rng,  # random confidences unless initial_rules seeds them
+    )
+    if cfg.initial_rules:
+        load_rules(net, Path(cfg.initial_rules))
+    return net
+
+
+def load_rules(net: Any, path: Path) -> None:
+    """Load rule confidences saved by ``hil teach`` (an .npz with an array ``w``) into ``net``.
+
+    Raises:
+        ConfigError-worthy ValueError: if the file is missing or the shape differs.
+    """
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            w = np.array(data["w"], dtype=float)
+    except (OSError, KeyError, ValueError) as exc:
+        raise ValueError(f"cannot read rule confidences from {path}: {exc}") from exc
+    if w.shape != net.w.shape:
+        raise ValueError(f"{path}: rule confidences have shape {w.shape}, expected {net.w.shape}")
+    net.w[...] = w
+
+
+def _garic(cfg: GARICConfig, rng: np.random.Generator) -> Learner:
+    from learners.garic import GARIC
+
+    return GARIC(
+        _network(cfg, rng),
+        rng,
+        eta=cfg.eta,
+        momentum=cfg.momentum,
+        beta1=cfg.beta1,
+        beta2=cfg.beta2,
+        gamma=cfg.gamma,
+    )
+
+
+def _hybrid(cfg: HybridConfig, rng: np.random.Generator) -> Learner:
+    from learners.hybrid import Hybrid
+
+    inputs, targets = load_dataset(Path(cfg.dataset)) if cfg.dataset else (np.zeros((0, 2)), np.zeros(0))
+    return Hybrid(
+        _network(cfg, rng),
+        rng,
+        dataset=(inputs, targets),
+        keep_ok_s=cfg.keep_ok_s,
+        tolerance=cfg.overwrite_tolerance,
+        lr=cfg.retrain_lr,
+        retrain_momentum=cfg.retrain_momentum,
+        max_epochs=cfg.retrain_max_epochs,
+        eta=cfg.eta,
+        momentum=cfg.momentum,
+        beta1=cfg.beta1,
+        beta2=cfg.beta2,
+        gamma=cfg.gamma,
+    )
+
+
+def load_dataset(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A labelled dataset saved by ``hil teach``: inputs (N, 2) [slip, force], targets (N,) V."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return np.array(data["inputs"], dtype=float), np.array(data["targets"], dtype=float)
+    except (OSError, KeyError, ValueError) as exc:
+        raise ValueError(f"cannot read a labelled dataset from {path}: {exc}") from exc
+
+
 LEARNERS: dict[str, Callable[[Any, np.random.Generator], Learner]] = {
     "srv-boxes": _srv_boxes,
     "ase-ace": _ase_ace,
+    "garic": _garic,
+    "hybrid": _hybrid,
 }
 
 
@@ -74,6 +165,25 @@ def seed_sequence(seed: int) -> tuple[int, int]:
     return int(backend.generate_state(1)[0]), int(learner.generate_state(1)[0])
 
 
+class Task(Protocol):
+    """The task contract (DESIGN.md): reinforcement and failure, recovery, and the action map."""
+
+    @property
+    def recovering(self) -> bool: ...
+
+    def evaluate(self, state: State, command_V: float = 0.0) -> Evaluation: ...
+
+    def begin_recovery(self, evaluation: Evaluation, t: float) -> None: ...
+
+    def abort_recovery(self) -> None: ...
+
+    def recovery_command(self, state: State) -> float | None: ...
+
+    def command_from_action(self, action: np.ndarray) -> float: ...
+
+    def observation(self, state: State) -> np.ndarray: ...
+
+
 @dataclass
 class Rig:
     """The assembled parts of one rig."""
@@ -81,7 +191,7 @@ class Rig:
     config: HilConfig
     backend: Backend
     filter: Filter
-    task: BeamBalanceTask
+    task: Task
     learner: Learner
     safety: SafetySupervisor
 
@@ -90,8 +200,10 @@ class Rig:
         return isinstance(self.backend, SimulatedBackend)
 
 
-def build_rig(config: HilConfig, *, clock: Clock, seed: int) -> Rig:
+def build_rig(config: HilConfig, *, clock: Clock, seed: int, lockstep: bool = False) -> Rig:
     """Assemble the rig described by ``config`` on ``clock``, seeded by ``seed``.
+
+    ``lockstep`` makes learners with background work (the hybrid) deterministic.
 
     Raises:
         BackendError: if the backend cannot be created.
@@ -101,13 +213,25 @@ def build_rig(config: HilConfig, *, clock: Clock, seed: int) -> Rig:
     if isinstance(backend, SimulatedBackend):
         for f in config.backend.faults:
             backend.inject(Fault(f.kind, f.sensor, f.start_s, f.duration_s, f.magnitude))  # type: ignore[arg-type]
-    physics = config.backend.physics
     period = config.rig.period_s
     filt: Filter
-    if config.filter.kind == "kalman":
-        filt = BeamKalmanFilter(config.filter, physics, period)
+    task: Task
+    safety: SafetySupervisor
+    if isinstance(config.filter, RawFilterConfig):
+        filt = RawFilter(2)
+    elif config.filter.kind == "kalman":
+        filt = BeamKalmanFilter(config.filter, config.backend.physics, period)  # type: ignore[union-attr,arg-type]
     else:
         filt = DifferencingFilter(period)
+    if isinstance(config.task, GripperTaskConfig):
+        task = GripperGraspTask(config.task, period)
+    else:
+        task = BeamBalanceTask(config.task)
+    if isinstance(config.safety, GripperSafetyConfig):
+        safety = GripperSafetySupervisor(config.safety, period)
+    else:
+        safety = SafetySupervisor(config.safety, config.backend.physics, period)  # type: ignore[arg-type]
     learner = build_learner(config.learner, np.random.default_rng(learner_seed))
-    safety = SafetySupervisor(config.safety, physics, period)
-    return Rig(config, backend, filt, BeamBalanceTask(config.task), learner, safety)
+    if hasattr(learner, "deterministic"):
+        learner.deterministic = lockstep
+    return Rig(config, backend, filt, task, learner, safety)

@@ -24,7 +24,9 @@ import math
 from collections import Counter
 from typing import NamedTuple
 
-from hil.config import BeamPhysics, SafetyConfig
+import numpy as np
+
+from hil.config import BeamPhysics, GripperSafetyConfig, SafetyConfig
 from hil.filters import State
 
 TRIP_KINDS = (
@@ -35,6 +37,7 @@ TRIP_KINDS = (
     "nonfinite_state",
     "clamp",
     "bumper",
+    "force_limit",
     "slew",
 )
 
@@ -73,7 +76,8 @@ class SafetySupervisor:
     def __init__(self, config: SafetyConfig, physics: BeamPhysics, period_s: float) -> None:
         self.config = config
         self.period_s = period_s
-        self._limit = config.voltage_limit_V
+        self._lo = -config.voltage_limit_V
+        self._hi = config.voltage_limit_V
         self._max_step = config.slew_V_per_s * period_s
         self._bumper = math.radians(physics.bumper_deg - config.bumper_margin_deg)
         self._angle_ok = math.radians(config.angle_plausible_deg)
@@ -121,16 +125,16 @@ class SafetySupervisor:
         else:
             self._bad_ticks = 0
         x = state.x
-        if not (math.isfinite(x[2]) and math.isfinite(x[0])):
+        if not self._finite_state(x):
             return self._safe("nonfinite_state")
 
         trips: list[str] = []
         u = request_V
-        if u > self._limit:
-            u = self._limit
+        if u > self._hi:
+            u = self._hi
             trips.append("clamp")
-        elif u < -self._limit:
-            u = -self._limit
+        elif u < self._lo:
+            u = self._lo
             trips.append("clamp")
         step = u - self._last
         if step > self._max_step:
@@ -139,17 +143,27 @@ class SafetySupervisor:
         elif step < -self._max_step:
             u = self._last - self._max_step
             trips.append("slew")
-        angle = x[2]
-        if (angle >= self._bumper and u > 0.0) or (angle <= -self._bumper and u < 0.0):
-            # The beam rests on a bumper: never drive the motor into a stall against it. This comes
-            # after the slew limit because cutting the push is always allowed, like the safe command.
+        # The envelope rule comes after the slew limit: cutting a push to 0 V is always allowed,
+        # like the safe command.
+        envelope_trip = self._envelope(u, x)
+        if envelope_trip:
             u = 0.0
-            trips.append("bumper")
+            trips.append(envelope_trip)
         self._last = u
         if trips:
             self.trips.update(trips)
             return Decision(u, True, tuple(trips))
         return Decision(u, True)
+
+    def _finite_state(self, x: np.ndarray) -> bool:
+        return math.isfinite(x[2]) and math.isfinite(x[0])
+
+    def _envelope(self, u: float, x: np.ndarray) -> str:
+        """The trip kind if ``u`` would push the rig out of its envelope, else ""."""
+        angle = x[2]
+        if (angle >= self._bumper and u > 0.0) or (angle <= -self._bumper and u < 0.0):
+            return "bumper"  # the beam rests on a bumper: never drive the motor into a stall
+        return ""
 
     def _implausible(self, state: State) -> bool:
         values = state.reading.values
@@ -165,4 +179,35 @@ class SafetySupervisor:
     def note_written(self, command_V: float) -> None:
         """Tell the supervisor what was actually written outside :meth:`check`: the reference of
         the next slew step (clamped to the limit, so nothing beyond it can leak through)."""
-        self._last = min(max(command_V, -self._limit), self._limit) if math.isfinite(command_V) else 0.0
+        self._last = min(max(command_V, self._lo), self._hi) if math.isfinite(command_V) else 0.0
+
+
+class GripperSafetySupervisor(SafetySupervisor):
+    """Limits of the two-finger gripper: -1.5 .. +5 V, slew, and no closing at the force limit.
+
+    State and readings are [slip mm/s, force mN, ...] (see ``sim_backends.gripper``).
+    """
+
+    def __init__(self, config: GripperSafetyConfig, period_s: float) -> None:
+        self.config = config  # type: ignore[assignment]
+        self.period_s = period_s
+        self._lo = config.voltage_min_V
+        self._hi = config.voltage_max_V
+        self._max_step = config.slew_V_per_s * period_s
+        self._force_limit = config.force_limit_mN
+        self._last = 0.0
+        self._bad_ticks = 0
+        self._estop_reason = None
+        self.trips = Counter()
+
+    def _finite_state(self, x: np.ndarray) -> bool:
+        return math.isfinite(x[0]) and math.isfinite(x[1])
+
+    def _envelope(self, u: float, x: np.ndarray) -> str:
+        return "force_limit" if u > 0.0 and x[1] >= self._force_limit else ""
+
+    def _implausible(self, state: State) -> bool:
+        values = state.reading.values
+        slip, force = values[0], values[1]
+        # The sensors clip to 0..80 mm/s and 0..2500 mN; anything else (or NaN) is not a reading.
+        return not (-0.5 <= slip <= 80.5 and -5.0 <= force <= 2505.0)

@@ -58,6 +58,8 @@ class RunOptions:
         progress: stream for the live progress line (None: quiet).
         progress_every_s: wall time between progress updates, s.
         record_trace: keep a per-tick trace (true and estimated state, command) for plots.
+        close_learner: stop the learner's background work when the run ends (an experiment that
+            hands the learner on to its next run says False and closes it itself).
     """
 
     seed: int = 0
@@ -71,6 +73,7 @@ class RunOptions:
     progress: TextIO | None = None
     progress_every_s: float = 0.5
     record_trace: bool = False
+    close_learner: bool = True
 
 
 @dataclass
@@ -134,11 +137,13 @@ class Session:
         # The most recent events (a daemon runs for weeks: the full history goes to telemetry/logs).
         self.events: deque[tuple[float, str, dict[str, Any]]] = deque(maxlen=1000)
         self._on_event = on_event
-        self._gain = rig.config.task.action_gain_V
         self._held_V = 0.0  # the voltage on the wire since the last write (the filter's input)
+        # A learner that wants the task's MDP state (the hybrid's "t_ok reaches 3 s") gets it.
+        self._observe = getattr(rig.learner, "observe", None) if hasattr(rig.task, "mdp_state") else None
         self._pending = False  # the learner acted last tick and awaits its reinforcement
         self._fault: str | None = None
         self.trace: list[tuple[float, ...]] = []
+        self.trace_columns: list[str] = []
         self._stamps: list[tuple[int, ...]] = []  # per-tick stage boundaries, ns; binned in batches
         self.checkpoints: CheckpointStore | None = None
         self.checkpoint_info: dict[str, Any] = {
@@ -262,10 +267,13 @@ class Session:
         rig = self.rig
         task = rig.task
         progress = self.progress
-        evaluation = task.evaluate(state)
+        evaluation = task.evaluate(state, self._held_V)
+        observation = task.observation(state)
         if self._pending:
-            rig.learner.learn(evaluation.reinforcement, state.x, evaluation.failure)
+            rig.learner.learn(evaluation.reinforcement, observation, evaluation.failure)
             self._pending = False
+            if self._observe is not None:
+                self._observe(task.mdp_state, task.time_in_state_s)  # type: ignore[attr-defined]
             if evaluation.failure:
                 progress.failures += 1
                 self.session_failures += 1
@@ -283,7 +291,7 @@ class Session:
             task.begin_recovery(evaluation, state.t)  # e.g. started (or placed) in a failure zone
         if task.recovering:
             try:
-                voltage = task.recovery_voltage(state)
+                voltage = task.recovery_command(state)
             except RecoveryTimeout as exc:
                 self._fault = str(exc)
                 rig.safety.estop(f"recovery timeout: {exc}")
@@ -294,29 +302,39 @@ class Session:
             self.event("recovered", t=state.t)
         if rig.safety.estopped:
             return 0.0
-        action = rig.learner.act(state.x)
+        action = rig.learner.act(observation)
         self._pending = True
-        return float(action[0]) * self._gain
+        return task.command_from_action(action)
 
     def _record(self, state: State, request: float, command: float) -> None:
+        """One trace row: time, request, command, recovering, then the backend's truth, the
+        filtered state and the raw reading (column names in :attr:`trace_columns`)."""
         backend = self.rig.backend
         truth = backend.truth if hasattr(backend, "truth") else {}
+        if not self.trace_columns:
+            spec = backend.spec
+            self.trace_columns = (
+                ["t", "request_V", "command_V", "recovering"]
+                + [f"truth.{k}" for k in truth]
+                + [f"est.{i}" for i in range(len(state.x))]
+                + [f"raw.{c.name}" for c in spec.sensors]
+            )
         self.trace.append(
             (
                 state.t,
-                truth.get("ball_position_m", math.nan),
-                truth.get("ball_velocity_m_s", math.nan),
-                truth.get("beam_angle_rad", math.nan),
-                float(state.x[0]),
-                float(state.x[1]),
-                float(state.x[2]),
-                float(state.x[3]),
-                float(state.reading.values[0]),
                 request,
                 command,
                 1.0 if self.rig.task.recovering else 0.0,
+                *(float(v) for v in truth.values()),
+                *state.x.tolist(),
+                *state.reading.values.tolist(),
             )
         )
+
+    def trace_column(self, name: str) -> list[float]:
+        """One column of the trace by name (see :attr:`trace_columns`)."""
+        i = self.trace_columns.index(name)
+        return [row[i] for row in self.trace]
 
     def _keep_going(self, t: float) -> bool:
         opts = self.options
@@ -383,6 +401,8 @@ class Session:
             self._wall_end = time.perf_counter()
             rig.backend.safe()
             rig.backend.close()
+            if self.options.close_learner:
+                rig.learner.close()
             self.save_checkpoint("exit")
             if self.options.progress is not None:
                 self._print_progress(self._wall_end)

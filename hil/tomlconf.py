@@ -223,6 +223,7 @@ class _Ctx:
     allow_nonfinite: bool
     children: list[type]  # dataclasses referenced, checked eagerly by _check_schema
     default_kind: str | None = None  # for a kind union: the kind of the field's default, if any
+    default_model: str | None = None  # ... and its model
     used_range: bool = False
     used_choices: bool = False
 
@@ -284,16 +285,16 @@ def _hints(cls: type) -> dict[str, Any]:
         raise TypeError(f"cannot resolve the annotations of {cls.__qualname__}: {exc}") from exc
 
 
-def _default_kind(f: dataclasses.Field[Any]) -> str | None:
-    """The ``kind`` of a field's default value, if the default is a dataclass with one."""
+def _default_attr(f: dataclasses.Field[Any], name: str) -> str | None:
+    """Attribute ``name`` (``kind``, ``model``) of a field's default value, if it is a string."""
     if f.default is not dataclasses.MISSING:
         default = f.default
     elif f.default_factory is not dataclasses.MISSING:
         default = f.default_factory()
     else:
         return None
-    kind = getattr(default, "kind", None)
-    return kind if isinstance(kind, str) else None
+    value = getattr(default, name, None)
+    return value if isinstance(value, str) else None
 
 
 @functools.cache
@@ -316,7 +317,8 @@ def _plan(cls: type) -> _Plan:
             choices=meta.get(_CHOICES),
             allow_nonfinite=bool(meta.get(_NONFINITE, False)),
             children=children,
-            default_kind=_default_kind(f),
+            default_kind=_default_attr(f, "kind"),
+            default_model=_default_attr(f, "model"),
         )
         conv = _compile(hints[f.name], ctx)
         if ctx.rng is not None and not ctx.used_range:
@@ -409,24 +411,36 @@ def _allowed(values: tuple[Any, ...]) -> str:
     return f"one of {listed}" if len(values) != 1 else listed
 
 
+def _literal_strings(cls: type, name: str) -> tuple[str, ...]:
+    """The values of ``cls``'s field ``name`` if it is a ``Literal`` of strings, else ()."""
+    if name not in {f.name for f in dataclasses.fields(cls)}:
+        return ()
+    tp = _hints(cls).get(name)
+    values = get_args(tp) if get_origin(tp) is Literal else ()
+    return values if values and all(isinstance(v, str) for v in values) else ()
+
+
 def _compile_kind_union(members: list[Any], ctx: _Ctx) -> _Conv:
-    by_kind: dict[str, type] = {}
+    """A union of dataclasses told apart by their ``kind`` and, where several share a kind, by
+    their ``model`` (``[backend] kind = "sim"`` with ``model = "beam"`` or ``"gripper"``)."""
+    by_kind: dict[str, dict[str | None, type]] = {}
     for cls in members:
         ctx.children.append(cls)
-        kind_field = {f.name: f for f in dataclasses.fields(cls)}.get("kind")
-        kind_type = _hints(cls).get("kind") if kind_field is not None else None
-        kinds = get_args(kind_type) if get_origin(kind_type) is Literal else ()
-        if not kinds or not all(isinstance(k, str) for k in kinds):
+        kinds = _literal_strings(cls, "kind")
+        if not kinds:
             raise TypeError(
                 f"{ctx.owner}: union member {cls.__qualname__} needs a field kind: Literal['...'] "
                 "so that a table can say which member it is"
             )
+        models: tuple[str | None, ...] = _literal_strings(cls, "model") or (None,)
         for kind in kinds:
-            if kind in by_kind:
-                raise TypeError(f"{ctx.owner}: kind {kind!r} is claimed by more than one union member")
-            by_kind[kind] = cls
+            for model in models:
+                if model in by_kind.setdefault(kind, {}):
+                    raise TypeError(f"{ctx.owner}: kind {kind!r} is claimed by more than one union member")
+                by_kind[kind][model] = cls
     allowed = ", ".join(repr(k) for k in by_kind)
     default_kind = ctx.default_kind
+    default_model = ctx.default_model
 
     def fn(value: Any, path: str) -> Any:
         if not isinstance(value, Mapping):
@@ -436,9 +450,18 @@ def _compile_kind_union(members: list[Any], ctx: _Ctx) -> _Conv:
         kind = value.get("kind", default_kind)
         if kind is None:
             raise _Invalid(kind_path, f"missing required key (one of {allowed})")
-        cls = by_kind.get(kind) if isinstance(kind, str) else None
-        if cls is None:
+        by_model = by_kind.get(kind) if isinstance(kind, str) else None
+        if by_model is None:
             raise _Invalid(kind_path, f"unknown kind {_show(kind)} (known: {allowed})")
+        if len(by_model) == 1:
+            return _build_table(next(iter(by_model.values())), value, path)
+        model = value.get("model", default_model if kind == default_kind else None)
+        known_models = ", ".join(repr(m) for m in by_model)
+        if model is None:
+            raise _Invalid(_child(path, "model"), f"missing required key (one of {known_models})")
+        cls = by_model.get(model) if isinstance(model, str) else None
+        if cls is None:
+            raise _Invalid(_child(path, "model"), f"unknown model {_show(model)} (known: {known_models})")
         return _build_table(cls, value, path)
 
     return _Conv(fn, _TABLE)

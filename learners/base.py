@@ -29,6 +29,13 @@ UNDERFLOW = 1e-150
 decaying them further would reach subnormal floats, whose arithmetic is ~100 times slower."""
 
 
+def _plain(value: Any) -> Any:
+    """Tuples (of numbers) become arrays: a state_dict holds arrays and scalars only."""
+    if isinstance(value, tuple):
+        return np.array(value)
+    return value
+
+
 def _show(value: Any) -> str:
     return repr(np.asarray(value).tolist()) if value is not None else "nothing"
 
@@ -82,6 +89,10 @@ class Learner(abc.ABC):
     def hyperparameters(self) -> dict[str, Any]:
         """The hyper-parameters that shaped learning (plain floats, ints, strings, tuples)."""
 
+    def close(self) -> None:
+        """Release anything running in the background (idempotent; default: nothing)."""
+        return None
+
     def stats(self) -> dict[str, float]:
         """A few numbers worth showing while learning (override to add more)."""
         return {}
@@ -91,7 +102,7 @@ class Learner(abc.ABC):
         return {
             "kind": self.kind,
             "version": self.version,
-            "hyper": dict(self.hyperparameters()),
+            "hyper": {k: _plain(v) for k, v in self.hyperparameters().items()},
             "arrays": {k: np.array(v, copy=True) for k, v in self.parameters().items()},
             "extra": self._extra_state(),
         }

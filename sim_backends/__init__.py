@@ -24,4 +24,8 @@ def create_analytic(config: Any, *, clock: Clock, seed: int = 0) -> SimulatedBac
         from sim_backends.beam import BeamSim
 
         return BeamSim(config, clock=clock, seed=seed)
+    if config.model == "gripper":
+        from sim_backends.gripper import GripperSim
+
+        return GripperSim(config, clock=clock, seed=seed)
     raise BackendError(f"no analytic simulator for model {config.model!r}")

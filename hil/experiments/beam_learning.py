@@ -22,6 +22,16 @@ from hil.config import ASEACEConfig, BeamInitial, HilConfig, SRVBoxesConfig, loa
 
 FIG13_START_M = 0.18  # inside the outermost position box, 1 cm from the end bumper
 FIG13_TICKS = 600  # 30 s at 50 ms
+FIG13_COLUMNS = (
+    "t",
+    "recovering",
+    "command_V",
+    "truth.ball_position_m",
+    "truth.ball_velocity_m_s",
+    "est.0",
+    "est.1",
+    "raw.ball_position_m",
+)
 
 
 def configure(config: HilConfig, filter_kind: str | None, learner_kind: str | None) -> HilConfig:
@@ -87,26 +97,26 @@ def run_seed(config: HilConfig, seed: int, stop_when_balanced: int, max_failures
         "safety": summary["safety"],
         "fig13": {
             "failures": fig13["failures"],
-            "trace": [list(row) for row in session13.trace],
+            "trace": {name: session13.trace_column(name) for name in FIG13_COLUMNS},
         },
-        "after_learning": _quality(session13.trace),
+        "after_learning": _quality({name: session13.trace_column(name) for name in FIG13_COLUMNS}),
     }
 
 
-def _quality(trace: list[tuple[float, ...]]) -> dict[str, float]:
+def _quality(trace: dict[str, list[float]]) -> dict[str, float]:
     """How well the learned controller balances (Fig. 13 run, learner in charge): RMS true ball
     position and velocity, mean |command| and mean |change of command| per tick."""
-    from hil.experiments.plots import COMMAND, RECOVERING, V_TRUE, X_TRUE
-
-    rows = [r for r in trace if r[RECOVERING] == 0.0]
-    if len(rows) < 2:
+    keep = [i for i, r in enumerate(trace["recovering"]) if r == 0.0]
+    if len(keep) < 2:
         return {}
-    n = len(rows)
-    commands = [r[COMMAND] for r in rows]
+    n = len(keep)
+    x = [trace["truth.ball_position_m"][i] for i in keep]
+    v = [trace["truth.ball_velocity_m_s"][i] for i in keep]
+    commands = [trace["command_V"][i] for i in keep]
     return {
         "ticks": n,
-        "rms_position_m": round(math.sqrt(sum(r[X_TRUE] ** 2 for r in rows) / n), 5),
-        "rms_velocity_m_s": round(math.sqrt(sum(r[V_TRUE] ** 2 for r in rows) / n), 5),
+        "rms_position_m": round(math.sqrt(sum(e * e for e in x) / n), 5),
+        "rms_velocity_m_s": round(math.sqrt(sum(e * e for e in v) / n), 5),
         "mean_abs_command_V": round(sum(abs(c) for c in commands) / n, 4),
         "mean_abs_command_step_V": round(
             sum(abs(b - a) for a, b in itertools.pairwise(commands)) / (n - 1), 4

@@ -5,8 +5,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-# Trace columns written by Session._record.
-T, X_TRUE, V_TRUE, TH_TRUE, X_EST, V_EST, TH_EST, W_EST, X_RAW, REQUEST, COMMAND, RECOVERING = range(12)
+Trace = dict[str, list[float]]  # trace columns by name (Session.trace_columns)
 
 
 def _pyplot():  # type: ignore[no-untyped-def]
@@ -47,20 +46,20 @@ def plot_fig12(
     plt.close(fig)
 
 
-def plot_fig13(trace: Sequence[Sequence[float]], path: Path, title: str) -> None:
+def plot_fig13(trace: Trace, path: Path, title: str) -> None:
     """Seed 000 Fig. 13: ball position and velocity after learning, started near an end."""
     plt = _pyplot()
-    steps = list(range(len(trace)))
+    steps = list(range(len(trace["t"])))
     fig, (ax_x, ax_v) = plt.subplots(2, 1, figsize=(8, 5.5), dpi=110, sharex=True)
-    ax_x.plot(steps, [r[X_TRUE] for r in trace], lw=1.2, label="true")
-    ax_x.plot(steps, [r[X_EST] for r in trace], lw=0.8, ls="--", label="estimated")
-    ax_x.scatter(steps, [r[X_RAW] for r in trace], s=2, c="grey", label="sensor")
+    ax_x.plot(steps, trace["truth.ball_position_m"], lw=1.2, label="true")
+    ax_x.plot(steps, trace["est.0"], lw=0.8, ls="--", label="estimated")
+    ax_x.scatter(steps, trace["raw.ball_position_m"], s=2, c="grey", label="sensor")
     ax_x.axhline(0.19, c="r", lw=0.6)
     ax_x.axhline(-0.19, c="r", lw=0.6)
     ax_x.set_ylabel("ball position (m)")
     ax_x.legend(fontsize=7, loc="upper right")
-    ax_v.plot(steps, [r[V_TRUE] for r in trace], lw=1.2, label="true")
-    ax_v.plot(steps, [r[V_EST] for r in trace], lw=0.8, ls="--", label="estimated")
+    ax_v.plot(steps, trace["truth.ball_velocity_m_s"], lw=1.2, label="true")
+    ax_v.plot(steps, trace["est.1"], lw=0.8, ls="--", label="estimated")
     ax_v.set_ylabel("ball velocity (m/s)")
     ax_v.set_xlabel("steps (50 ms)")
     ax_v.legend(fontsize=7, loc="upper right")

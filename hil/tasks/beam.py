@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from hil.config import BeamTaskConfig
 from hil.errors import HilError
 from hil.filters import State
@@ -44,7 +46,7 @@ class BeamBalanceTask:
         """True between a failure and the ball's return inside ``recovery_exit_m``."""
         return self._side != 0
 
-    def evaluate(self, state: State) -> Evaluation:
+    def evaluate(self, state: State, command_V: float = 0.0) -> Evaluation:
         """The reinforcement and failure signal for ``state`` (end-contact switches or |x| >= end)."""
         values = state.reading.values
         x = state.x[0]
@@ -63,7 +65,7 @@ class BeamBalanceTask:
         """Stop recovering without handing over (e-stop, fault)."""
         self._side = 0
 
-    def recovery_voltage(self, state: State) -> float | None:
+    def recovery_command(self, state: State) -> float | None:
         """The voltage that continues the recovery, or None once the ball is clear (hand over).
 
         Ball at the right end (x > 0): tilt the beam positive, since x'' = -(5/7) g sin th moves
@@ -91,3 +93,14 @@ class BeamBalanceTask:
         target = self._side * math.radians(c.recovery_angle_deg)
         u = c.recovery_gain_V_per_rad * (target - state.x[2])
         return min(max(u, -c.recovery_voltage_V), c.recovery_voltage_V)
+
+    # The generic name of the task contract; the beam's tests and docs say voltage.
+    recovery_voltage = recovery_command
+
+    def command_from_action(self, action: np.ndarray) -> float:
+        """Volts for a learner's action: "the action is multiplied by a gain" (seed 000)."""
+        return float(action[0]) * self.config.action_gain_V
+
+    def observation(self, state: State) -> np.ndarray:
+        """What the learner sees: the filtered [x, x', th, th']."""
+        return state.x

@@ -125,9 +125,9 @@ def test_corrupt_checkpoint_is_reported_and_previous_used(config: HilConfig, tmp
 def test_failures_trigger_recovery_not_teleport(config: HilConfig) -> None:
     s = make_session(config, 0, max_failures=3, record_trace=True)
     s.run()
-    recovering = [row for row in s.trace if row[11] == 1.0]
+    recovering = [r for r in s.trace_column("recovering") if r == 1.0]
     assert recovering, "a failure must be followed by the recovery manoeuvre"
-    positions = np.array([row[1] for row in s.trace])
+    positions = np.array(s.trace_column("truth.ball_position_m"))
     # The true ball never jumps: consecutive true positions differ by what physics allows.
     assert np.max(np.abs(np.diff(positions))) < 0.1
 
@@ -136,6 +136,6 @@ def test_safety_keeps_every_written_command_in_limits(config: HilConfig) -> None
     cfg = replace(config, safety=replace(config.safety, voltage_limit_V=3.0))
     s = make_session(cfg, 0, max_ticks=3000, record_trace=True)
     s.run()
-    commands = np.array([row[10] for row in s.trace])
+    commands = np.array(s.trace_column("command_V"))
     assert np.max(np.abs(commands)) <= 3.0 + 1e-12
     assert s.rig.safety.trips["clamp"] > 0

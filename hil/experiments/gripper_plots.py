@@ -1,0 +1,86 @@
+"""PNG plots of seed 001 Figs. 9-12 (matplotlib, headless)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from hil.experiments.plots import _pyplot
+
+
+def _three_panels(traces: list[tuple[dict[str, list[float]], str, str]], path: Path, title: str) -> None:
+    """Slip, motor voltage and (true) force against time, one line per trace (Figs. 9-11)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(3, 1, figsize=(8, 7), dpi=110, sharex=True)
+    for trace, label, style in traces:
+        t = trace["t"]
+        axes[0].plot(t, trace["raw.slip_mm_s"], style, lw=0.9, label=label)
+        axes[1].plot(t, trace["command_V"], style, lw=0.9, label=label)
+        axes[2].plot(t, trace["truth.grip_force_mN"], style, lw=0.9, label=label)
+    axes[0].set_ylabel("(a) object slip (mm/s)")
+    axes[1].set_ylabel("(b) motor voltage (V)")
+    axes[2].set_ylabel("(c) applied force (mN)")
+    axes[2].set_xlabel("time (s)")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=7, loc="upper right")
+    axes[0].set_title(title)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_all(
+    directory: Path,
+    normal: dict[str, Any],
+    failed: dict[str, Any],
+    per_mode: dict[str, list[list[dict[str, Any]]]],
+    summary: dict[str, Any],
+) -> None:
+    """fig9.png .. fig12.png as in seed 001 section 8.2."""
+    _three_panels(
+        [(normal["trace"], "normal", "-"), (failed["trace"], "force failure at 5.5 s", "--")],
+        directory / "fig9.png",
+        "Supervised learning: normal (-) and with sensor failure (--) (seed 001 Fig. 9)",
+    )
+    rl = per_mode["rl"][0]
+    _three_panels(
+        [
+            (rl[1]["trace"], "1st interaction after failure", "-"),
+            (rl[5]["trace"], "5th interaction after", "--"),
+        ]
+        if len(rl) > 5 and "trace" in rl[5]
+        else [(rl[1]["trace"], "1st interaction after failure", "-")],
+        directory / "fig10.png",
+        "Reinforcement learning after the sensor failure (seed 001 Fig. 10)",
+    )
+    hybrid = per_mode["hybrid"][0]
+    supervised = per_mode["supervised"][0]
+    _three_panels(
+        [(hybrid[1]["trace"], "hybrid", "-"), (supervised[1]["trace"], "supervised", "--")],
+        directory / "fig11.png",
+        "Hybrid (-) and supervised (--), first interaction after the failure (seed 001 Fig. 11)",
+    )
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4), dpi=110)
+    n = len(summary["drops"]["rl"])
+    ax.plot(
+        range(1, n + 1),
+        summary["drops"]["rl"],
+        "-o",
+        label=f"reinforcement learning (total {summary['total_drops']['rl']})",
+    )
+    ax.plot(
+        range(1, n + 1),
+        summary["drops"]["hybrid"],
+        "--s",
+        label=f"hybrid (total {summary['total_drops']['hybrid']})",
+    )
+    ax.set_xlabel("interaction (the failure at 5.5 s of the first)")
+    ax.set_ylabel(f"drops over {summary['tests']} tests")
+    ax.set_title("Object drops after a simulated force-sensor failure (seed 001 Fig. 12)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(directory / "fig12.png")
+    plt.close(fig)

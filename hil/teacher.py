@@ -1,0 +1,154 @@
+"""The scripted teacher of seed 001 section 4: the keyboard operator, played by a program.
+
+"Six keys were designated to define coarse applied motor voltages; 0, 1.5, 2.7, 3.9 and 5 V ...
+Another two keys allowed fine adjustment - increasing or decreasing the applied voltage by
+increments of 0.1 V. The 'teacher' employed his judgement and observation of the current object
+status (e.g. gripped satisfactorily, crushed, slipping) to increase/decrease the applied voltage
+via the keyboard so that the gripper grasped the object correctly." The teacher tried to achieve
+"fast, stable gripping with minimum finger force, and without allowing the object to fall".
+
+:class:`KeyboardTeacher` presses the same keys from what it sees on the two sensors, with a
+human's reaction delay. It fits the learner contract (it never learns), so the very loop that runs
+a learner records its demonstrations; :func:`record_dataset` keeps the trials that went well, as the
+paper's teacher did, and concatenates them into the labelled dataset.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from learners.base import Learner
+
+COARSE_KEYS_V = (0.0, 1.5, 2.7, 3.9, 5.0)
+FINE_STEP_V = 0.1
+
+
+@dataclass(frozen=True)
+class TeacherPolicy:
+    """What the operator aims for (mN, mm/s) and how fast they react (ticks of 17 ms)."""
+
+    touch_mN: float = 30.0
+    hold_low_mN: float = 1000.0
+    hold_high_mN: float = 1500.0
+    slip_mm_s: float = 1.0
+    big_slip_mm_s: float = 10.0
+    reaction_ticks: int = 4  # ~70 ms: a practised operator watching the readouts
+
+
+class KeyboardTeacher(Learner):
+    """A scripted operator on the coarse and fine voltage keys (never learns).
+
+    The key pressed: 2.7 V to close onto the object and squeeze up to the hold band (and when it
+    slips), 3.9 V for a big slip, 0 V to hold (the drive is self-locking), and -0.1 V steps to ease
+    off above the band. The operator learns to keep off 5 V: with the reaction delay it crushes
+    the can.
+    """
+
+    kind = "teacher"
+
+    def __init__(self, policy: TeacherPolicy | None = None) -> None:
+        self.policy = policy or TeacherPolicy()
+        self._seen: deque[tuple[float, float]] = deque(maxlen=self.policy.reaction_ticks + 1)
+        self._voltage = 0.0
+
+    def act(self, x: np.ndarray) -> np.ndarray:
+        p = self.policy
+        self._seen.append((float(x[0]), float(x[1])))
+        slip, force = self._seen[0]  # what the operator has taken in by now
+        if slip > p.big_slip_mm_s:
+            v = COARSE_KEYS_V[3]
+        elif slip > p.slip_mm_s or force < p.hold_low_mN:
+            v = COARSE_KEYS_V[2]
+        elif force > p.hold_high_mN:
+            v = round(min(self._voltage, 0.0) - FINE_STEP_V, 1)  # fine key: ease off
+        else:
+            v = COARSE_KEYS_V[0]
+        self._voltage = max(-1.5, v)
+        return np.array([self._voltage])
+
+    def learn(self, reinforcement: float, x_next: np.ndarray, failure: bool) -> None:
+        return None
+
+    def end_episode(self) -> None:
+        self._seen.clear()
+        self._voltage = 0.0
+
+    def parameters(self) -> dict[str, np.ndarray]:
+        return {}
+
+    def hyperparameters(self) -> dict[str, Any]:
+        return dict(self.policy.__dict__)
+
+
+@dataclass
+class Dataset:
+    """Labelled samples: inputs (N, 2) [slip mm/s, force mN], targets (N,) V."""
+
+    inputs: np.ndarray
+    targets: np.ndarray
+    trials_run: int
+    trials_kept: int
+
+    def save(self, path: Any) -> None:
+        np.savez(path, inputs=self.inputs, targets=self.targets)
+
+
+def record_dataset(
+    config: Any, *, seed: int, trials: int = 15, trial_s: float = 9.3, max_trials: int = 60
+) -> Dataset:
+    """Run the teacher on fresh simulated trials until ``trials`` went well; concatenate those.
+
+    A trial starts with the gripper open around the can and lasts ``trial_s`` (15 trials of 9.3 s
+    at 17 ms are ~8200 samples, the paper's dataset size). Trials with a drop or a crush are not
+    kept, as the paper's teacher kept only the trials where "good manual control" was achieved.
+
+    Raises:
+        RuntimeError: if fewer than ``trials`` good trials came out of ``max_trials``.
+    """
+    from hil.clock import VirtualClock
+    from hil.rig import build_rig
+    from hil.session import RunOptions, Session
+
+    inputs: list[np.ndarray] = []
+    targets: list[np.ndarray] = []
+    kept = 0
+    run = 0
+    while kept < trials:
+        if run >= max_trials:
+            raise RuntimeError(f"the teacher kept only {kept} of {run} trials")
+        trial_cfg = replace(
+            config,
+            backend=replace(
+                config.backend, disturbance=replace(config.backend.disturbance, seed=seed * 1000 + run)
+            ),
+        )
+        clock = VirtualClock()
+        rig = build_rig(trial_cfg, clock=clock, seed=seed * 1000 + run, lockstep=True)
+        rig.learner = KeyboardTeacher()
+        session = Session(
+            rig,
+            clock,
+            RunOptions(
+                seed=seed,
+                lockstep=True,
+                duration_s=trial_s,
+                resume=False,
+                checkpoints=False,
+                record_trace=True,
+            ),
+        )
+        session.run()
+        run += 1
+        dropped = max(session.trace_column("truth.dropped"), default=0.0)
+        crushed = max(session.trace_column("truth.crushing"), default=0.0)
+        if dropped > 0.5 or crushed > 0.5:
+            continue
+        x = np.column_stack([session.trace_column("est.0"), session.trace_column("est.1")])
+        inputs.append(x)
+        targets.append(np.array(session.trace_column("command_V")))
+        kept += 1
+    return Dataset(np.concatenate(inputs), np.concatenate(targets), run, kept)

@@ -1,0 +1,439 @@
+"""The neurofuzzy gripper controller of seed 001 (Fig. 3, section 3.2) and its supervised training.
+
+Structure (seed 001 section 3.2, Fig. 3):
+    inputs   slip rate (mm/s, sensor range 0..80) and applied force (mN, sensor range 0..2500);
+    fuzzification: 5 slip terms Z, VS, S, M, L and 4 force terms Z, S, M, L, triangular;
+    rule layer: 20 fuzzy neurons, one per (slip term, force term) pair, fixed unit input weights;
+    rule index = 4 * slip_term + force_term (row-major like Table 1: slip rows, force columns),
+    so the paper's R18 (slip L, force S, "the 18th cell counting left-to-right from top-to-bottom")
+    is index 17;
+    defuzzification: 8 output terms NVS, Z, VS, S, M, L, VL, VVL (motor voltage), centre of sums;
+    the trainable weights are the rule confidences w[i, j] (rule i -> output term j), in [0, 1].
+
+Numbers the paper does not give ("appropriate ranges for slip and applied force were determined
+experimentally"): the membership centres below are our choice, spread over the sensor ranges with
+finer resolution near zero, where the controller works most of the time. Output centres: the
+teacher's coarse keys were 0, 1.5, 2.7, 3.9 and 5 V (section 4; the OCR lists five of the "six"
+keys), which we take as Z, S, M, L and VVL; NVS = -1.5 V is the gripper's most negative (opening)
+drive, and VS = 0.7 V and VL = 4.5 V sit between their neighbours. The gripper's range is
+-1.5..+5 V.
+
+Rule firing strength: the product of the slip and force memberships (min is the other common
+t-norm; the product is smooth, so the output is differentiable in the inputs too, and it keeps the
+rule activations a partition of unity: they sum to 1 everywhere).
+
+Centre of sums (CoS): each rule scales output set j by mu_i w_ij; the sets are summed (not
+max-combined), so the output is
+    y = sum_ij mu_i w_ij A_j c_j / sum_ij mu_i w_ij A_j
+with A_j the area and c_j the centroid of output set j. The output sets are symmetric triangles of
+equal width, so A_j cancels and y is the weighted mean of the output centres with weights
+g_j = sum_i mu_i w_ij. If no rule fires into any output set (denominator 0) y is ``default_output``.
+"""
+
+from __future__ import annotations
+
+import bisect
+import itertools
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from learners.base import Learner
+
+SLIP_TERMS = ("Z", "VS", "S", "M", "L")
+FORCE_TERMS = ("Z", "S", "M", "L")
+OUTPUT_TERMS = ("NVS", "Z", "VS", "S", "M", "L", "VL", "VVL")
+
+SLIP_CENTRES = (0.0, 5.0, 15.0, 35.0, 80.0)  # mm/s; our choice, the paper gives no numbers
+FORCE_CENTRES = (0.0, 500.0, 1200.0, 2500.0)  # mN; our choice, the paper gives no numbers
+OUTPUT_CENTRES = (-1.5, 0.0, 0.7, 1.5, 2.7, 3.9, 4.5, 5.0)  # V; see the module docstring
+OUTPUT_WIDTH = 1.2  # V, the base of each symmetric output triangle
+VOLTAGE_MIN = -1.5
+VOLTAGE_MAX = 5.0
+OUTPUT_SPAN = VOLTAGE_MAX - VOLTAGE_MIN  # 6.5 V, normalises the supervised stopping criterion
+
+
+def _centres(values: Sequence[float], name: str) -> tuple[float, ...]:
+    out = tuple(float(v) for v in values)
+    if len(out) < 2:
+        raise ValueError(f"{name} needs at least 2 centres, got {len(out)}")
+    if not all(math.isfinite(v) for v in out):
+        raise ValueError(f"{name} must be finite, got {out}")
+    if any(b <= a for a, b in itertools.pairwise(out)):
+        raise ValueError(f"{name} must be strictly increasing, got {out}")
+    return out
+
+
+def _names(names: Sequence[str] | None, default: tuple[str, ...], n: int, prefix: str) -> tuple[str, ...]:
+    if names is None:
+        return default if len(default) == n else tuple(f"{prefix}{k}" for k in range(n))
+    out = tuple(str(s) for s in names)
+    if len(out) != n:
+        raise ValueError(f"{len(out)} {prefix} term names for {n} centres")
+    return out
+
+
+def _interval(x: float, centres: tuple[float, ...]) -> tuple[int, float]:
+    """(k, t): memberships are 1 - t for term k, t for term k + 1, 0 for all others."""
+    if x != x:  # NaN: no membership is defined
+        raise ValueError("input is NaN")
+    k = bisect.bisect_right(centres, x) - 1
+    if k < 0:
+        return 0, 0.0  # left shoulder: term 0 is 1 below its centre
+    last = len(centres) - 1
+    if k >= last:
+        return last - 1, 1.0  # right shoulder: the last term is 1 beyond its centre
+    lo = centres[k]
+    return k, (x - lo) / (centres[k + 1] - lo)
+
+
+def memberships(x: float, centres: Sequence[float]) -> np.ndarray:
+    """Triangular memberships of ``x`` in the terms centred at ``centres`` (sorted, strictly increasing).
+
+    Term k peaks (1) at centres[k] and falls linearly to 0 at centres[k - 1] and centres[k + 1];
+    the first and last terms are shoulders, 1 beyond their centre. The memberships sum to 1.
+    """
+    c = _centres(centres, "centres")
+    k, t = _interval(float(x), c)
+    mu = np.zeros(len(c))
+    mu[k] = 1.0 - t
+    mu[k + 1] += t
+    return mu
+
+
+class NeurofuzzyNetwork:
+    """The Fig. 3 network: slip and force in, motor voltage out, rule confidences ``w`` trainable.
+
+    Args:
+        slip_centres: centres of the slip terms (mm/s), strictly increasing.
+        force_centres: centres of the force terms (mN), strictly increasing.
+        output_centres: centroids of the output terms (V).
+        output_width: base width (V) of every output triangle (equal widths: CoS is a weighted mean).
+        default_output: the output (V) when no rule fires into any output set.
+        weights: initial rule confidences, shape (n_slip * n_force, n_output); clipped to [0, 1].
+        rng: if given (and ``weights`` is not), confidences start uniform in [0, 1) (seed 001
+            section 8: "different initial, random weight settings").
+        initial_weight: otherwise every confidence starts at this value.
+        slip_terms, force_terms, output_terms: term names (default: the paper's).
+    """
+
+    def __init__(
+        self,
+        slip_centres: Sequence[float] = SLIP_CENTRES,
+        force_centres: Sequence[float] = FORCE_CENTRES,
+        output_centres: Sequence[float] = OUTPUT_CENTRES,
+        *,
+        output_width: float = OUTPUT_WIDTH,
+        default_output: float = 0.0,
+        weights: np.ndarray | None = None,
+        rng: np.random.Generator | None = None,
+        initial_weight: float = 0.5,
+        slip_terms: Sequence[str] | None = None,
+        force_terms: Sequence[str] | None = None,
+        output_terms: Sequence[str] | None = None,
+    ) -> None:
+        self.slip_centres = _centres(slip_centres, "slip_centres")
+        self.force_centres = _centres(force_centres, "force_centres")
+        out = tuple(float(v) for v in output_centres)
+        if not out or not all(math.isfinite(v) for v in out):
+            raise ValueError(f"output_centres must be finite and non-empty, got {out}")
+        self.output_centres = out
+        if not (math.isfinite(output_width) and output_width > 0.0):
+            raise ValueError(f"output_width must be positive, got {output_width}")
+        self.output_width = float(output_width)
+        self.default_output = float(default_output)
+        self.slip_terms = _names(slip_terms, SLIP_TERMS, len(self.slip_centres), "slip")
+        self.force_terms = _names(force_terms, FORCE_TERMS, len(self.force_centres), "force")
+        self.output_terms = _names(output_terms, OUTPUT_TERMS, len(out), "out")
+        self.n_slip = len(self.slip_centres)
+        self.n_force = len(self.force_centres)
+        self.n_rules = self.n_slip * self.n_force
+        self.n_outputs = len(out)
+        self.centres = np.array(out)
+        # Area of each output set: a triangle of height 1 and base output_width. All equal, so they
+        # cancel in the CoS ratio; kept so the formula reads as the paper's method.
+        self.areas = np.full(self.n_outputs, 0.5 * self.output_width)
+        self._area_centres = self.areas * self.centres
+        shape = (self.n_rules, self.n_outputs)
+        if weights is not None:
+            w = np.array(weights, dtype=float)
+            if w.shape != shape:
+                raise ValueError(f"weights have shape {w.shape}, expected {shape}")
+        elif rng is not None:
+            w = rng.uniform(0.0, 1.0, size=shape)
+        else:
+            w = np.full(shape, float(initial_weight))
+        self.w = np.clip(w, 0.0, 1.0)
+
+    # --- weights --------------------------------------------------------------------------------
+
+    @property
+    def weights(self) -> np.ndarray:
+        """The rule confidence matrix ``w`` (a view: changes write through)."""
+        return self.w
+
+    @weights.setter
+    def weights(self, value: np.ndarray) -> None:
+        value = np.asarray(value, dtype=float)
+        if value.shape != self.w.shape:
+            raise ValueError(f"weights have shape {value.shape}, expected {self.w.shape}")
+        np.clip(value, 0.0, 1.0, out=self.w)
+
+    def copy(self) -> NeurofuzzyNetwork:
+        """An independent network with the same structure and a copy of the weights."""
+        return NeurofuzzyNetwork(
+            self.slip_centres,
+            self.force_centres,
+            self.output_centres,
+            output_width=self.output_width,
+            default_output=self.default_output,
+            weights=self.w,
+            slip_terms=self.slip_terms,
+            force_terms=self.force_terms,
+            output_terms=self.output_terms,
+        )
+
+    # --- evaluation -----------------------------------------------------------------------------
+
+    def slip_memberships(self, slip: float) -> np.ndarray:
+        return memberships(slip, self.slip_centres)
+
+    def force_memberships(self, force: float) -> np.ndarray:
+        return memberships(force, self.force_centres)
+
+    def rule_activations(self, slip: float, force: float) -> np.ndarray:
+        """Firing strength of each rule, shape (n_rules,): product of its slip and force memberships."""
+        ks, ts = _interval(float(slip), self.slip_centres)
+        kf, tf = _interval(float(force), self.force_centres)
+        mu = np.zeros(self.n_rules)
+        i = self.n_force * ks + kf  # at most four rules fire: (ks | ks+1) x (kf | kf+1)
+        nf = self.n_force
+        mu[i] = (1.0 - ts) * (1.0 - tf)
+        mu[i + 1] = (1.0 - ts) * tf
+        mu[i + nf] = ts * (1.0 - tf)
+        mu[i + nf + 1] = ts * tf
+        return mu
+
+    def evaluate(self, slip: float, force: float) -> tuple[np.ndarray, float, float]:
+        """(rule activations mu, output y, CoS denominator); the last two feed :meth:`gradient_at`."""
+        mu = self.rule_activations(slip, force)
+        g = mu @ self.w  # total scaling of each output set
+        den = float(g @ self.areas)
+        if den <= 0.0:
+            return mu, self.default_output, 0.0
+        return mu, float(g @ self._area_centres) / den, den
+
+    def forward(self, slip: float, force: float) -> float:
+        """The motor voltage (V) for ``slip`` (mm/s) and ``force`` (mN): centre of sums."""
+        return self.evaluate(slip, force)[1]
+
+    def gradient_at(self, mu: np.ndarray, y: float, den: float) -> np.ndarray:
+        """dy/dw from :meth:`evaluate`'s results: mu_i A_j (c_j - y) / den, shape (n_rules, n_outputs).
+
+        Where the denominator is 0 the output is the constant default and jumps to c_j as soon as
+        any w_ij of a firing rule becomes positive: there is no derivative, and zeros are returned.
+        """
+        if den <= 0.0:
+            return np.zeros_like(self.w)
+        return np.outer(mu, self.areas * (self.centres - y) / den)
+
+    def gradient(self, slip: float, force: float) -> np.ndarray:
+        """dy/dw, shape (n_rules, n_outputs) (analytic; see :meth:`gradient_at`)."""
+        return self.gradient_at(*self.evaluate(slip, force))
+
+    def rule_label(self, i: int) -> str:
+        s, f = divmod(i, self.n_force)
+        return f"R{i + 1}: if slip is {self.slip_terms[s]} and force is {self.force_terms[f]}"
+
+
+# --- supervised training (seed 001 section 4) -------------------------------------------------------
+
+
+@dataclass
+class TrainResult:
+    """Outcome of :func:`train_supervised`.
+
+    ``mse_history[e]`` is epoch e's criterion value: the mean of (d - y)^2 over the epoch's samples
+    (each taken just before that sample's update, as in on-line back-propagation) divided by
+    ``output_span ** 2``.
+    """
+
+    epochs: int
+    mse_history: list[float] = field(default_factory=list)
+    converged: bool = False
+    stopped: bool = False  # should_stop() asked for it
+
+
+def delta_rule_step(
+    net: NeurofuzzyNetwork,
+    slip: float,
+    force: float,
+    target: float,
+    dw: np.ndarray,
+    lr: float = 0.5,
+    momentum: float = 0.5,
+) -> float:
+    """One on-line delta-rule-with-momentum update (seed 001 section 4); returns the error d - y.
+
+    dw_ij(n) = lr delta_j(n) x_i(n) + m dw_ij(n-1), where x_i = mu_i is the rule unit's output and
+    the local gradient delta_j = (d - y) dy/dg_j = (d - y) A_j (c_j - y) / den, so
+    delta_j x_i = (d - y) dy/dw_ij: gradient descent on (d - y)^2 / 2. ``dw`` (the previous
+    increment) is updated in place; the weights are clipped to [0, 1] afterwards, while dw keeps
+    the computed increment.
+    """
+    mu, y, den = net.evaluate(slip, force)
+    err = target - y
+    dw *= momentum
+    dw += (lr * err) * net.gradient_at(mu, y, den)
+    net.w += dw
+    np.clip(net.w, 0.0, 1.0, out=net.w)
+    return err
+
+
+def train_supervised(
+    net: NeurofuzzyNetwork,
+    inputs: np.ndarray,
+    targets: np.ndarray,
+    lr: float = 0.5,
+    momentum: float = 0.5,
+    stop_mse: float = 0.002,
+    max_epochs: int = 1000,
+    rng: np.random.Generator | None = None,
+    shuffle: bool = True,
+    *,
+    output_span: float = OUTPUT_SPAN,
+    should_stop: Callable[[], bool] | None = None,
+) -> TrainResult:
+    """Train ``net.w`` in place by the on-line delta rule with momentum (seed 001 section 4).
+
+    An epoch is one pass over the samples (in a fresh random order if ``shuffle``), one update per
+    sample. lr = momentum = 0.5 are the paper's.
+
+    Stopping criterion. The OCR reads "the average squared error per epoch reduced to less than
+    0.2%", with a garbled sum over |d_i - y_i|^2, N = 8200. A raw mean squared error in V^2 has no
+    natural "percent", so we read it as relative to the output range: stop when
+    mean((d - y)^2) / output_span^2 < stop_mse, with output_span = 5 - (-1.5) = 6.5 V and
+    stop_mse = 0.002 (an RMS error below ~4.5 % of the range, ~0.29 V).
+
+    Args:
+        inputs: shape (N, 2): slip (mm/s), force (mN).
+        targets: shape (N,): desired voltage (V).
+        rng: source of the shuffling (a fresh unseeded Generator if None and ``shuffle``).
+        should_stop: checked before every epoch; training returns (``stopped=True``) when it
+            answers True, so a background thread can be told to finish.
+    """
+    x = np.asarray(inputs, dtype=float)
+    d = np.asarray(targets, dtype=float)
+    if x.ndim != 2 or x.shape[1] != 2:
+        raise ValueError(f"inputs must have shape (N, 2), got {x.shape}")
+    if d.shape != (x.shape[0],):
+        raise ValueError(f"targets must have shape ({x.shape[0]},), got {d.shape}")
+    if not output_span > 0.0:
+        raise ValueError(f"output_span must be positive, got {output_span}")
+    n = x.shape[0]
+    result = TrainResult(epochs=0)
+    if n == 0:
+        return result
+    if shuffle and rng is None:
+        rng = np.random.default_rng()
+    slips = x[:, 0].tolist()
+    forces = x[:, 1].tolist()
+    wanted = d.tolist()
+    norm = 1.0 / (n * output_span * output_span)
+    dw = np.zeros_like(net.w)
+    for _ in range(max_epochs):
+        if should_stop is not None and should_stop():
+            result.stopped = True
+            break
+        order = rng.permutation(n).tolist() if shuffle and rng is not None else range(n)
+        sse = 0.0
+        for k in order:
+            err = delta_rule_step(net, slips[k], forces[k], wanted[k], dw, lr, momentum)
+            sse += err * err
+        result.epochs += 1
+        result.mse_history.append(sse * norm)
+        if sse * norm < stop_mse:
+            result.converged = True
+            break
+    return result
+
+
+# --- Table 1 rendering ----------------------------------------------------------------------------
+
+
+def _consequents(net: NeurofuzzyNetwork, i: int, threshold: float) -> list[tuple[str, float]]:
+    row = net.w[i]
+    order = sorted((j for j in range(net.n_outputs) if row[j] >= threshold), key=lambda j: -row[j])
+    return [(net.output_terms[j], float(row[j])) for j in order]
+
+
+def rule_table(net: NeurofuzzyNetwork, threshold: float = 0.05) -> list[str]:
+    """One line per rule, Table 1's content: the output terms with confidence >= ``threshold``.
+
+    e.g. ``R18: if slip is L and force is S then voltage is VL (0.80), L (0.20)``; rules are
+    numbered from 1 left-to-right, top-to-bottom (slip rows, force columns) as in the paper.
+    """
+    lines = []
+    for i in range(net.n_rules):
+        cons = _consequents(net, i, threshold)
+        then = ", ".join(f"{name} ({c:.2f})" for name, c in cons) if cons else "nothing"
+        lines.append(f"{net.rule_label(i)} then voltage is {then}")
+    return lines
+
+
+def rule_grid(net: NeurofuzzyNetwork, threshold: float = 0.05) -> str:
+    """Table 1's layout: slip terms down, force terms across, each cell its consequents."""
+    cells = [
+        [
+            " ".join(f"{name} {c:.2f}" for name, c in _consequents(net, s * net.n_force + f, threshold))
+            or "-"
+            for f in range(net.n_force)
+        ]
+        for s in range(net.n_slip)
+    ]
+    head = max(len("slip\\force"), *(len(t) for t in net.slip_terms))
+    widths = [max(len(net.force_terms[f]), *(len(row[f]) for row in cells)) for f in range(net.n_force)]
+    lines = [
+        " | ".join(
+            ["slip\\force".ljust(head)] + [t.ljust(w) for t, w in zip(net.force_terms, widths, strict=True)]
+        )
+    ]
+    lines.append("-+-".join(["-" * head] + ["-" * w for w in widths]))
+    for term, row in zip(net.slip_terms, cells, strict=True):
+        lines.append(" | ".join([term.ljust(head)] + [c.ljust(w) for c, w in zip(row, widths, strict=True)]))
+    return "\n".join(line.rstrip() for line in lines)
+
+
+class NeurofuzzyController(Learner):
+    """The neurofuzzy network as a fixed controller: the supervised baseline of seed 001 (section
+    4, Fig. 9), which acts on what it was trained on and learns nothing on-line."""
+
+    kind = "neurofuzzy"
+    structure = ("slip_centres", "force_centres", "output_centres")
+
+    def __init__(self, net: NeurofuzzyNetwork) -> None:
+        self.asn = net
+
+    def act(self, x: np.ndarray) -> np.ndarray:
+        return np.array([self.asn.forward(float(x[0]), float(x[1]))])
+
+    def learn(self, reinforcement: float, x_next: np.ndarray, failure: bool) -> None:
+        return None
+
+    def end_episode(self) -> None:
+        return None
+
+    def parameters(self) -> dict[str, np.ndarray]:
+        return {"w": self.asn.w}
+
+    def hyperparameters(self) -> dict[str, Any]:
+        net = self.asn
+        return {
+            "slip_centres": net.slip_centres,
+            "force_centres": net.force_centres,
+            "output_centres": net.output_centres,
+            "output_width": net.output_width,
+        }

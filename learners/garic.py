@@ -1,0 +1,326 @@
+"""GARIC (Berenji & Khedkar) as used in seed 001, section 6: the gripper's reinforcement learner.
+
+ASN (actor, 6.1): the neurofuzzy network of Fig. 3 (:class:`learners.fuzzy.NeurofuzzyNetwork`);
+    its rule confidences w are the trainable weights; f(t) is its output voltage.
+SAM (6.2): the applied action f'(t) ~ N(f(t), sigma(t)), sigma(t) = exp(-r_hat(t-1)) (the OCR:
+    "a Gaussian random variable of mean f(t) and standard deviation e^-r(t-1)"), clipped to
+    ``action_limits``. Its output s(t), "used as a learning factor for the ASN", is read as
+    Berenji & Khedkar's normalised perturbation s(t) = (f'(t) - f(t)) / sigma(t) (the OCR of the
+    formula is garbled, but shows f'(t) - f(t) over e^-r(t-1)), computed with the clipped f', the
+    action the rig actually received.
+AEN (critic, 6.3, Fig. 7): inputs x_1..x_3 = slip / 80 mm/s, force / 2500 mN, (voltage + 1.5) / 6.5
+    (the paper: "normalised measurements of the slip rate, the applied force ... and the motor
+    voltage"; the voltage is the action applied before the state was observed, which the learner
+    remembers). The paper indexes i = 1, 2, 3 and j = 1..5, so there is no bias input by default.
+        y_j(t) = sigmoid(sum_i a_ij x_i(t)),   v(t) = sum_i b_i x_i(t) + sum_j c_j y_j(t)
+    Updates (seed 001 section 6.3), every quantity at t-1 evaluated with the weights before the
+    update:
+        a_ij(t) = a_ij(t-1) + beta2 r_hat(t) y_j(t-1) (1 - y_j(t-1)) sgn(c_j(t-1)) x_i(t-1)
+        b_i(t)  = b_i(t-1)  + beta1 r_hat(t) x_i(t-1)
+        c_j(t)  = c_j(t-1)  + beta1 r_hat(t) y_j(t-1)
+    beta1 = 0.68, beta2 = 0.45; sgn(z) = 1 if z > 0 else 0 (the paper's own definition, kept).
+Internal reinforcement, eq. (2), gamma = 0.47:
+        r_hat(t) = 0                            in the start state,
+                   r(t) - v(t-1)                in a failure state,
+                   r(t) + gamma v(t) - v(t-1)   otherwise.
+    (The OCR prints "r(t) - gamma v(t) - v(t-1)"; the minus is an OCR slip for the TD error of
+    Berenji & Khedkar [24], which has +gamma v(t).) v(t-1) and v(t) are both computed with the
+    current weights (Berenji & Khedkar's v[t, t] and v[t, t+1]). The start state is the first
+    transition after construction or ``end_episode``.
+ASN update, eq. (1): w_ij(n) = w_ij(n-1) + eta sum_{k=0..n} m^(n-k) r_hat(k) s(k) dv(k)/dw_ij.
+    We implement its recursive (momentum) form
+        dw(n) = eta r_hat(n) s(n) df(n)/dw + m dw(n-1),   w <- clip(w + dw(n), 0, 1),
+    which equals the discounted sum when each term's gradient is taken at its own step k, with
+    eta = m = 0.75. Reading of dv/dw: Berenji & Khedkar's eq. (29) uses dv/dp = (dv/df)(df/dp)
+    with dv/df estimated by a finite difference of successive v over successive f; that estimate is
+    noisy and unbounded when f barely changes. We use the simpler, well-behaved reading
+    dv/dw ~ s df/dw with r_hat carrying the sign (the REINFORCE-like form: if the perturbation s
+    was followed by a positive internal reinforcement, move f towards f'), and df/dw the ASN's
+    analytic CoS gradient at the step's state. The momentum dw is cleared by ``end_episode``.
+Hybrid (section 7): :func:`overwrite_within` copies SLN weights that lie within 5 % of the ASN's.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from learners.base import Learner
+from learners.base import flush_underflow as _flush_underflow
+from learners.fuzzy import VOLTAGE_MAX, VOLTAGE_MIN, NeurofuzzyNetwork
+
+_BLOCK = 4096
+_FLUSH_EVERY = 128
+_EXP_CAP = 700.0  # math.exp overflows above ~709.78
+
+
+def overwrite_within(asn_weights: np.ndarray, sln_weights: np.ndarray, tolerance: float = 0.05) -> int:
+    """Section 7: ASN weights within ``tolerance`` of the SLN's take the SLN's value; returns how many.
+
+    The paper: "if (w^SLN > 0.95 w^ASN) and (w^SLN < 1.05 w^ASN) then w^ASN <- w^SLN", for every
+    pair of corresponding weights. Taken literally (as here), the band is relative to the ASN
+    weight, so an ASN weight of 0 is never overwritten (nothing is within 5 % of 0) and neither is
+    a negative one (the band is empty). Rule confidences are in [0, 1], so only the 0 case arises.
+    ``asn_weights`` is changed in place.
+    """
+    if not tolerance >= 0.0:
+        raise ValueError(f"tolerance must be >= 0, got {tolerance}")
+    sln = np.asarray(sln_weights, dtype=float)
+    if sln.shape != asn_weights.shape:
+        raise ValueError(f"SLN weights have shape {sln.shape}, ASN weights {asn_weights.shape}")
+    mask = (sln > (1.0 - tolerance) * asn_weights) & (sln < (1.0 + tolerance) * asn_weights)
+    np.copyto(asn_weights, sln, where=mask)
+    return int(np.count_nonzero(mask))
+
+
+def _sgn(z: np.ndarray) -> np.ndarray:
+    """The paper's signum: 1 where z > 0, else 0 (seed 001 section 6.3)."""
+    return (z > 0.0).astype(float)
+
+
+class GARIC(Learner):
+    """Seed 001's GARIC: neurofuzzy ASN, sigmoid-hidden-layer AEN, Gaussian SAM.
+
+    Observations are 1-d arrays whose first two entries are slip (mm/s) and force (mN); the action
+    is ``np.array([voltage])``.
+
+    Args:
+        asn: the Action Selection Network; its ``w`` is learned in place.
+        rng: source of the SAM's Gaussian noise and of the AEN's initial weights.
+        eta, momentum: eq. (1)'s learning and momentum constants (0.75, 0.75).
+        beta1, beta2: the AEN's learning rates (0.68, 0.45).
+        gamma: eq. (2)'s discount rate (0.47).
+        action_limits: the SAM's f' is clipped to this range (the gripper's -1.5..+5 V), so that
+            exploration stays inside the actuator range; hard limits stay with the rig's supervisor.
+        sigma_min, sigma_max: bounds on the SAM's sigma (0 and inf are the paper).
+        slip_scale, force_scale: the AEN divides slip and force by these (the sensor ranges).
+        n_hidden: AEN hidden units (5).
+        aen_bias: add a constant input x_0 = 1 to the AEN (the paper has none).
+        aen_init: the AEN's weights start uniform in [-aen_init, aen_init].
+        initial_voltage: the voltage input of the AEN before any action (and after end_episode).
+    """
+
+    kind = "garic"
+    version = 1
+    structure = ("slip_centres", "force_centres", "output_centres")
+
+    def __init__(
+        self,
+        asn: NeurofuzzyNetwork,
+        rng: np.random.Generator,
+        *,
+        eta: float = 0.75,
+        momentum: float = 0.75,
+        beta1: float = 0.68,
+        beta2: float = 0.45,
+        gamma: float = 0.47,
+        action_limits: tuple[float, float] = (VOLTAGE_MIN, VOLTAGE_MAX),
+        sigma_min: float = 0.0,
+        sigma_max: float = math.inf,
+        slip_scale: float = 80.0,
+        force_scale: float = 2500.0,
+        n_hidden: int = 5,
+        aen_bias: bool = False,
+        aen_init: float = 0.1,
+        initial_voltage: float = 0.0,
+    ) -> None:
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+        if not 0.0 <= momentum < 1.0:
+            raise ValueError(f"momentum must be in [0, 1), got {momentum}")
+        lo, hi = (float(v) for v in action_limits)
+        if not lo < hi:
+            raise ValueError(f"action_limits must be (low, high) with low < high, got {action_limits}")
+        if not 0.0 <= sigma_min <= sigma_max:
+            raise ValueError(f"need 0 <= sigma_min <= sigma_max, got {sigma_min}, {sigma_max}")
+        if slip_scale <= 0.0 or force_scale <= 0.0:
+            raise ValueError("slip_scale and force_scale must be positive")
+        if n_hidden < 1:
+            raise ValueError(f"n_hidden must be >= 1, got {n_hidden}")
+        self.asn = asn
+        self.rng = rng
+        self.eta = float(eta)
+        self.momentum = float(momentum)
+        self.beta1 = float(beta1)
+        self.beta2 = float(beta2)
+        self.gamma = float(gamma)
+        self.action_limits = (lo, hi)
+        self.sigma_min = float(sigma_min)
+        self.sigma_max = float(sigma_max)
+        self.slip_scale = float(slip_scale)
+        self.force_scale = float(force_scale)
+        self.voltage_offset = -VOLTAGE_MIN  # x_3 = (v + 1.5) / 6.5
+        self.voltage_scale = VOLTAGE_MAX - VOLTAGE_MIN
+        self.n_hidden = int(n_hidden)
+        self.aen_bias = bool(aen_bias)
+        self.aen_init = float(aen_init)
+        self.initial_voltage = float(initial_voltage)
+        n_in = 4 if self.aen_bias else 3
+        k = self.aen_init
+        self.a = rng.uniform(-k, k, size=(n_in, self.n_hidden))  # input -> hidden
+        self.b = rng.uniform(-k, k, size=n_in)  # input -> output
+        self.c = rng.uniform(-k, k, size=self.n_hidden)  # hidden -> output
+        self.dw = np.zeros_like(asn.w)  # eq. (1)'s momentum term dw(n-1)
+        self.updates = 0
+        self._noise: list[float] = []
+        self._noise_i = _BLOCK
+        self._last_voltage = self.initial_voltage
+        self._r_hat = 0.0  # r_hat(t-1), sets the next sigma
+        self._r_hat_shown = 0.0  # the latest r_hat, for stats()
+        self._start = True  # the next transition is from the start state
+        self._pending = False
+        self._z = np.zeros(n_in)  # AEN input x(t-1)
+        self._y = np.zeros(self.n_hidden)  # AEN hidden y(t-1)
+        self._v = 0.0  # v(t-1)
+        self._mu = np.zeros(asn.n_rules)  # ASN state at t-1, for df/dw
+        self._f = 0.0
+        self._den = 0.0
+        self._s = 0.0
+        self._sigma = 1.0
+        self._action = self.initial_voltage
+
+    # --- pieces -----------------------------------------------------------------------------------
+
+    def _gauss(self) -> float:
+        if self._noise_i >= _BLOCK:
+            self._noise = self.rng.standard_normal(_BLOCK).tolist()
+            self._noise_i = 0
+        g = self._noise[self._noise_i]
+        self._noise_i += 1
+        return g
+
+    def aen_inputs(self, slip: float, force: float, voltage: float) -> np.ndarray:
+        """The AEN's normalised inputs x_1..x_3 (after x_0 = 1 if ``aen_bias``)."""
+        x = [
+            slip / self.slip_scale,
+            force / self.force_scale,
+            (voltage + self.voltage_offset) / self.voltage_scale,
+        ]
+        return np.array([1.0, *x] if self.aen_bias else x)
+
+    def aen(self, z: np.ndarray) -> tuple[np.ndarray, float]:
+        """(hidden outputs y, prediction v) of the AEN for inputs z (Fig. 7)."""
+        y = 1.0 / (1.0 + np.exp(-(z @ self.a)))
+        return y, float(self.b @ z + self.c @ y)
+
+    def sigma_for(self, r_hat: float) -> float:
+        """The SAM's standard deviation exp(-r_hat), within [sigma_min, sigma_max]."""
+        sigma = math.exp(min(-r_hat, _EXP_CAP))
+        return min(max(sigma, self.sigma_min), self.sigma_max)
+
+    def internal_reinforcement(self, r: float, v_prev: float, v_next: float, failure: bool) -> float:
+        """Eq. (2) for a transition that is not from the start state."""
+        if failure:
+            return r - v_prev
+        return r + self.gamma * v_next - v_prev
+
+    # --- Learner ------------------------------------------------------------------------------------
+
+    def act(self, x: np.ndarray) -> np.ndarray:
+        slip = float(x[0])
+        force = float(x[1])
+        z = self.aen_inputs(slip, force, self._last_voltage)
+        self._y, self._v = self.aen(z)
+        self._z = z
+        mu, f, den = self.asn.evaluate(slip, force)
+        sigma = self.sigma_for(self._r_hat)
+        lo, hi = self.action_limits
+        applied = min(max(f + sigma * self._gauss(), lo), hi)
+        self._s = (applied - f) / sigma if sigma > 0.0 else 0.0
+        self._mu, self._f, self._den, self._sigma = mu, f, den, sigma
+        self._action = applied
+        self._last_voltage = applied
+        self._pending = True
+        return np.array([applied])
+
+    def learn(self, reinforcement: float, x_next: np.ndarray, failure: bool) -> None:
+        if not self._pending:
+            return
+        self._pending = False
+        if self._start:
+            r_hat = 0.0  # eq. (2), start state
+            self._start = False
+        else:
+            v_next = 0.0
+            if not failure:
+                z_next = self.aen_inputs(float(x_next[0]), float(x_next[1]), self._last_voltage)
+                v_next = self.aen(z_next)[1]
+            r_hat = self.internal_reinforcement(float(reinforcement), self._v, v_next, failure)
+        if r_hat != 0.0:
+            y = self._y
+            z = self._z
+            # AEN, section 6.3; all increments from the t-1 values (c before its own update).
+            self.a += (self.beta2 * r_hat) * np.outer(z, y * (1.0 - y) * _sgn(self.c))
+            self.b += (self.beta1 * r_hat) * z
+            self.c += (self.beta1 * r_hat) * y
+        # ASN, eq. (1) in momentum form: dw(n) = eta r_hat s df/dw + m dw(n-1).
+        self.dw *= self.momentum
+        step = self.eta * r_hat * self._s
+        if step != 0.0:
+            self.dw += step * self.asn.gradient_at(self._mu, self._f, self._den)
+        w = self.asn.w
+        w += self.dw
+        np.clip(w, 0.0, 1.0, out=w)
+        self.updates += 1
+        if self.updates % _FLUSH_EVERY == 0:
+            _flush_underflow(self.dw)
+        self._r_hat_shown = r_hat
+        if failure:
+            self.end_episode()  # the next episode starts from the start state: sigma = exp(0)
+        else:
+            self._r_hat = r_hat  # r_hat(t-1) for the next action's sigma
+
+    def end_episode(self) -> None:
+        self.dw[:] = 0.0
+        self._pending = False
+        self._start = True
+        self._r_hat = 0.0
+        self._last_voltage = self.initial_voltage
+
+    def overwrite_from(self, sln_weights: np.ndarray, tolerance: float = 0.05) -> int:
+        """Section 7's hybrid step on this learner's ASN (call it from the thread running the learner)."""
+        return overwrite_within(self.asn.w, sln_weights, tolerance)
+
+    def parameters(self) -> dict[str, np.ndarray]:
+        return {"w": self.asn.w, "a": self.a, "b": self.b, "c": self.c}
+
+    def hyperparameters(self) -> dict[str, Any]:
+        return {
+            "slip_centres": self.asn.slip_centres,
+            "force_centres": self.asn.force_centres,
+            "output_centres": self.asn.output_centres,
+            "output_width": self.asn.output_width,
+            "default_output": self.asn.default_output,
+            "n_hidden": self.n_hidden,
+            "aen_bias": self.aen_bias,
+            "eta": self.eta,
+            "momentum": self.momentum,
+            "beta1": self.beta1,
+            "beta2": self.beta2,
+            "gamma": self.gamma,
+            "action_limits": self.action_limits,
+            "sigma_min": self.sigma_min,
+            "sigma_max": self.sigma_max,
+            "slip_scale": self.slip_scale,
+            "force_scale": self.force_scale,
+            "aen_init": self.aen_init,
+            "initial_voltage": self.initial_voltage,
+        }
+
+    def stats(self) -> dict[str, float]:
+        return {
+            "sigma": self._sigma,
+            "r_hat": self._r_hat_shown,
+            "v": self._v,
+            "f": self._f,
+            "action": self._action,
+            "updates": float(self.updates),
+        }
+
+    def _extra_state(self) -> dict[str, Any]:
+        return {"updates": self.updates}
+
+    def _load_extra_state(self, extra: dict[str, Any]) -> None:
+        self.updates = int(extra.get("updates", 0))

@@ -1,0 +1,208 @@
+"""The supervised/RL hybrid of seed 001 (section 7, Fig. 8): GARIC plus a background SLN.
+
+"An extra component, the Supervised Learning Network (SLN), is added to the GARIC architecture...
+It is trained by (supervised) back-propagation, initially using the dataset collected as described
+in Section 4. However, as and when RL discovers a 'good' action, this is added to the training set
+for background supervised learning. Specifically, when t_ok reaches 3 s, it is assumed that
+gripping is successful; input-output data recorded over this interval are then concatenated onto
+the labeled training set." When a retraining finishes, "any ASN weight which is within 5 % of the
+corresponding SLN weight is overwritten by the latter value".
+
+Retraining runs in a separate process (a Python thread would share the interpreter lock with the
+17 ms loop and could delay it by a whole switch interval). In real time its result is applied at
+the first tick after it is ready; with ``deterministic=True`` (lockstep) it is applied exactly
+``apply_after_steps`` steps after it was started, waiting for it if need be, so that a lockstep
+run is reproducible.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from concurrent.futures import Future, ProcessPoolExecutor
+from typing import Any
+
+import numpy as np
+
+from learners.fuzzy import NeurofuzzyNetwork, train_supervised
+from learners.garic import GARIC, overwrite_within
+
+
+def retrain(
+    weights: np.ndarray,
+    structure: dict[str, Any],
+    inputs: np.ndarray,
+    targets: np.ndarray,
+    lr: float,
+    momentum: float,
+    max_epochs: int,
+    seed: int,
+) -> tuple[np.ndarray, int, float]:
+    """Train an SLN copy from ``weights`` on (inputs, targets); runs in the worker process.
+
+    Returns:
+        (new weights, epochs run, final criterion value).
+    """
+    net = NeurofuzzyNetwork(
+        structure["slip_centres"],
+        structure["force_centres"],
+        structure["output_centres"],
+        output_width=structure["output_width"],
+        weights=weights,
+    )
+    result = train_supervised(
+        net, inputs, targets, lr=lr, momentum=momentum, max_epochs=max_epochs, rng=np.random.default_rng(seed)
+    )
+    return net.w.copy(), result.epochs, result.mse_history[-1] if result.mse_history else float("nan")
+
+
+class Hybrid(GARIC):
+    """GARIC whose ASN is refreshed from an SLN trained in the background (seed 001 section 7).
+
+    Args:
+        asn: the neurofuzzy network acted with (seeded with the supervised rules in the paper).
+        rng: search noise of the SAM and the order of retraining samples.
+        dataset: the labelled (inputs (N, 2), targets (N,)) the SLN starts from.
+        keep_ok_s: an OK spell this long makes its samples training data (3 s in the paper).
+        tolerance: the overwrite rule's band (0.05 in the paper).
+        lr, retrain_momentum, max_epochs: back-propagation settings of a retraining (0.5, 0.5).
+        deterministic: apply each retraining exactly ``apply_after_steps`` steps after it started.
+        apply_after_steps: see ``deterministic`` (the paper's retraining took 5-10 s: ~450 ticks).
+        **garic: GARIC's own hyper-parameters.
+    """
+
+    kind = "hybrid"
+
+    def __init__(
+        self,
+        asn: NeurofuzzyNetwork,
+        rng: np.random.Generator,
+        *,
+        dataset: tuple[np.ndarray, np.ndarray],
+        keep_ok_s: float = 3.0,
+        tolerance: float = 0.05,
+        lr: float = 0.5,
+        retrain_momentum: float = 0.5,
+        max_epochs: int = 50,
+        deterministic: bool = False,
+        apply_after_steps: int = 450,
+        **garic: Any,
+    ) -> None:
+        super().__init__(asn, rng, **garic)
+        inputs, targets = dataset
+        self._inputs: list[np.ndarray] = [np.asarray(inputs, dtype=float).reshape(-1, 2)]
+        self._targets: list[np.ndarray] = [np.asarray(targets, dtype=float).reshape(-1)]
+        self.keep_ok_s = float(keep_ok_s)
+        self.tolerance = float(tolerance)
+        self.lr = float(lr)
+        self.retrain_momentum = float(retrain_momentum)
+        self.max_epochs = int(max_epochs)
+        self.deterministic = bool(deterministic)
+        self.apply_after_steps = int(apply_after_steps)
+        self.sln_w = asn.w.copy()
+        self._ok_samples: list[tuple[float, float, float]] = []
+        self._ok_time = 0.0
+        self._kept_this_spell = False
+        self._pool: ProcessPoolExecutor | None = None
+        self._future: Future[tuple[np.ndarray, int, float]] | None = None
+        self._started_step = 0
+        self.steps = 0
+        self.retrainings = 0
+        self.overwritten = 0
+        self.samples_added = 0
+        self.events: list[dict[str, Any]] = []
+
+    # -- what the task tells the hybrid ----------------------------------------------------------
+    def observe(self, mdp_state: str, time_in_state_s: float) -> None:
+        """The MDP state after the last action and how long it has lasted (from the task)."""
+        if mdp_state != "ok":
+            self._ok_samples.clear()
+            self._kept_this_spell = False
+            return
+        self._ok_time = time_in_state_s
+        if not self._kept_this_spell and time_in_state_s >= self.keep_ok_s and self._ok_samples:
+            # "when t_ok reaches 3 s ... data recorded over this interval are concatenated"
+            data = np.array(self._ok_samples)
+            self._inputs.append(data[:, :2])
+            self._targets.append(data[:, 2])
+            self.samples_added += len(data)
+            self._kept_this_spell = True
+            self._ok_samples.clear()
+            self._start_retraining()
+
+    # -- the learner contract --------------------------------------------------------------------
+    def act(self, x: np.ndarray) -> np.ndarray:
+        action = super().act(x)
+        self._ok_samples.append((float(x[0]), float(x[1]), float(action[0])))
+        return action
+
+    def learn(self, reinforcement: float, x_next: np.ndarray, failure: bool) -> None:
+        super().learn(reinforcement, x_next, failure)
+        self.steps += 1
+        self._collect()
+
+    def _start_retraining(self) -> None:
+        if self._future is not None:
+            return  # one at a time; the new samples wait for the next spell
+        if self._pool is None:
+            # spawn: a fresh interpreter, never a fork of a process that runs a real-time loop
+            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+        inputs = np.concatenate(self._inputs)
+        targets = np.concatenate(self._targets)
+        net = self.asn
+        structure = {
+            "slip_centres": net.slip_centres,
+            "force_centres": net.force_centres,
+            "output_centres": net.output_centres,
+            "output_width": net.output_width,
+        }
+        seed = int(self.rng.integers(2**31))
+        self._future = self._pool.submit(
+            retrain,
+            self.sln_w.copy(),
+            structure,
+            inputs,
+            targets,
+            self.lr,
+            self.retrain_momentum,
+            self.max_epochs,
+            seed,
+        )
+        self._started_step = self.steps
+
+    def _collect(self) -> None:
+        future = self._future
+        if future is None:
+            return
+        if self.deterministic:
+            if self.steps - self._started_step < self.apply_after_steps:
+                return
+            result = future.result()  # lockstep: wait, so the same seed gives the same run
+        elif future.done():
+            result = future.result()
+        else:
+            return
+        self._future = None
+        self.sln_w, epochs, criterion = result
+        count = overwrite_within(self.asn.w, self.sln_w, self.tolerance)
+        self.retrainings += 1
+        self.overwritten += count
+        self.events.append({"step": self.steps, "epochs": epochs, "criterion": criterion, "overwritten": count})
+
+    def close(self) -> None:
+        """Stop the background process (idempotent)."""
+        if self._pool is not None:
+            if self._future is not None:
+                self._future.cancel()
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+            self._future = None
+
+    def parameters(self) -> dict[str, np.ndarray]:
+        return super().parameters() | {"sln_w": self.sln_w}
+
+    def stats(self) -> dict[str, float]:
+        return super().stats() | {
+            "retrainings": float(self.retrainings),
+            "overwritten": float(self.overwritten),
+            "samples_added": float(self.samples_added),
+        }
