@@ -12,10 +12,11 @@ the 0-40 g of extra mass):
   stalls against the can. ``stall_force_mN_per_V = 500`` makes full voltage stall at 2500 mN (the force
   sensor's full scale), 3.9 V at 1950 mN (just below the crush force) and 3 V at 1500 mN.
 * The contact must be soft enough for a 17 ms loop to control: with 4 N/mm and the motor's 50 ms
-  inertia the fingers slam into the can and overshoot by thousands of mN before the first sample
-  after contact (the drive is self-locking, so an overshoot stays). 0.5 N/mm for both contacts in
-  series (rubber pads, the strain-gauged finger flexure, the thin can wall) gives a well-damped
-  approach (overshoot a few %) and a squeeze of 3 mm at 1500 mN that the gap sensor can see.
+  inertia the fingers slam into the can, and any closing voltage from 1.5 V up lands above the
+  2000 mN crush force within a tick or two (the drive is self-locking, so an overshoot stays).
+  0.5 N/mm for both contacts in series (rubber pads, the strain-gauged finger flexure, the thin can
+  wall) gives a well-damped approach (4 % overshoot at a constant voltage) and a squeeze of 3 mm at
+  1500 mN that the gap sensor can see.
 * Slip of rubber pads on a can is rate-strengthening: without ``mu_per_mm_s`` any excess load would
   accelerate a 30 g can at metres per second squared, far past the slip sensor's 80 mm/s range in a
   tick, and no 17 ms controller could ever catch a slip (the paper's figures show caught slips).
@@ -81,10 +82,15 @@ class GripperPhysics:
     """Gravity, m/s^2 (a mass of m g weighs m * g_m_s2 mN)."""
     contact_length_mm: float = field(default=40.0, metadata=field_range(0.1, 1000.0))
     """Length of the finger pads along the can, mm: a can that slides this far (either way) from
-    where it was put between the fingers leaves the pads and is dropped."""
+    where it was put between the fingers leaves the pads and is dropped. Slips add up: nobody
+    re-centres a can on the pads except by putting a dropped one back."""
     roller_reach_mm: float = field(default=2.0, metadata=field_range(0.0, 100.0))
     """The slip sensor's spring-mounted roller protrudes this far: it follows the can while the gap
     is at most the can width plus this, mm."""
+
+    def validate(self) -> None:
+        if self.mu_kinetic > self.mu_static:
+            raise ValueError(("mu_kinetic", f"must not exceed mu_static ({self.mu_static!r})"))
 
 
 @dataclass(frozen=True)
@@ -130,7 +136,7 @@ class DisturbanceConfig:
     """
 
     script: Literal["paper", "none"] = "paper"
-    seed: int | None = None
+    seed: int | None = field(default=None, metadata=field_range(0))
     """Seed of the "paper" pattern; None follows the backend's seed. Pin it to replay the same
     experimenter under different sensor noise (what the paper's experimenter tried to do by hand)."""
     mass_changes: tuple[tuple[float, float], ...] = ()
@@ -204,7 +210,7 @@ class GripperSimConfig:
     initial: GripperInitial = field(default_factory=GripperInitial)
     faults: tuple[FaultConfig, ...] = ()
     substep_s: float = field(default=0.001, metadata=field_range(1e-5, 0.017))
-    """Longest integration sub-step, s. The stiffest dynamics are the contact (about 14 rad/s with the
+    """Longest integration sub-step, s. The stiffest dynamics are the contact (about 13 rad/s with the
     defaults) and a slipping can under the pads' rate-strengthening friction (time constant down to
     ~6 ms, integrated implicitly); 1 ms resolves contact and drop events to 1 ms, costs ~17 steps
     per 17 ms tick, and changes results by < 1 % against 0.1 ms."""

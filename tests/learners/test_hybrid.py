@@ -1,0 +1,84 @@
+"""The hybrid of seed 001 section 7: OK spells become training data, the SLN retrains in another
+process, and the 5 % rule copies its weights into the ASN."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from learners.fuzzy import NeurofuzzyNetwork
+from learners.hybrid import Hybrid, retrain
+
+
+def make(deterministic: bool = True, apply_after: int = 5) -> Hybrid:
+    rng = np.random.default_rng(0)
+    net = NeurofuzzyNetwork(rng=np.random.default_rng(1))
+    inputs = np.column_stack([np.zeros(200), np.linspace(0, 2000, 200)])
+    targets = np.linspace(3.0, 0.0, 200)
+    return Hybrid(
+        net, rng, dataset=(inputs, targets), keep_ok_s=0.1, max_epochs=3,
+        deterministic=deterministic, apply_after_steps=apply_after,
+    )  # fmt: skip
+
+
+def test_ok_spell_of_keep_ok_s_joins_the_set_and_retraining_overwrites_within_5_percent() -> None:
+    h = make()
+    try:
+        x = np.array([0.0, 1000.0])
+        for k in range(6):  # the 6th tick of 17 ms in OK reaches keep_ok_s = 0.1 s
+            h.act(x)
+            h.learn(1.0, x, False)
+            h.observe("ok", (k + 1) * 0.017)
+        assert h.samples_added > 0 and h._future is not None
+        sln_before = h.sln_w.copy()
+        for _ in range(4):
+            h.act(x)
+            h.learn(1.0, x, False)
+        assert h.retrainings == 0  # deterministic: applied exactly apply_after_steps after the start
+        h.act(x)
+        h.learn(1.0, x, False)
+        assert h.retrainings == 1
+        assert not np.array_equal(h.sln_w, sln_before)  # the SLN was trained on the new set
+        assert h.overwritten == h.events[0]["overwritten"]
+        assert int(np.sum(h.asn.w == h.sln_w)) >= h.overwritten  # the overwritten ones are equal now
+    finally:
+        h.close()
+    assert h._pool is None
+
+
+def test_leaving_ok_before_keep_ok_s_adds_nothing() -> None:
+    h = make()
+    try:
+        x = np.array([0.0, 1000.0])
+        for k in range(3):
+            h.act(x)
+            h.learn(1.0, x, False)
+            h.observe("ok", (k + 1) * 0.017)
+        h.observe("slipping", 0.0)
+        for k in range(3):
+            h.act(x)
+            h.learn(1.0, x, False)
+            h.observe("ok", (k + 1) * 0.017)
+        assert h.samples_added == 0 and h._future is None
+    finally:
+        h.close()
+
+
+def test_retrain_runs_in_another_process() -> None:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    net = NeurofuzzyNetwork(rng=np.random.default_rng(2))
+    structure = {
+        "slip_centres": net.slip_centres, "force_centres": net.force_centres,
+        "output_centres": net.output_centres, "output_width": net.output_width,
+    }  # fmt: skip
+    inputs = np.column_stack([np.zeros(50), np.linspace(0, 2000, 50)])
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        pid = pool.submit(os.getpid).result(timeout=60)
+        w, epochs, criterion = pool.submit(
+            retrain, net.w.copy(), structure, inputs, np.full(50, 1.5), 0.5, 0.5, 2, 0
+        ).result(timeout=60)
+    assert pid != os.getpid()
+    assert 1 <= epochs <= 2 and np.isfinite(criterion) and w.shape == net.w.shape
