@@ -186,7 +186,9 @@ class Hybrid(GARIC):
         count = overwrite_within(self.asn.w, self.sln_w, self.tolerance)
         self.retrainings += 1
         self.overwritten += count
-        self.events.append({"step": self.steps, "epochs": epochs, "criterion": criterion, "overwritten": count})
+        self.events.append(
+            {"step": self.steps, "epochs": epochs, "criterion": criterion, "overwritten": count}
+        )
 
     def close(self) -> None:
         """Stop the background process (idempotent)."""
