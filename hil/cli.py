@@ -96,6 +96,17 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--summary", type=Path, metavar="PATH", help="write the run summary JSON here")
     run.add_argument("--quiet", action="store_true", help="no progress line")
 
+    teach = sub.add_parser(
+        "teach", help="record the scripted teacher's dataset and train the rules (seed 001)"
+    )
+    teach.add_argument("config", type=Path, help="a gripper rig config, e.g. deploy/gripper-sim.toml")
+    teach.add_argument(
+        "--out", type=Path, required=True, metavar="DIR", help="writes dataset.npz and rules.npz"
+    )
+    teach.add_argument("--seed", type=int, default=0)
+    teach.add_argument("--trials", type=_positive_int, default=15, help="good trials to keep (default 15)")
+    teach.add_argument("--max-epochs", type=_positive_int, default=60, help="back-propagation epochs at most")
+
     rules = sub.add_parser("rules", help="print a neurofuzzy rule base as seed 001's Table 1")
     rules.add_argument("checkpoint", type=Path, help="a checkpoint file, or a directory (its newest)")
     rules.add_argument("--threshold", type=float, default=0.05, help="hide confidences below this")
@@ -134,6 +145,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_run(args)
         if args.command == "rules":
             return cmd_rules(args)
+        if args.command == "teach":
+            return cmd_teach(args)
         if args.command == "experiment" and args.experiment == "beam-learning":
             from hil.experiments.beam_learning import cmd_beam_learning
 
@@ -207,6 +220,34 @@ def cmd_run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     return EXIT_OK if summary["fault"] is None else EXIT_ERROR
+
+
+def cmd_teach(args: argparse.Namespace) -> int:
+    """Record the teacher's labelled dataset and train the supervised rules on it."""
+    import numpy as np
+
+    from hil.config import load_config
+    from hil.experiments.gripper_sensor_failure import supervised_rules
+    from learners.fuzzy import rule_table
+
+    config = load_config(args.config)
+    if config.rig.kind != "gripper":
+        raise ConfigError(args.config, "rig.kind", "hil teach needs a gripper rig")
+    out = supervised_rules(config, args.seed, max_epochs=args.max_epochs, trials=args.trials)
+    args.out.mkdir(parents=True, exist_ok=True)
+    out["dataset"].save(args.out / "dataset.npz")
+    np.savez(args.out / "rules.npz", w=out["net"].w)
+    train = out["train"]
+    print(
+        f"hil: {len(out['dataset'].targets)} samples from {out['dataset'].trials_kept} good trials "
+        f"(of {out['dataset'].trials_run}); back-propagation {train.epochs} epochs, criterion "
+        f"{train.mse_history[-1]:.4f} ({'met' if train.converged else 'not met'}); "
+        f"wrote {args.out / 'dataset.npz'} and {args.out / 'rules.npz'}",
+        file=sys.stderr,
+    )
+    for line in rule_table(out["net"]):
+        print(line)
+    return EXIT_OK
 
 
 def cmd_rules(args: argparse.Namespace) -> int:

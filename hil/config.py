@@ -195,6 +195,11 @@ class GripperTaskConfig:
     beta: float = field(default=0.12, metadata=field_range(0.0, 1.0))
     """Transition probability into an undesired state (seed 001: 0.12)."""
     rewards: GripperRewards = field(default_factory=GripperRewards)
+    reward_scale: float = field(default=0.02, metadata=field_range(0.0, 1e6, lo_open=True))
+    """Every reward is multiplied by this. 1 is the figure's own numbers; but GARIC's eq. (1) step
+    is eta r_hat s df/dw on confidences in [0, 1], and rewards of tens saturate the rule base within
+    a second (measured: drops then grow from interaction to interaction). 0.02 maps the largest
+    (the drop, -50) to -1, the scale of Berenji and Khedkar's failure signal."""
     action_gain_V: float = field(default=1.0, metadata=field_range(0.0, 100.0))
     """command = action_offset_V + action_gain_V * action (GARIC's action is already in volts)."""
     action_offset_V: float = field(default=0.0, metadata=field_range(-100.0, 100.0))

@@ -58,6 +58,11 @@ class GripperPhysics:
     )
     """Grip force at which the drive stalls, per volt, mN/V. ``inf`` makes the drive an ideal speed
     source (the force then keeps growing while a positive voltage is applied)."""
+    self_locking: bool = True
+    """A self-locking gear (worm drive) holds the gap at 0 V. With ``false`` the drive is
+    back-drivable: the can's elastic squeeze pushes the fingers open until the force falls to the
+    stall force of the applied voltage, so holding a grip takes a steady voltage (the paper's
+    "effective force is applied to the object using a moderate motor voltage")."""
     gap_max_mm: float = field(default=90.0, metadata=field_range(1.0, 1000.0))
     """Finger gap fully open, mm (end stop, inelastic). Fully closed is a gap of 0."""
     can_diameter_mm: float = field(default=66.0, metadata=field_range(1.0, 1000.0))

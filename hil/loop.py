@@ -33,6 +33,11 @@ class LoopStats:
     lateness: Histogram = field(default_factory=Histogram)
     compute: Histogram = field(default_factory=Histogram)
     stages: dict[str, Histogram] = field(default_factory=lambda: {s: Histogram() for s in STAGES})
+    # The same, over the ticks during which background work (the hybrid's retraining) ran:
+    busy_ticks: int = 0
+    busy_overruns: int = 0
+    busy_lateness: Histogram = field(default_factory=Histogram)
+    busy_compute: Histogram = field(default_factory=Histogram)
 
     def to_dict(self) -> dict[str, object]:
         return {
@@ -43,6 +48,12 @@ class LoopStats:
             "stages_us": {k: h.summary() for k, h in self.stages.items() if h.count},
             "overruns": self.overruns,
             "overrun_ticks": self.overrun_ticks,
+            "during_background_work": {
+                "ticks": self.busy_ticks,
+                "lateness_us": self.busy_lateness.summary(),
+                "compute_us": self.busy_compute.summary(),
+                "overruns": self.busy_overruns,
+            },
         }
 
 
@@ -58,11 +69,12 @@ class FixedRateLoop:
         clock: real (:class:`~hil.clock.MonotonicClock`) or virtual time.
     """
 
-    def __init__(self, period_s: float, clock: Clock) -> None:
+    def __init__(self, period_s: float, clock: Clock, busy: Callable[[], bool] | None = None) -> None:
         if not period_s > 0:
             raise ValueError(f"period_s must be > 0, got {period_s}")
         self.period_s = period_s
         self.clock = clock
+        self.busy = busy  # True while background work runs: its ticks are also counted apart
         self.stats = LoopStats(period_s)
         self._stop = False
 
@@ -87,12 +99,19 @@ class FixedRateLoop:
         while not self._stop:
             deadline = start + k * period
             clock.sleep_until(deadline)
-            lateness.record((clock.now() - deadline) * 1e6)
+            late_us = (clock.now() - deadline) * 1e6
+            lateness.record(late_us)
+            busy = self.busy is not None and self.busy()
             c0 = perf()
             keep_going = tick(k, deadline)
-            compute.record((perf() - c0) * 1e6)
+            compute_us = (perf() - c0) * 1e6
+            compute.record(compute_us)
             stats.ticks += 1
             k += 1
+            if busy:
+                stats.busy_ticks += 1
+                stats.busy_lateness.record(late_us)
+                stats.busy_compute.record(compute_us)
             if not keep_going:
                 break
             behind = clock.now() - (start + k * period)
@@ -101,4 +120,6 @@ class FixedRateLoop:
                 missed = math.floor(behind / period) + 1
                 stats.overruns += missed
                 stats.overrun_ticks += 1
+                if busy:
+                    stats.busy_overruns += missed
                 k += missed

@@ -128,7 +128,9 @@ class Session:
         self.rig = rig
         self.clock = clock
         self.options = options
-        self.loop = FixedRateLoop(rig.config.rig.period_s, clock)
+        self.loop = FixedRateLoop(
+            rig.config.rig.period_s, clock, busy=getattr(rig.learner, "background_busy", None)
+        )
         self.progress = Progress()
         self.session_failures = 0
         self.session_ticks = 0

@@ -37,15 +37,18 @@ class TeacherPolicy:
     slip_mm_s: float = 1.0
     big_slip_mm_s: float = 10.0
     reaction_ticks: int = 4  # ~70 ms: a practised operator watching the readouts
+    hold_at_zero: bool = True
+    """Hold with the 0 V key (a self-locking drive keeps its grip); False: keep the voltage that
+    holds (a back-drivable drive needs it) and trim it with the fine keys."""
 
 
 class KeyboardTeacher(Learner):
     """A scripted operator on the coarse and fine voltage keys (never learns).
 
-    The key pressed: 2.7 V to close onto the object and squeeze up to the hold band (and when it
-    slips), 3.9 V for a big slip, 0 V to hold (the drive is self-locking), and -0.1 V steps to ease
-    off above the band. The operator learns to keep off 5 V: with the reaction delay it crushes
-    the can.
+    The keys pressed: 2.7 V to close onto the object, +0.1 V steps below the hold band and while it
+    slips (from at least 2.7 V), 3.9 V for a big slip, -0.1 V steps above the band, and inside it
+    either 0 V (a self-locking drive holds the grip) or nothing (a back-drivable drive needs the
+    voltage that holds). The operator keeps off 5 V: with the reaction delay it crushes the can.
     """
 
     kind = "teacher"
@@ -59,15 +62,20 @@ class KeyboardTeacher(Learner):
         p = self.policy
         self._seen.append((float(x[0]), float(x[1])))
         slip, force = self._seen[0]  # what the operator has taken in by now
+        current = self._voltage
         if slip > p.big_slip_mm_s:
             v = COARSE_KEYS_V[3]
-        elif slip > p.slip_mm_s or force < p.hold_low_mN:
+        elif slip > p.slip_mm_s:
+            v = max(current, COARSE_KEYS_V[2]) + FINE_STEP_V
+        elif force < p.touch_mN:
             v = COARSE_KEYS_V[2]
+        elif force < p.hold_low_mN:
+            v = max(current, 0.0) + FINE_STEP_V if p.hold_at_zero else current + FINE_STEP_V
         elif force > p.hold_high_mN:
-            v = round(min(self._voltage, 0.0) - FINE_STEP_V, 1)  # fine key: ease off
+            v = min(current, 0.0) - FINE_STEP_V if p.hold_at_zero else current - FINE_STEP_V
         else:
-            v = COARSE_KEYS_V[0]
-        self._voltage = max(-1.5, v)
+            v = COARSE_KEYS_V[0] if p.hold_at_zero else current
+        self._voltage = round(min(max(v, -1.5), 5.0), 1)
         return np.array([self._voltage])
 
     def learn(self, reinforcement: float, x_next: np.ndarray, failure: bool) -> None:
@@ -128,7 +136,7 @@ def record_dataset(
         )
         clock = VirtualClock()
         rig = build_rig(trial_cfg, clock=clock, seed=seed * 1000 + run, lockstep=True)
-        rig.learner = KeyboardTeacher()
+        rig.learner = KeyboardTeacher(TeacherPolicy(hold_at_zero=config.backend.physics.self_locking))
         session = Session(
             rig,
             clock,

@@ -9,16 +9,16 @@ the labeled training set." When a retraining finishes, "any ASN weight which is 
 corresponding SLN weight is overwritten by the latter value".
 
 Retraining runs in a separate process (a Python thread would share the interpreter lock with the
-17 ms loop and could delay it by a whole switch interval). In real time its result is applied at
-the first tick after it is ready; with ``deterministic=True`` (lockstep) it is applied exactly
-``apply_after_steps`` steps after it was started, waiting for it if need be, so that a lockstep
-run is reproducible.
+17 ms loop and could delay it by a whole switch interval); closing the learner terminates it. In
+real time its result is applied at the first tick after it is ready; with ``deterministic=True``
+(lockstep) it is applied exactly ``apply_after_steps`` steps after it was started, waiting for it
+if need be, so that a lockstep run is reproducible.
 """
 
 from __future__ import annotations
 
 import multiprocessing
-from concurrent.futures import Future, ProcessPoolExecutor
+from multiprocessing.connection import Connection
 from typing import Any
 
 import numpy as np
@@ -53,6 +53,44 @@ def retrain(
         net, inputs, targets, lr=lr, momentum=momentum, max_epochs=max_epochs, rng=np.random.default_rng(seed)
     )
     return net.w.copy(), result.epochs, result.mse_history[-1] if result.mse_history else float("nan")
+
+
+def _serve(conn: Connection) -> None:
+    """The worker process: retrain on each job received, send the result back, until EOF."""
+    while True:
+        try:
+            job = conn.recv()
+        except (EOFError, OSError):
+            return
+        conn.send(retrain(*job))
+
+
+class _Worker:
+    """One background process (spawned: never a fork of a process running a real-time loop)."""
+
+    def __init__(self) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._process = ctx.Process(target=_serve, args=(child,), name="hil-sln-retrain", daemon=True)
+        self._process.start()
+        child.close()
+
+    def submit(self, job: tuple[Any, ...]) -> None:
+        self._conn.send(job)
+
+    def result(self, *, block: bool) -> tuple[np.ndarray, int, float] | None:
+        """The finished retraining, or None if it is still running (``block=False``)."""
+        if not block and not self._conn.poll():
+            return None
+        return self._conn.recv()  # type: ignore[no-any-return]
+
+    def stop(self) -> None:
+        self._conn.close()
+        self._process.terminate()
+        self._process.join(timeout=2.0)
+        if self._process.is_alive():
+            self._process.kill()
+            self._process.join(timeout=2.0)
 
 
 class Hybrid(GARIC):
@@ -102,8 +140,8 @@ class Hybrid(GARIC):
         self._ok_samples: list[tuple[float, float, float]] = []
         self._ok_time = 0.0
         self._kept_this_spell = False
-        self._pool: ProcessPoolExecutor | None = None
-        self._future: Future[tuple[np.ndarray, int, float]] | None = None
+        self._worker: _Worker | None = None
+        self._job: bool | None = None
         self._started_step = 0
         self.steps = 0
         self.retrainings = 0
@@ -141,11 +179,10 @@ class Hybrid(GARIC):
         self._collect()
 
     def _start_retraining(self) -> None:
-        if self._future is not None:
+        if self._job is not None:
             return  # one at a time; the new samples wait for the next spell
-        if self._pool is None:
-            # spawn: a fresh interpreter, never a fork of a process that runs a real-time loop
-            self._pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+        if self._worker is None:
+            self._worker = _Worker()
         inputs = np.concatenate(self._inputs)
         targets = np.concatenate(self._targets)
         net = self.asn
@@ -156,32 +193,33 @@ class Hybrid(GARIC):
             "output_width": net.output_width,
         }
         seed = int(self.rng.integers(2**31))
-        self._future = self._pool.submit(
-            retrain,
-            self.sln_w.copy(),
-            structure,
-            inputs,
-            targets,
-            self.lr,
-            self.retrain_momentum,
-            self.max_epochs,
-            seed,
+        self._worker.submit(
+            (
+                self.sln_w.copy(),
+                structure,
+                inputs,
+                targets,
+                self.lr,
+                self.retrain_momentum,
+                self.max_epochs,
+                seed,
+            )
         )
+        self._job = True
         self._started_step = self.steps
 
     def _collect(self) -> None:
-        future = self._future
-        if future is None:
+        if self._job is None or self._worker is None:
             return
         if self.deterministic:
             if self.steps - self._started_step < self.apply_after_steps:
                 return
-            result = future.result()  # lockstep: wait, so the same seed gives the same run
-        elif future.done():
-            result = future.result()
+            result = self._worker.result(block=True)  # lockstep: wait, so a seed gives one run
         else:
-            return
-        self._future = None
+            result = self._worker.result(block=False)
+            if result is None:
+                return
+        self._job = None
         self.sln_w, epochs, criterion = result
         count = overwrite_within(self.asn.w, self.sln_w, self.tolerance)
         self.retrainings += 1
@@ -190,14 +228,17 @@ class Hybrid(GARIC):
             {"step": self.steps, "epochs": epochs, "criterion": criterion, "overwritten": count}
         )
 
+    def background_busy(self) -> bool:
+        """True while a retraining is running in the background process."""
+        return self._job is not None
+
     def close(self) -> None:
-        """Stop the background process (idempotent)."""
-        if self._pool is not None:
-            if self._future is not None:
-                self._future.cancel()
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
-            self._future = None
+        """Stop the background process at once, mid-retraining if need be (idempotent): the SLN
+        can always be retrained; a daemon asked to stop must not wait for it."""
+        if self._worker is not None:
+            self._worker.stop()
+            self._worker = None
+        self._job = None
 
     def parameters(self) -> dict[str, np.ndarray]:
         return super().parameters() | {"sln_w": self.sln_w}

@@ -390,6 +390,7 @@ class GripperSim(SimulatedBackend):
         e = math.exp(-h / self._tau)
         relax = self._tau * (1.0 - e)
         kv, stall_inv, k, fc, hard = self._kv, self._stall_inv, self._k, self._fc, self._hard
+        locking = self.config.physics.self_locking
         gap_max = self._gap_max
         diameter = p.can_diameter_mm
         mu_s2, mu_k2, mu_v2 = 2.0 * p.mu_static, 2.0 * p.mu_kinetic, 2.0 * p.mu_per_mm_s
@@ -420,10 +421,12 @@ class GripperSim(SimulatedBackend):
             # Drive: exact over the sub-step for the target speed set by the force at its start.
             if u >= 0.0:
                 vs = kv * (u - force * stall_inv)
-                if vs < 0.0:
+                if vs < 0.0 and locking:
                     vs = 0.0  # self-locking: the load stalls the drive but cannot back-drive it
-            else:
+            elif locking:
                 vs = v_open
+            else:
+                vs = kv * (u - force * stall_inv)  # back-drivable: the squeeze helps it open
             v1 = vs + (v - vs) * e
             gap -= vs * h + (v - vs) * relax
             if gap <= 0.0:

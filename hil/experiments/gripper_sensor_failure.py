@@ -33,12 +33,12 @@ FAILURE_OFFSET_MN = 200.0
 TRACE_COLUMNS = ("t", "command_V", "raw.slip_mm_s", "raw.force_mN", "truth.grip_force_mN", "truth.dropped")
 
 
-def supervised_rules(config: HilConfig, seed: int, max_epochs: int = 60) -> dict[str, Any]:
+def supervised_rules(config: HilConfig, seed: int, max_epochs: int = 60, trials: int = 15) -> dict[str, Any]:
     """Record the teacher's dataset and train the rules by back-propagation (section 4)."""
     from hil.teacher import record_dataset
     from learners.fuzzy import NeurofuzzyNetwork, train_supervised
 
-    dataset = record_dataset(config, seed=seed)
+    dataset = record_dataset(config, seed=seed, trials=trials)
     f = config.learner.fuzzy if isinstance(config.learner, GARICConfig) else GARICConfig().fuzzy
     net = NeurofuzzyNetwork(
         f.slip_centres_mm_s,
@@ -116,7 +116,11 @@ def _learner(config: HilConfig, kind: str, rules: dict[str, Any], seed: int) -> 
         return NeurofuzzyController(rules["net"].copy())
     base = config.learner if isinstance(config.learner, GARICConfig) else GARICConfig()
     fields = {k: getattr(base, k) for k in ("fuzzy", "eta", "momentum", "beta1", "beta2", "gamma")}
-    cfg: GARICConfig = HybridConfig(**fields) if kind == "hybrid" else GARICConfig(**fields)
+    # Retraining is capped at 10 epochs here (~1 s in the worker) to keep 10 tests short; a
+    # daemon's default is 50 (the paper's retraining took 5-10 s).
+    cfg: GARICConfig = (
+        HybridConfig(**fields, retrain_max_epochs=10) if kind == "hybrid" else GARICConfig(**fields)
+    )
     learner = build_learner(cfg, np.random.default_rng(seed))
     learner.asn.w[...] = rules["net"].w  # type: ignore[attr-defined]  # seeded with the rules of (i)
     if kind == "hybrid":

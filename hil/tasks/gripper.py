@@ -102,8 +102,8 @@ class GripperGraspTask:
             self._gripped = False
             self.drops += 1
             self._enter(NOT_TOUCHING)
-            return Evaluation(c.rewards.drop, True, "drop")
-        reward = self.reward(self.mdp_state, new, self.time_in_state_s, force)
+            return Evaluation(c.rewards.drop * c.reward_scale, True, "drop")
+        reward = self.reward(self.mdp_state, new, self.time_in_state_s, force) * c.reward_scale
         if new == self.mdp_state:
             self.time_in_state_s += self.period_s
         else:

@@ -20,7 +20,17 @@ def state(slip: float, force: float, crush: float = 0.0, t: float = 0.0) -> Stat
 
 @pytest.fixture
 def task() -> GripperGraspTask:
-    return GripperGraspTask(GripperTaskConfig(), PERIOD)
+    return GripperGraspTask(GripperTaskConfig(reward_scale=1.0), PERIOD)  # the figure's own numbers
+
+
+def test_reward_scale_multiplies_every_reward() -> None:
+    scaled = GripperGraspTask(GripperTaskConfig(reward_scale=0.02), PERIOD)
+    plain = GripperGraspTask(GripperTaskConfig(reward_scale=1.0), PERIOD)
+    for t in (scaled, plain):
+        t.evaluate(state(0.0, 1000.0))
+    a = scaled.evaluate(state(0.0, 1000.0)).reinforcement
+    b = plain.evaluate(state(0.0, 1000.0)).reinforcement
+    assert a == pytest.approx(0.02 * b) and b > 0
 
 
 def test_classification(task: GripperGraspTask) -> None:

@@ -30,7 +30,7 @@ def test_ok_spell_of_keep_ok_s_joins_the_set_and_retraining_overwrites_within_5_
             h.act(x)
             h.learn(1.0, x, False)
             h.observe("ok", (k + 1) * 0.017)
-        assert h.samples_added > 0 and h._future is not None
+        assert h.samples_added > 0 and h.background_busy()
         sln_before = h.sln_w.copy()
         for _ in range(4):
             h.act(x)
@@ -44,7 +44,7 @@ def test_ok_spell_of_keep_ok_s_joins_the_set_and_retraining_overwrites_within_5_
         assert int(np.sum(h.asn.w == h.sln_w)) >= h.overwritten  # the overwritten ones are equal now
     finally:
         h.close()
-    assert h._pool is None
+    assert h._worker is None
 
 
 def test_leaving_ok_before_keep_ok_s_adds_nothing() -> None:
@@ -60,7 +60,7 @@ def test_leaving_ok_before_keep_ok_s_adds_nothing() -> None:
             h.act(x)
             h.learn(1.0, x, False)
             h.observe("ok", (k + 1) * 0.017)
-        assert h.samples_added == 0 and h._future is None
+        assert h.samples_added == 0 and not h.background_busy()
     finally:
         h.close()
 
