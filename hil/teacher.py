@@ -29,26 +29,26 @@ FINE_STEP_V = 0.1
 
 @dataclass(frozen=True)
 class TeacherPolicy:
-    """What the operator aims for (mN, mm/s) and how fast they react (ticks of 17 ms)."""
+    """What the operator aims for (mN, mm/s) and how fast they react (ticks of 17 ms).
+
+    The band is "minimum finger force" for the heaviest can (70 g: 687 mN of friction needed at
+    mu = 0.5 on two pads) with a little margin, as the paper's teacher aimed for.
+    """
 
     touch_mN: float = 30.0
-    hold_low_mN: float = 1000.0
-    hold_high_mN: float = 1500.0
+    hold_low_mN: float = 800.0
+    hold_high_mN: float = 1100.0
     slip_mm_s: float = 1.0
-    big_slip_mm_s: float = 10.0
     reaction_ticks: int = 4  # ~70 ms: a practised operator watching the readouts
-    hold_at_zero: bool = True
-    """Hold with the 0 V key (a self-locking drive keeps its grip); False: keep the voltage that
-    holds (a back-drivable drive needs it) and trim it with the fine keys."""
 
 
 class KeyboardTeacher(Learner):
     """A scripted operator on the coarse and fine voltage keys (never learns).
 
-    The keys pressed: 2.7 V to close onto the object, +0.1 V steps below the hold band and while it
-    slips (from at least 2.7 V), 3.9 V for a big slip, -0.1 V steps above the band, and inside it
-    either 0 V (a self-locking drive holds the grip) or nothing (a back-drivable drive needs the
-    voltage that holds). The operator keeps off 5 V: with the reaction delay it crushes the can.
+    The keys pressed, from what the operator saw ``reaction_ticks`` ago: 3.9 V to close onto the
+    object and whenever it slips, 2.7 V to squeeze while the force is below the hold band, the
+    -0.1 V fine key inside the band (down to the 1.5 V key), and no key (0 V) above it. The
+    operator keeps off 5 V: with the reaction delay it crushes the can.
     """
 
     kind = "teacher"
@@ -62,20 +62,16 @@ class KeyboardTeacher(Learner):
         p = self.policy
         self._seen.append((float(x[0]), float(x[1])))
         slip, force = self._seen[0]  # what the operator has taken in by now
-        current = self._voltage
-        if slip > p.big_slip_mm_s:
-            v = COARSE_KEYS_V[3]
-        elif slip > p.slip_mm_s:
-            v = max(current, COARSE_KEYS_V[2]) + FINE_STEP_V
-        elif force < p.touch_mN:
-            v = COARSE_KEYS_V[2]
+        if slip > p.slip_mm_s or force < p.touch_mN:
+            v = COARSE_KEYS_V[3]  # slipping, or not yet touching: close firmly
         elif force < p.hold_low_mN:
-            v = max(current, 0.0) + FINE_STEP_V if p.hold_at_zero else current + FINE_STEP_V
-        elif force > p.hold_high_mN:
-            v = min(current, 0.0) - FINE_STEP_V if p.hold_at_zero else current - FINE_STEP_V
+            v = COARSE_KEYS_V[2]  # touching but light: squeeze
+        elif force < p.hold_high_mN:
+            # In the band: ease off with the fine key, down to the 1.5 V key.
+            v = max(COARSE_KEYS_V[1], self._voltage - FINE_STEP_V)
         else:
-            v = COARSE_KEYS_V[0] if p.hold_at_zero else current
-        self._voltage = round(min(max(v, -1.5), 5.0), 1)
+            v = COARSE_KEYS_V[0]  # too hard: let go of the keys
+        self._voltage = round(v, 1)
         return np.array([self._voltage])
 
     def learn(self, reinforcement: float, x_next: np.ndarray, failure: bool) -> None:
@@ -136,7 +132,7 @@ def record_dataset(
         )
         clock = VirtualClock()
         rig = build_rig(trial_cfg, clock=clock, seed=seed * 1000 + run, lockstep=True)
-        rig.learner = KeyboardTeacher(TeacherPolicy(hold_at_zero=config.backend.physics.self_locking))
+        rig.learner = KeyboardTeacher()
         session = Session(
             rig,
             clock,

@@ -44,6 +44,8 @@ def plot_all(
         "Supervised learning: normal (-) and with sensor failure (--) (seed 001 Fig. 9)",
     )
     rl = per_mode["rl"][0]
+    if len(rl) < 2:
+        return
     _three_panels(
         [
             (rl[1]["trace"], "1st interaction after failure", "-"),
@@ -56,6 +58,8 @@ def plot_all(
     )
     hybrid = per_mode["hybrid"][0]
     supervised = per_mode["supervised"][0]
+    if len(hybrid) < 2 or len(supervised) < 2:
+        return
     _three_panels(
         [(hybrid[1]["trace"], "hybrid", "-"), (supervised[1]["trace"], "supervised", "--")],
         directory / "fig11.png",

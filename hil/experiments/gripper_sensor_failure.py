@@ -3,7 +3,8 @@
 1. The teacher (``hil.teacher``) records 15 good trials, ~8200 samples; back-propagation trains the
    neurofuzzy rules on them (section 4).
 2. Supervised: those rules as a fixed controller, in normal operation and with the force-sensor
-   failure (+0.2 N) from 5.5 s (Fig. 9).
+   failure (+0.2 N) from 5.5 s (Fig. 9); also over the same interactions as RL, with
+   (``supervised``) and without (``supervised_normal``) the failure.
 3. RL: GARIC seeded with the supervised rules, run as a series of ~6 s interactions, the failure at
    5.5 s of the first and from then on; what was learned carries from one interaction to the next
    (Fig. 10).
@@ -30,6 +31,7 @@ from learners.base import Learner
 
 FAILURE_AT_S = 5.5
 FAILURE_OFFSET_MN = 200.0
+TEST_MASSES_G = (25.0, 30.0, 35.0, 40.0)
 TRACE_COLUMNS = ("t", "command_V", "raw.slip_mm_s", "raw.force_mN", "truth.grip_force_mN", "truth.dropped")
 
 
@@ -72,11 +74,16 @@ def run_interaction(
     from hil.rig import build_rig
     from hil.session import RunOptions, Session
 
+    # Seed 001 section 8: "experiments were carried out with a range of weights in the metal can,
+    # different from the ones used in collecting the labeled training data": each interaction
+    # starts with 25-40 g in the can (the teacher's trials start empty).
+    extra_g = float(np.random.default_rng(seed).choice(TEST_MASSES_G))
     backend = replace(
         config.backend,
         force_offset_mN=FAILURE_OFFSET_MN if failure_from_s is not None else 0.0,
         force_offset_from_s=failure_from_s if failure_from_s is not None else float("inf"),
         disturbance=replace(config.backend.disturbance, seed=seed),
+        initial=replace(config.backend.initial, extra_mass_g=extra_g),
     )
     clock = VirtualClock()
     rig = build_rig(replace(config, backend=backend), clock=clock, seed=seed, lockstep=True)
@@ -133,9 +140,17 @@ def _learner(config: HilConfig, kind: str, rules: dict[str, Any], seed: int) -> 
 
 
 def run_test(
-    config: HilConfig, kind: str, rules: dict[str, Any], *, test: int, interactions: int, interaction_s: float
+    config: HilConfig,
+    kind: str,
+    rules: dict[str, Any],
+    *,
+    test: int,
+    interactions: int,
+    interaction_s: float,
+    failure: bool = True,
+    keep_traces: bool = False,
 ) -> list[dict[str, Any]]:
-    """One test: ``interactions`` interactions, the failure from 5.5 s of the first."""
+    """One test: ``interactions`` interactions, the failure from 5.5 s of the first (or none)."""
     learner = _learner(config, kind, rules, seed=10_000 + test)
     results = []
     try:
@@ -146,8 +161,8 @@ def run_test(
                     learner,
                     seed=test * 100 + i,
                     duration_s=interaction_s,
-                    failure_from_s=FAILURE_AT_S if i == 0 else 0.0,
-                    keep_trace=test == 0 and i in (0, 1, 5),
+                    failure_from_s=(FAILURE_AT_S if i == 0 else 0.0) if failure else None,
+                    keep_trace=keep_traces and i in (0, 1, 5),
                 )
             )
     finally:
@@ -186,17 +201,25 @@ def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
     )  # fmt: skip
     say(f"  supervised: {normal['drops']} drops in normal operation, {failed['drops']} with the failure")
     per_mode: dict[str, list[list[dict[str, Any]]]] = {}
-    for kind in ("supervised", "rl", "hybrid"):
+    learner_of = {
+        "supervised_normal": "supervised",
+        "supervised": "supervised",
+        "rl": "garic",
+        "hybrid": "hybrid",
+    }
+    for kind, learner_kind in learner_of.items():
         runs = []
         for test in range(args.tests):
             runs.append(
                 run_test(
                     config,
-                    "garic" if kind == "rl" else kind,
+                    learner_kind,
                     rules,
                     test=args.seed * 1000 + test,
                     interactions=args.interactions,
                     interaction_s=args.interaction_s,
+                    failure=kind != "supervised_normal",
+                    keep_traces=test == 0,
                 )
             )
             say(f"  {kind:>10} test {test}: drops per interaction {[r['drops'] for r in runs[-1]]}")
