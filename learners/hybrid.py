@@ -17,7 +17,9 @@ if need be, so that a lockstep run is reproducible.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
+import threading
 from multiprocessing.connection import Connection
 from typing import Any
 
@@ -74,9 +76,17 @@ class _Worker:
         self._process = ctx.Process(target=_serve, args=(child,), name="hil-sln-retrain", daemon=True)
         self._process.start()
         child.close()
+        self._sender: threading.Thread | None = None
 
     def submit(self, job: tuple[Any, ...]) -> None:
-        self._conn.send(job)
+        """Send a job without blocking the caller: a dataset is hundreds of kB, more than a pipe
+        holds, and the loop thread must not wait for the worker to read it (measured: 78 ms)."""
+        self._sender = threading.Thread(target=self._send, args=(job,), name="hil-sln-send", daemon=True)
+        self._sender.start()
+
+    def _send(self, job: tuple[Any, ...]) -> None:
+        with contextlib.suppress(OSError):  # stopped while sending: the job goes with the worker
+            self._conn.send(job)
 
     def result(self, *, block: bool) -> tuple[np.ndarray, int, float] | None:
         """The finished retraining, or None if it is still running (``block=False``)."""
@@ -85,8 +95,10 @@ class _Worker:
         return self._conn.recv()  # type: ignore[no-any-return]
 
     def stop(self) -> None:
-        self._conn.close()
         self._process.terminate()
+        if self._sender is not None:
+            self._sender.join(timeout=2.0)  # the terminated reader makes a pending send fail
+        self._conn.close()
         self._process.join(timeout=2.0)
         if self._process.is_alive():
             self._process.kill()
@@ -140,7 +152,9 @@ class Hybrid(GARIC):
         self._ok_samples: list[tuple[float, float, float]] = []
         self._ok_time = 0.0
         self._kept_this_spell = False
-        self._worker: _Worker | None = None
+        # Started now, not at the first retraining: spawning an interpreter takes tens of ms, which
+        # inside a tick would overrun the 17 ms period (measured: a 24.8 ms tick).
+        self._worker: _Worker | None = _Worker()
         self._job: bool | None = None
         self._started_step = 0
         self.steps = 0
@@ -182,7 +196,7 @@ class Hybrid(GARIC):
         if self._job is not None:
             return  # one at a time; the new samples wait for the next spell
         if self._worker is None:
-            self._worker = _Worker()
+            self._worker = _Worker()  # only after a close(): the constructor starts one
         inputs = np.concatenate(self._inputs)
         targets = np.concatenate(self._targets)
         net = self.asn
