@@ -25,6 +25,7 @@ import numpy as np
 
 from hil.backend import BackendSpec, ChannelSpec, Command, Fault, Reading, SimulatedBackend
 from hil.errors import BackendError
+from sim_backends.faults import FaultInjector
 
 if TYPE_CHECKING:
     from hil.clock import Clock
@@ -68,9 +69,8 @@ class BeamSim(SimulatedBackend):
             ),
             actuators=(ChannelSpec("motor_voltage_V", "V", -p.voltage_max_V, p.voltage_max_V, 0.0),),
         )
-        self._faults: list[Fault] = []
-        self._stuck: dict[int, float] = {}
         self._opened = False
+        self._injector = FaultInjector(self.spec, np.random.default_rng(seed))
         self.reset(seed)
 
     # -- contract ------------------------------------------------------------------------------
@@ -116,17 +116,12 @@ class BeamSim(SimulatedBackend):
         self._w = 0.0
         self._u = 0.0
         self._t = self._clock.now()
-        self._last_values: np.ndarray | None = None
-        self._last_t = self._t
-        self._stuck.clear()
+        self._injector.rng = self._rng  # frame loss and noise bursts draw from the sim's generator
+        self._injector.reset(self._t)
         self._refill()
 
     def inject(self, fault: Fault) -> None:
-        if fault.kind != "frame_loss":
-            if fault.sensor is None:
-                raise ValueError(f"fault {fault.kind!r} needs a sensor name")
-            self.spec.sensor_index(fault.sensor)  # raises KeyError for an unknown sensor
-        self._faults.append(fault)
+        self._injector.inject(fault)
 
     @property
     def truth(self) -> dict[str, float]:
@@ -226,32 +221,4 @@ class BeamSim(SimulatedBackend):
         left = 1.0 if self._x <= -self._end else 0.0
         right = 1.0 if self._x >= self._end else 0.0
         values = np.array((pos, ang, left, right))
-        if not self._faults:
-            self._last_values, self._last_t = values, self._t
-            return Reading(self._t, values)
-        return self._apply_faults(values)
-
-    def _apply_faults(self, values: np.ndarray) -> Reading:
-        t = self._t
-        faults: set[str] = set()
-        for f in self._faults:
-            if not f.active(t):
-                if f.kind == "stuck" and f.sensor is not None:
-                    self._stuck.pop(self.spec.sensor_index(f.sensor), None)
-                continue
-            faults.add(f.kind)
-            if f.kind == "frame_loss":
-                if self._last_values is not None and self._rng.random() < f.magnitude:
-                    return Reading(self._last_t, self._last_values, t - self._last_t, frozenset(faults))
-                continue
-            i = self.spec.sensor_index(f.sensor or "")
-            if f.kind == "offset":
-                values[i] += f.magnitude
-            elif f.kind == "stuck":
-                values[i] = self._stuck.setdefault(i, values[i])
-            elif f.kind == "dropout":
-                values[i] = math.nan
-            elif f.kind == "noise_burst":
-                values[i] += f.magnitude * float(self._rng.standard_normal())
-        self._last_values, self._last_t = values, t
-        return Reading(t, values, 0.0, frozenset(faults))
+        return self._injector.reading(self._t, values)
