@@ -27,11 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from learners.base import Learner
+from learners.base import GaussianStream, Learner
 from learners.base import flush_underflow as _flush_underflow
 from learners.boxes import Boxes
 
-_BLOCK = 4096
 _FLUSH_EVERY = 128
 
 
@@ -99,21 +98,12 @@ class SRVBoxesActorCritic(Learner):
         self.actor_trace = self._traces[0]  # T_theta of eq. (23)
         self.critic_trace = self._traces[1]  # x_bar of Barto et al. (1983)
         self.updates = 0
-        self._noise: list[float] = []
-        self._noise_i = _BLOCK
+        self._gauss = GaussianStream(rng)  # the search noise, drawn in blocks
         self._q_prev: float | None = None
         self._sigma = 0.0
         self._box = 0
         self._indexed: tuple[float, ...] = ()
         self._indexed_box = 0
-
-    def _gauss(self) -> float:
-        if self._noise_i >= _BLOCK:
-            self._noise = self.rng.standard_normal(_BLOCK).tolist()
-            self._noise_i = 0
-        g = self._noise[self._noise_i]
-        self._noise_i += 1
-        return g
 
     def _box_of(self, x: np.ndarray) -> int:
         # learn(x_next) and the following act(x_next) see the same state: index it once.

@@ -19,11 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from learners.base import Learner
+from learners.base import GaussianStream, Learner
 from learners.base import flush_underflow as _flush_underflow
 from learners.boxes import Boxes
 
-_BLOCK = 4096
 _FLUSH_EVERY = 128
 
 
@@ -69,20 +68,11 @@ class ASEACE(Learner):
         self.v = self._weights[1]  # ACE weights
         self.e = self._traces[0]  # ASE eligibility
         self.x_bar = self._traces[1]  # ACE trace
-        self._noise: list[float] = []
-        self._noise_i = _BLOCK
+        self._gauss = GaussianStream(rng)  # the search noise, drawn in blocks
         self._p_prev: float | None = None
         self._indexed: tuple[float, ...] = ()
         self._indexed_box = 0
         self._steps = 0
-
-    def _gauss(self) -> float:
-        if self._noise_i >= _BLOCK:
-            self._noise = self.rng.standard_normal(_BLOCK).tolist()
-            self._noise_i = 0
-        g = self._noise[self._noise_i]
-        self._noise_i += 1
-        return g
 
     def _box_of(self, x: np.ndarray) -> int:
         # learn(x_next) and the following act(x_next) see the same state: index it once.

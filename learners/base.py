@@ -24,6 +24,30 @@ import numpy as np
 
 StateDict = dict[str, Any]
 
+NOISE_BLOCK = 4096
+
+
+class GaussianStream:
+    """Standard normal draws from ``rng``, taken in blocks of :data:`NOISE_BLOCK`: one numpy call
+    per few thousand ticks instead of one per tick (the k-th draw is element k % 4096 of block
+    k // 4096, so a twin Generator reproduces the sequence)."""
+
+    __slots__ = ("_block", "_i", "rng")
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self._block: list[float] = []
+        self._i = NOISE_BLOCK
+
+    def __call__(self) -> float:
+        if self._i >= NOISE_BLOCK:
+            self._block = self.rng.standard_normal(NOISE_BLOCK).tolist()
+            self._i = 0
+        g = self._block[self._i]
+        self._i += 1
+        return g
+
+
 UNDERFLOW = 1e-150
 """Trace entries below this are set to zero: they could never change a weight measurably, and
 decaying them further would reach subnormal floats, whose arithmetic is ~100 times slower."""

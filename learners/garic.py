@@ -47,11 +47,10 @@ from typing import Any
 
 import numpy as np
 
-from learners.base import Learner
+from learners.base import GaussianStream, Learner
 from learners.base import flush_underflow as _flush_underflow
 from learners.fuzzy import VOLTAGE_MAX, VOLTAGE_MIN, NeurofuzzyNetwork
 
-_BLOCK = 4096
 _FLUSH_EVERY = 128
 _EXP_CAP = 700.0  # math.exp overflows above ~709.78
 
@@ -164,8 +163,7 @@ class GARIC(Learner):
         self.c = rng.uniform(-k, k, size=self.n_hidden)  # hidden -> output
         self.dw = np.zeros_like(asn.w)  # eq. (1)'s momentum term dw(n-1)
         self.updates = 0
-        self._noise: list[float] = []
-        self._noise_i = _BLOCK
+        self._gauss = GaussianStream(rng)  # the search noise, drawn in blocks
         self._last_voltage = self.initial_voltage
         self._r_hat = 0.0  # r_hat(t-1), sets the next sigma
         self._r_hat_shown = 0.0  # the latest r_hat, for stats()
@@ -182,14 +180,6 @@ class GARIC(Learner):
         self._action = self.initial_voltage
 
     # --- pieces -----------------------------------------------------------------------------------
-
-    def _gauss(self) -> float:
-        if self._noise_i >= _BLOCK:
-            self._noise = self.rng.standard_normal(_BLOCK).tolist()
-            self._noise_i = 0
-        g = self._noise[self._noise_i]
-        self._noise_i += 1
-        return g
 
     def aen_inputs(self, slip: float, force: float, voltage: float) -> np.ndarray:
         """The AEN's normalised inputs x_1..x_3 (after x_0 = 1 if ``aen_bias``)."""
