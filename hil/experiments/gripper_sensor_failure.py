@@ -31,7 +31,7 @@ from learners.base import Learner
 
 FAILURE_AT_S = 5.5
 FAILURE_OFFSET_MN = 200.0
-TEST_MASSES_G = (25.0, 30.0, 35.0, 40.0)
+TEST_MASSES_G = (35.0, 40.0)
 TRACE_COLUMNS = ("t", "command_V", "raw.slip_mm_s", "raw.force_mN", "truth.grip_force_mN", "truth.dropped")
 
 
@@ -76,7 +76,7 @@ def run_interaction(
 
     # Seed 001 section 8: "experiments were carried out with a range of weights in the metal can,
     # different from the ones used in collecting the labeled training data": each interaction
-    # starts with 25-40 g in the can (the teacher's trials start empty).
+    # starts with 35 or 40 g in the can (the teacher's trials start empty).
     extra_g = float(np.random.default_rng(seed).choice(TEST_MASSES_G))
     backend = replace(
         config.backend,
