@@ -268,6 +268,12 @@ def cmd_rules(args: argparse.Namespace) -> int:
     learner = payload.get("learner", {})
     hyper = learner.get("hyper", {})
     arrays = learner.get("arrays", {})
+    if "w" in arrays and "slip_centres" not in hyper:
+        print(
+            f"hil: {path}: {learner.get('kind')} on a fuzzy grid; Table 1 is for the gripper's slip x force",
+            file=sys.stderr,
+        )
+        return EXIT_ERROR
     if "w" not in arrays:
         print(
             f"hil: {path}: learner {learner.get('kind')!r} has no rule base (not GARIC or hybrid)",

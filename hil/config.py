@@ -308,8 +308,17 @@ class GARICConfig:
     beta2: float = field(default=0.45, metadata=field_range(0.0, 100.0))
     gamma: float = field(default=0.47, metadata=field_range(0.0, 1.0, lo_open=True, hi_open=True))
     initial_rules: str = ""
-    """Path of a rule-base (``hil train-supervised`` output, .npz) to seed the ASN with; empty:
-    random confidences."""
+    """Path of a rule-base (``hil teach`` output, .npz) to seed the ASN with; empty: random
+    confidences."""
+    inputs: tuple[tuple[float, ...], ...] = ()
+    """Another rig than the gripper: the term centres of each state variable (a grid of rules over
+    all of them, e.g. the beam's 5 x 6 x 3 x 2); empty: the gripper's slip x force of ``fuzzy``."""
+    outputs: tuple[float, ...] = ()
+    """With ``inputs``: the output term centres, in action units (the task's gain makes volts)."""
+    input_scales: tuple[float, ...] = ()
+    """With ``inputs``: the AEN divides each state variable by these."""
+    action_limits: tuple[float, float] = (-1.5, 5.0)
+    """The SAM keeps the action inside these (the gripper's -1.5 .. +5 V)."""
 
 
 @dataclass(frozen=True)

@@ -71,8 +71,18 @@ def _ase_ace(cfg: ASEACEConfig, rng: np.random.Generator) -> Learner:
 
 
 def _network(cfg: GARICConfig, rng: np.random.Generator) -> Any:
-    from learners.fuzzy import NeurofuzzyNetwork
+    from learners.fuzzy import FuzzyGrid, NeurofuzzyNetwork
 
+    if cfg.inputs:
+        grid = FuzzyGrid(
+            cfg.inputs,
+            cfg.outputs or cfg.fuzzy.output_centres_V,
+            output_width=cfg.fuzzy.output_width_V,
+            rng=rng,
+        )
+        if cfg.initial_rules:
+            load_rules(grid, Path(cfg.initial_rules))
+        return grid
     f = cfg.fuzzy
     net = NeurofuzzyNetwork(
         slip_centres=f.slip_centres_mm_s,
@@ -108,6 +118,8 @@ def _garic(cfg: GARICConfig, rng: np.random.Generator) -> Learner:
     return GARIC(
         _network(cfg, rng),
         rng,
+        input_scales=cfg.input_scales or None,
+        action_limits=cfg.action_limits,
         eta=cfg.eta,
         momentum=cfg.momentum,
         beta1=cfg.beta1,

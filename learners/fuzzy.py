@@ -230,6 +230,20 @@ class NeurofuzzyNetwork:
         """The motor voltage (V) for ``slip`` (mm/s) and ``force`` (mN): centre of sums."""
         return self.evaluate(slip, force)[1]
 
+    def evaluate_vector(self, x: np.ndarray) -> tuple[np.ndarray, float, float]:
+        """:meth:`evaluate` on an observation vector [slip, force, ...]."""
+        return self.evaluate(float(x[0]), float(x[1]))
+
+    def describe(self) -> dict[str, Any]:
+        """The structure that gives the weights their meaning (for state_dicts)."""
+        return {
+            "slip_centres": self.slip_centres,
+            "force_centres": self.force_centres,
+            "output_centres": self.output_centres,
+            "output_width": self.output_width,
+            "default_output": self.default_output,
+        }
+
     def gradient_at(self, mu: np.ndarray, y: float, den: float) -> np.ndarray:
         """dy/dw from :meth:`evaluate`'s results: mu_i A_j (c_j - y) / den, shape (n_rules, n_outputs).
 
@@ -405,6 +419,83 @@ def rule_grid(net: NeurofuzzyNetwork, threshold: float = 0.05) -> str:
     for term, row in zip(net.slip_terms, cells, strict=True):
         lines.append(" | ".join([term.ljust(head)] + [c.ljust(w) for c, w in zip(row, widths, strict=True)]))
     return "\n".join(line.rstrip() for line in lines)
+
+
+class FuzzyGrid:
+    """The Fig. 3 network generalised to any number of inputs: one rule per cell of the grid of
+    input terms (product firing strength), the same output terms, rule confidences and centre of
+    sums. With the beam's four state variables in 5, 6, 3 and 2 terms it has the 180 rules of seed
+    000's boxes, so GARIC can run the beam over the same partition the SRV learner uses.
+
+    Args:
+        input_centres: for each input, the centres of its triangular terms (strictly increasing).
+        output_centres: centroids of the output terms, in action units.
+        output_width: base width of every output triangle.
+        weights, rng, initial_weight: initial rule confidences, as :class:`NeurofuzzyNetwork`.
+    """
+
+    def __init__(
+        self,
+        input_centres: Sequence[Sequence[float]],
+        output_centres: Sequence[float],
+        *,
+        output_width: float = OUTPUT_WIDTH,
+        default_output: float = 0.0,
+        weights: np.ndarray | None = None,
+        rng: np.random.Generator | None = None,
+        initial_weight: float = 0.5,
+    ) -> None:
+        self.input_centres = tuple(_centres(c, f"input_centres[{i}]") for i, c in enumerate(input_centres))
+        if not self.input_centres:
+            raise ValueError("a fuzzy grid needs at least one input")
+        self.output_centres = tuple(float(v) for v in output_centres)
+        self.output_width = float(output_width)
+        self.default_output = float(default_output)
+        self.centres = np.array(self.output_centres)
+        self.n_outputs = len(self.output_centres)
+        self.areas = np.full(self.n_outputs, 0.5 * self.output_width)
+        self._area_centres = self.areas * self.centres
+        self.n_rules = int(np.prod([len(c) for c in self.input_centres]))
+        shape = (self.n_rules, self.n_outputs)
+        if weights is not None:
+            w = np.array(weights, dtype=float)
+            if w.shape != shape:
+                raise ValueError(f"weights have shape {w.shape}, expected {shape}")
+        elif rng is not None:
+            w = rng.uniform(0.0, 1.0, size=shape)
+        else:
+            w = np.full(shape, float(initial_weight))
+        self.w = np.clip(w, 0.0, 1.0)
+
+    def rule_activations(self, x: Sequence[float]) -> np.ndarray:
+        """Firing strengths, row-major over the inputs (first input slowest, like the boxes)."""
+        mu = np.ones(1)
+        for value, centres in zip(x, self.input_centres, strict=False):
+            k, t = _interval(float(value), centres)
+            m = np.zeros(len(centres))
+            m[k] = 1.0 - t
+            m[k + 1] += t
+            mu = np.outer(mu, m).ravel()
+        return mu
+
+    def evaluate_vector(self, x: np.ndarray) -> tuple[np.ndarray, float, float]:
+        """(rule activations, output, CoS denominator) for observation ``x``."""
+        mu = self.rule_activations(x)
+        g = mu @ self.w
+        den = float(g @ self.areas)
+        if den <= 0.0:
+            return mu, self.default_output, 0.0
+        return mu, float(g @ self._area_centres) / den, den
+
+    gradient_at = NeurofuzzyNetwork.gradient_at
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            **{f"input{i}_centres": c for i, c in enumerate(self.input_centres)},
+            "output_centres": self.output_centres,
+            "output_width": self.output_width,
+            "default_output": self.default_output,
+        }
 
 
 class NeurofuzzyController(Learner):

@@ -120,6 +120,7 @@ class GARIC(Learner):
         sigma_max: float = math.inf,
         slip_scale: float = 80.0,
         force_scale: float = 2500.0,
+        input_scales: tuple[float, ...] | None = None,
         n_hidden: int = 5,
         aen_bias: bool = False,
         aen_init: float = 0.1,
@@ -150,13 +151,22 @@ class GARIC(Learner):
         self.sigma_max = float(sigma_max)
         self.slip_scale = float(slip_scale)
         self.force_scale = float(force_scale)
-        self.voltage_offset = -VOLTAGE_MIN  # x_3 = (v + 1.5) / 6.5
-        self.voltage_scale = VOLTAGE_MAX - VOLTAGE_MIN
+        # The AEN's state inputs over these scales; the gripper's are slip and force (Fig. 7),
+        # another rig (the beam, through a FuzzyGrid ASN) names its own.
+        self.input_scales = (
+            tuple(float(v) for v in input_scales) if input_scales else (self.slip_scale, self.force_scale)
+        )
+        if not all(v > 0.0 for v in self.input_scales):
+            raise ValueError(f"input_scales must be positive, got {self.input_scales}")
+        self.voltage_offset = -lo  # the action normalised to [0, 1]: (v + 1.5) / 6.5 on the gripper
+        self.voltage_scale = hi - lo
         self.n_hidden = int(n_hidden)
         self.aen_bias = bool(aen_bias)
         self.aen_init = float(aen_init)
         self.initial_voltage = float(initial_voltage)
-        n_in = 4 if self.aen_bias else 3
+        n_in = len(self.input_scales) + 1 + (1 if self.aen_bias else 0)
+        # The structure that gives the weights their meaning, as the network describes itself.
+        self.structure = tuple(k for k in asn.describe() if k.endswith("_centres"))
         k = self.aen_init
         self.a = rng.uniform(-k, k, size=(n_in, self.n_hidden))  # input -> hidden
         self.b = rng.uniform(-k, k, size=n_in)  # input -> output
@@ -183,12 +193,15 @@ class GARIC(Learner):
 
     def aen_inputs(self, slip: float, force: float, voltage: float) -> np.ndarray:
         """The AEN's normalised inputs x_1..x_3 (after x_0 = 1 if ``aen_bias``)."""
-        x = [
-            slip / self.slip_scale,
-            force / self.force_scale,
-            (voltage + self.voltage_offset) / self.voltage_scale,
-        ]
-        return np.array([1.0, *x] if self.aen_bias else x)
+        return self.aen_inputs_vector(np.array((slip, force)), voltage)
+
+    def aen_inputs_vector(self, x: np.ndarray, voltage: float) -> np.ndarray:
+        """The AEN's inputs for an observation: each state variable over its scale, then the
+        last applied action normalised to [0, 1] over the action range (and x_0 = 1 first if
+        ``aen_bias``). For the gripper: slip / 80, force / 2500, (v + 1.5) / 6.5 (Fig. 7)."""
+        z = [float(v) / s for v, s in zip(x, self.input_scales, strict=False)]
+        z.append((voltage + self.voltage_offset) / self.voltage_scale)
+        return np.array([1.0, *z] if self.aen_bias else z)
 
     def aen(self, z: np.ndarray) -> tuple[np.ndarray, float]:
         """(hidden outputs y, prediction v) of the AEN for inputs z (Fig. 7)."""
@@ -209,12 +222,10 @@ class GARIC(Learner):
     # --- Learner ------------------------------------------------------------------------------------
 
     def act(self, x: np.ndarray) -> np.ndarray:
-        slip = float(x[0])
-        force = float(x[1])
-        z = self.aen_inputs(slip, force, self._last_voltage)
+        z = self.aen_inputs_vector(x, self._last_voltage)
         self._y, self._v = self.aen(z)
         self._z = z
-        mu, f, den = self.asn.evaluate(slip, force)
+        mu, f, den = self.asn.evaluate_vector(x)
         sigma = self.sigma_for(self._r_hat)
         lo, hi = self.action_limits
         applied = min(max(f + sigma * self._gauss(), lo), hi)
@@ -235,7 +246,7 @@ class GARIC(Learner):
         else:
             v_next = 0.0
             if not failure:
-                z_next = self.aen_inputs(float(x_next[0]), float(x_next[1]), self._last_voltage)
+                z_next = self.aen_inputs_vector(x_next, self._last_voltage)
                 v_next = self.aen(z_next)[1]
             r_hat = self.internal_reinforcement(float(reinforcement), self._v, v_next, failure)
         if r_hat != 0.0:
@@ -278,11 +289,7 @@ class GARIC(Learner):
 
     def hyperparameters(self) -> dict[str, Any]:
         return {
-            "slip_centres": self.asn.slip_centres,
-            "force_centres": self.asn.force_centres,
-            "output_centres": self.asn.output_centres,
-            "output_width": self.asn.output_width,
-            "default_output": self.asn.default_output,
+            **self.asn.describe(),
             "n_hidden": self.n_hidden,
             "aen_bias": self.aen_bias,
             "eta": self.eta,

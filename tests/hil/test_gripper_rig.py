@@ -45,3 +45,15 @@ def test_each_learner_runs_the_gripper_within_limits(name: str) -> None:
     assert summary["loop"]["period_ms"] == 17.0
     by_kind = summary["safety"]["by_kind"]
     assert set(by_kind) <= {"clamp", "slew", "force_limit"}
+
+
+def test_garic_runs_the_beam_from_config() -> None:
+    config = load_config(DEPLOY / "beam-garic.toml")
+    clock = VirtualClock()
+    rig = build_rig(config, clock=clock, seed=0, lockstep=True)
+    session = Session(rig, clock, RunOptions(lockstep=True, max_ticks=3000, resume=False, checkpoints=False))
+    summary = session.run()
+    assert summary["learner"] == "garic" and summary["rig"] == "beam-garic"
+    assert summary["ticks"] == 3000
+    assert "nonfinite_action" not in summary["safety"]["by_kind"]  # the critic did not diverge
+    assert rig.learner.asn.n_rules == 180  # type: ignore[attr-defined]

@@ -276,3 +276,19 @@ def test_rule_table_and_grid() -> None:
     assert list(rows) == ["Z", "VS", "S", "M", "L"]
     assert rows["L"] == ["-", "VL 0.80 L 0.20", "-", "-"]
     assert rows["Z"][0] == "NVS 0.05"
+
+
+def test_fuzzy_grid_rules_are_the_product_grid_row_major() -> None:
+    from learners.fuzzy import FuzzyGrid
+
+    grid = FuzzyGrid([(0.0, 1.0, 2.0), (0.0, 10.0)], (-1.0, 1.0), output_width=0.5, initial_weight=0.0)
+    assert grid.n_rules == 6
+    mu = grid.rule_activations([0.5, 7.5])  # input 0: 0.5/0.5 on terms 0/1; input 1: 0.25/0.75
+    np.testing.assert_allclose(mu, [0.125, 0.375, 0.125, 0.375, 0.0, 0.0])
+    assert mu.sum() == pytest.approx(1.0)
+    grid.w[:, 1] = 1.0  # every rule says +1
+    grid.w[1, 0] = 1.0  # rule 1 (term 0, term 1) also says -1
+    _, y, den = grid.evaluate_vector(np.array([0.5, 7.5]))
+    # g = mu @ w: output -1 gets 0.375, output +1 gets 1.0; equal areas: weighted mean of centres
+    assert y == pytest.approx((0.375 * -1.0 + 1.0 * 1.0) / 1.375)
+    assert den > 0
