@@ -172,7 +172,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     config = load_config(args.config)
     clock = VirtualClock() if args.lockstep else MonotonicClock()
-    rig = build_rig(config, clock=clock, seed=args.seed, lockstep=args.lockstep)
+    try:
+        rig = build_rig(config, clock=clock, seed=args.seed, lockstep=args.lockstep)
+    except ValueError as exc:  # a rule base or dataset named by the config is missing or wrong
+        raise ConfigError(args.config, "learner", str(exc)) from exc
     if args.lockstep and not rig.simulated:
         raise ConfigError(args.config, "backend.kind", "--lockstep needs a simulated backend")
     checkpoint_dir = config.checkpoint.path(config.rig.id)

@@ -100,13 +100,14 @@ def load_rules(net: Any, path: Path) -> None:
     """Load rule confidences saved by ``hil teach`` (an .npz with an array ``w``) into ``net``.
 
     Raises:
-        ConfigError-worthy ValueError: if the file is missing or the shape differs.
+        ValueError: if the file is missing or unreadable, or the shape differs (the CLI reports it
+            as a config error naming ``learner``).
     """
     try:
         with np.load(path, allow_pickle=False) as data:
             w = np.array(data["w"], dtype=float)
     except (OSError, KeyError, ValueError) as exc:
-        raise ValueError(f"cannot read rule confidences from {path}: {exc}") from exc
+        raise ValueError(f"cannot read rule confidences from {path} (made by `hil teach`): {exc}") from exc
     if w.shape != net.w.shape:
         raise ValueError(f"{path}: rule confidences have shape {w.shape}, expected {net.w.shape}")
     net.w[...] = w
@@ -155,7 +156,7 @@ def load_dataset(path: Path) -> tuple[np.ndarray, np.ndarray]:
         with np.load(path, allow_pickle=False) as data:
             return np.array(data["inputs"], dtype=float), np.array(data["targets"], dtype=float)
     except (OSError, KeyError, ValueError) as exc:
-        raise ValueError(f"cannot read a labelled dataset from {path}: {exc}") from exc
+        raise ValueError(f"cannot read a labelled dataset from {path} (made by `hil teach`): {exc}") from exc
 
 
 LEARNERS: dict[str, Callable[[Any, np.random.Generator], Learner]] = {

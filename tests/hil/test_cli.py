@@ -180,3 +180,13 @@ def test_sigterm_then_restart_resumes_saved_learner(tmp_path: Path) -> None:
         np.testing.assert_array_equal(restored["arrays"][name], array)
     assert session.progress.ticks == s["ticks"]
     assert session.checkpoint_info["resumed_from"] == str(info.path)
+
+
+def test_missing_hybrid_dataset_is_a_one_line_config_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = tmp_path / "hybrid.toml"
+    cfg.write_text('[rig]\nid = "h"\nkind = "gripper"\n[learner]\nkind = "hybrid"\ndataset = "nowhere.npz"\n')
+    assert main(["run", str(cfg), "--lockstep", "--ticks", "5", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(cfg) in err and "learner" in err and "hil teach" in err
