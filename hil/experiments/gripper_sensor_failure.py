@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.config import GARICConfig, HilConfig, HybridConfig, load_config
+from hil.config import GARICConfig, HilConfig, load_config
 from learners.base import Learner
 
 FAILURE_AT_S = 5.5
@@ -116,27 +116,30 @@ def run_interaction(
 
 
 def _learner(config: HilConfig, kind: str, rules: dict[str, Any], seed: int) -> Learner:
-    from hil.rig import build_learner
+    """The supervised rules as a fixed controller, or GARIC / the hybrid seeded with them (the
+    paper seeds both on-line learners with the rules of its condition (i))."""
     from learners.fuzzy import NeurofuzzyController
+    from learners.garic import GARIC
+    from learners.hybrid import Hybrid
 
     if kind == "supervised":
         return NeurofuzzyController(rules["net"].copy())
     base = config.learner if isinstance(config.learner, GARICConfig) else GARICConfig()
-    fields = {k: getattr(base, k) for k in ("fuzzy", "eta", "momentum", "beta1", "beta2", "gamma")}
-    # Retraining is capped at 10 epochs here (~1 s in the worker) to keep 10 tests short; a
-    # daemon's default is 50 (the paper's retraining took 5-10 s).
-    cfg: GARICConfig = (
-        HybridConfig(**fields, retrain_max_epochs=10) if kind == "hybrid" else GARICConfig(**fields)
-    )
-    learner = build_learner(cfg, np.random.default_rng(seed))
-    learner.asn.w[...] = rules["net"].w  # type: ignore[attr-defined]  # seeded with the rules of (i)
+    rates = {k: getattr(base, k) for k in ("eta", "momentum", "beta1", "beta2", "gamma")}
+    rng = np.random.default_rng(seed)
     if kind == "hybrid":
         ds = rules["dataset"]
-        learner.sln_w = rules["net"].w.copy()  # type: ignore[attr-defined]
-        learner._inputs = [ds.inputs]  # type: ignore[attr-defined]
-        learner._targets = [ds.targets]  # type: ignore[attr-defined]
-        learner.deterministic = True  # type: ignore[attr-defined]
-    return learner
+        # Retraining is capped at 10 epochs here (~1 s in the worker) to keep 10 tests short; a
+        # daemon's default is 50 (the paper's retraining took 5-10 s).
+        return Hybrid(
+            rules["net"].copy(),
+            rng,
+            dataset=(ds.inputs, ds.targets),
+            max_epochs=10,
+            deterministic=True,
+            **rates,
+        )
+    return GARIC(rules["net"].copy(), rng, **rates)
 
 
 def run_test(
