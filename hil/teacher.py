@@ -113,9 +113,7 @@ def record_dataset(
     Raises:
         RuntimeError: if fewer than ``trials`` good trials came out of ``max_trials``.
     """
-    from hil.clock import VirtualClock
-    from hil.rig import build_rig
-    from hil.session import RunOptions, Session
+    from hil.experiments.lockstep import run_lockstep
 
     inputs: list[np.ndarray] = []
     targets: list[np.ndarray] = []
@@ -130,22 +128,14 @@ def record_dataset(
                 config.backend, disturbance=replace(config.backend.disturbance, seed=seed * 1000 + run)
             ),
         )
-        clock = VirtualClock()
-        rig = build_rig(trial_cfg, clock=clock, seed=seed * 1000 + run, lockstep=True)
-        rig.learner = KeyboardTeacher()
-        session = Session(
-            rig,
-            clock,
-            RunOptions(
-                seed=seed,
-                lockstep=True,
-                duration_s=trial_s,
-                resume=False,
-                checkpoints=False,
-                record_trace=True,
-            ),
+        session, _ = run_lockstep(
+            trial_cfg,
+            seed=seed,
+            rig_seed=seed * 1000 + run,
+            learner=KeyboardTeacher(),
+            duration_s=trial_s,
+            record_trace=True,
         )
-        session.run()
         run += 1
         dropped = max(session.trace_column("truth.dropped"), default=0.0)
         crushed = max(session.trace_column("truth.crushing"), default=0.0)

@@ -104,6 +104,26 @@ def memberships(x: float, centres: Sequence[float]) -> np.ndarray:
     return mu
 
 
+def _initial_weights(
+    shape: tuple[int, int], weights: np.ndarray | None, rng: np.random.Generator | None, initial_weight: float
+) -> np.ndarray:
+    """Rule confidences to start from: given, uniform random in [0, 1), or all ``initial_weight``;
+    clipped to [0, 1].
+
+    Raises:
+        ValueError: if ``weights`` has another shape.
+    """
+    if weights is not None:
+        w = np.array(weights, dtype=float)
+        if w.shape != shape:
+            raise ValueError(f"weights have shape {w.shape}, expected {shape}")
+    elif rng is not None:
+        w = rng.uniform(0.0, 1.0, size=shape)
+    else:
+        w = np.full(shape, float(initial_weight))
+    return np.clip(w, 0.0, 1.0)
+
+
 class NeurofuzzyNetwork:
     """The Fig. 3 network: slip and force in, motor voltage out, rule confidences ``w`` trainable.
 
@@ -157,16 +177,7 @@ class NeurofuzzyNetwork:
         # cancel in the CoS ratio; kept so the formula reads as the paper's method.
         self.areas = np.full(self.n_outputs, 0.5 * self.output_width)
         self._area_centres = self.areas * self.centres
-        shape = (self.n_rules, self.n_outputs)
-        if weights is not None:
-            w = np.array(weights, dtype=float)
-            if w.shape != shape:
-                raise ValueError(f"weights have shape {w.shape}, expected {shape}")
-        elif rng is not None:
-            w = rng.uniform(0.0, 1.0, size=shape)
-        else:
-            w = np.full(shape, float(initial_weight))
-        self.w = np.clip(w, 0.0, 1.0)
+        self.w = _initial_weights((self.n_rules, self.n_outputs), weights, rng, initial_weight)
 
     # --- weights --------------------------------------------------------------------------------
 
@@ -220,11 +231,7 @@ class NeurofuzzyNetwork:
     def evaluate(self, slip: float, force: float) -> tuple[np.ndarray, float, float]:
         """(rule activations mu, output y, CoS denominator); the last two feed :meth:`gradient_at`."""
         mu = self.rule_activations(slip, force)
-        g = mu @ self.w  # total scaling of each output set
-        den = float(g @ self.areas)
-        if den <= 0.0:
-            return mu, self.default_output, 0.0
-        return mu, float(g @ self._area_centres) / den, den
+        return (mu, *self.centre_of_sums(mu))
 
     def forward(self, slip: float, force: float) -> float:
         """The motor voltage (V) for ``slip`` (mm/s) and ``force`` (mN): centre of sums."""
@@ -243,6 +250,15 @@ class NeurofuzzyNetwork:
             "output_width": self.output_width,
             "default_output": self.default_output,
         }
+
+    def centre_of_sums(self, mu: np.ndarray) -> tuple[float, float]:
+        """(output y, denominator) of CoS for rule activations ``mu`` (``default_output`` and 0
+        when no rule fires into any output set)."""
+        g = mu @ self.w  # total scaling of each output set
+        den = float(g @ self.areas)
+        if den <= 0.0:
+            return self.default_output, 0.0
+        return float(g @ self._area_centres) / den, den
 
     def gradient_at(self, mu: np.ndarray, y: float, den: float) -> np.ndarray:
         """dy/dw from :meth:`evaluate`'s results: mu_i A_j (c_j - y) / den, shape (n_rules, n_outputs).
@@ -456,16 +472,7 @@ class FuzzyGrid:
         self.areas = np.full(self.n_outputs, 0.5 * self.output_width)
         self._area_centres = self.areas * self.centres
         self.n_rules = int(np.prod([len(c) for c in self.input_centres]))
-        shape = (self.n_rules, self.n_outputs)
-        if weights is not None:
-            w = np.array(weights, dtype=float)
-            if w.shape != shape:
-                raise ValueError(f"weights have shape {w.shape}, expected {shape}")
-        elif rng is not None:
-            w = rng.uniform(0.0, 1.0, size=shape)
-        else:
-            w = np.full(shape, float(initial_weight))
-        self.w = np.clip(w, 0.0, 1.0)
+        self.w = _initial_weights((self.n_rules, self.n_outputs), weights, rng, initial_weight)
 
     def rule_activations(self, x: Sequence[float]) -> np.ndarray:
         """Firing strengths, row-major over the inputs (first input slowest, like the boxes)."""
@@ -481,12 +488,9 @@ class FuzzyGrid:
     def evaluate_vector(self, x: np.ndarray) -> tuple[np.ndarray, float, float]:
         """(rule activations, output, CoS denominator) for observation ``x``."""
         mu = self.rule_activations(x)
-        g = mu @ self.w
-        den = float(g @ self.areas)
-        if den <= 0.0:
-            return mu, self.default_output, 0.0
-        return mu, float(g @ self._area_centres) / den, den
+        return (mu, *self.centre_of_sums(mu))
 
+    centre_of_sums = NeurofuzzyNetwork.centre_of_sums
     gradient_at = NeurofuzzyNetwork.gradient_at
 
     def describe(self) -> dict[str, Any]:

@@ -47,43 +47,25 @@ def configure(config: HilConfig, filter_kind: str | None, learner_kind: str | No
 
 def run_seed(config: HilConfig, seed: int, stop_when_balanced: int, max_failures: int) -> dict[str, Any]:
     """Learn from scratch with ``seed``; then record the Fig. 13 trace with what was learned."""
-    from hil.clock import VirtualClock
-    from hil.rig import build_rig
-    from hil.session import RunOptions, Session
+    from hil.experiments.lockstep import run_lockstep
 
-    clock = VirtualClock()
-    rig = build_rig(config, clock=clock, seed=seed)
-    options = RunOptions(
-        seed=seed,
-        lockstep=True,
-        stop_when_balanced=stop_when_balanced,
-        max_failures=max_failures,
-        resume=False,
-        checkpoints=False,
+    session, summary = run_lockstep(
+        config, seed=seed, stop_when_balanced=stop_when_balanced, max_failures=max_failures
     )
-    summary = Session(rig, clock, options).run()
-
     # Fig. 13: the ball placed near an end, the learned controller (still learning on-line) in charge.
     placed = replace(
         config,
         backend=replace(config.backend, initial=BeamInitial(position_m=FIG13_START_M, position_spread_m=0.0)),
     )
-    clock13 = VirtualClock()
-    rig13 = build_rig(placed, clock=clock13, seed=seed + 1_000_003)
-    rig13.learner.load_state_dict(rig.learner.state_dict())
-    session13 = Session(
-        rig13,
-        clock13,
-        RunOptions(
-            seed=seed,
-            lockstep=True,
-            max_ticks=FIG13_TICKS,
-            resume=False,
-            checkpoints=False,
-            record_trace=True,
-        ),
+    session13, fig13 = run_lockstep(
+        placed,
+        seed=seed,
+        rig_seed=seed + 1_000_003,
+        learner_state=session.rig.learner.state_dict(),
+        max_ticks=FIG13_TICKS,
+        record_trace=True,
     )
-    fig13 = session13.run()
+    trace13 = {name: session13.trace_column(name) for name in FIG13_COLUMNS}
     return {
         "seed": seed,
         "failures": summary["failures"],
@@ -95,11 +77,8 @@ def run_seed(config: HilConfig, seed: int, stop_when_balanced: int, max_failures
         "wall_s": summary["wall_s"],
         "episode_ticks": summary["episode_ticks"],
         "safety": summary["safety"],
-        "fig13": {
-            "failures": fig13["failures"],
-            "trace": {name: session13.trace_column(name) for name in FIG13_COLUMNS},
-        },
-        "after_learning": _quality({name: session13.trace_column(name) for name in FIG13_COLUMNS}),
+        "fig13": {"failures": fig13["failures"], "trace": trace13},
+        "after_learning": _quality(trace13),
     }
 
 

@@ -70,9 +70,7 @@ def run_interaction(
 ) -> dict[str, Any]:
     """One interaction: the can placed between the open fingers, the experimenter's script, the
     learner in charge (it keeps what it learned). Returns drops, crushes and optionally a trace."""
-    from hil.clock import VirtualClock
-    from hil.rig import build_rig
-    from hil.session import RunOptions, Session
+    from hil.experiments.lockstep import run_lockstep
 
     # Seed 001 section 8: "experiments were carried out with a range of weights in the metal can,
     # different from the ones used in collecting the labeled training data": each interaction
@@ -85,25 +83,15 @@ def run_interaction(
         disturbance=replace(config.backend.disturbance, seed=seed),
         initial=replace(config.backend.initial, extra_mass_g=extra_g),
     )
-    clock = VirtualClock()
-    rig = build_rig(replace(config, backend=backend), clock=clock, seed=seed, lockstep=True)
-    rig.learner.close()
-    rig.learner = learner
     learner.end_episode()  # a new interaction starts in GARIC's start state
-    session = Session(
-        rig,
-        clock,
-        RunOptions(
-            seed=seed,
-            lockstep=True,
-            duration_s=duration_s,
-            resume=False,
-            checkpoints=False,
-            record_trace=True,
-            close_learner=False,
-        ),
+    session, summary = run_lockstep(
+        replace(config, backend=backend),
+        seed=seed,
+        learner=learner,
+        duration_s=duration_s,
+        record_trace=True,
+        close_learner=False,
     )
-    summary = session.run()
     out: dict[str, Any] = {
         "drops": _count_rises(session.trace_column("truth.dropped")),
         "crushes": _count_rises(session.trace_column("truth.crushing")),
