@@ -69,8 +69,11 @@ class Reading(NamedTuple):
     Attributes:
         t: time of the sample on the loop's clock, s.
         values: one float per sensor in ``BackendSpec.sensors`` order; NaN where a value is missing.
-        frame_age_s: age of the newest data at read time, s (0 for a fresh sample).
-        faults: names of faults the backend itself reports (``"sensor_fault"``, ``"dropout"``, ...).
+        frame_age_s: age of the data at read time, s (0 for a fresh sample; when the sensors come in
+            several messages, the age of the oldest of them; inf when nothing was ever received).
+        faults: names of faults the backend itself reports (``"sensor_fault"``, ``"dropout"``, and
+            from the drivers ``"stale"``, ``"link_down"``, ``"heartbeat_lost"``, ``"rig_fault"``,
+            ``"rig_estop"``, ``"bus_error"``; see :data:`hil.safety.HALTING_FAULTS`).
     """
 
     t: float
@@ -122,8 +125,11 @@ class Fault:
 class Backend(abc.ABC):
     """A rig as the loop sees it.
 
-    ``open`` and ``close`` bracket use; ``close`` and ``safe`` are idempotent. ``read`` and ``write``
-    raise :class:`~hil.errors.BackendError` when the transport fails.
+    ``open`` and ``close`` bracket use; ``close`` and ``safe`` are idempotent. ``open`` raises
+    :class:`~hil.errors.BackendError` when the rig cannot be reached at all. After that, a real
+    backend (``drivers/``) never raises from ``read`` or ``write`` for transport trouble: it returns
+    at once from a cache its receiver thread fills, reports a lost link in ``Reading.faults``, and
+    reconnects in the background; the loop's safety supervisor sends the safe command meanwhile.
     """
 
     spec: BackendSpec
@@ -188,6 +194,8 @@ BackendFactory = Callable[..., Backend]
 # so that importing hil never imports a transport library that this rig does not need.
 BACKENDS: dict[str, str] = {
     "sim": "sim_backends:create_analytic",
+    "can": "drivers.can:create_can_backend",
+    "serial": "drivers.serial:create_serial_backend",
 }
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -483,7 +483,13 @@ def load_config(path: str | Path) -> HilConfig:
             unknown key, wrong type or out-of-range value.
     """
     table = load_toml(Path(path))
-    return build(HilConfig, _with_rig_defaults(table), file=path)
+    config = build(HilConfig, _with_rig_defaults(table), file=path)
+    backend = config.backend
+    if isinstance(backend, CanBackendConfig) and not Path(backend.dbc).is_absolute():
+        # A DBC next to its config is found wherever the daemon is started from.
+        dbc = Path(path).parent / backend.dbc
+        config = replace(config, backend=replace(backend, dbc=str(dbc)))
+    return config
 
 
 def config_from_dict(table: dict[str, Any], *, source: str = "<dict>") -> HilConfig:
@@ -492,7 +498,8 @@ def config_from_dict(table: dict[str, Any], *, source: str = "<dict>") -> HilCon
 
 
 # At the end: config_gripper imports FaultConfig from this module.
+from hil.config_drivers import CanBackendConfig, SerialBackendConfig  # noqa: E402
 from hil.config_gripper import GripperSimConfig  # noqa: E402
 
-BackendConfig = SimBackendConfig | GripperSimConfig
+BackendConfig = SimBackendConfig | GripperSimConfig | CanBackendConfig | SerialBackendConfig
 SafetyConfigs = SafetyConfig | GripperSafetyConfig

@@ -213,16 +213,26 @@ class Rig:
         return isinstance(self.backend, SimulatedBackend)
 
 
-def build_rig(config: HilConfig, *, clock: Clock, seed: int, lockstep: bool = False) -> Rig:
+def build_rig(
+    config: HilConfig,
+    *,
+    clock: Clock,
+    seed: int,
+    lockstep: bool = False,
+    backend_options: dict[str, Any] | None = None,
+) -> Rig:
     """Assemble the rig described by ``config`` on ``clock``, seeded by ``seed``.
 
-    ``lockstep`` makes learners with background work (the hybrid) deterministic.
+    ``lockstep`` makes learners with background work (the hybrid) deterministic;
+    ``backend_options`` go to the backend's factory (``recorder`` for a CAN backend).
 
     Raises:
         BackendError: if the backend cannot be created.
     """
     backend_seed, learner_seed = seed_sequence(seed)
-    backend = create_backend(config.backend.kind, config.backend, clock=clock, seed=backend_seed)
+    backend = create_backend(
+        config.backend.kind, config.backend, clock=clock, seed=backend_seed, **(backend_options or {})
+    )
     if isinstance(backend, SimulatedBackend):
         for f in config.backend.faults:
             backend.inject(Fault(f.kind, f.sensor, f.start_s, f.duration_s, f.magnitude))  # type: ignore[arg-type]

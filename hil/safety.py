@@ -5,7 +5,10 @@ command that may be written, and the trips that shaped it. In order of precedenc
 
 1. latched e-stop (needs an explicit :meth:`SafetySupervisor.clear`)  -> safe command
 2. non-finite request (NaN/inf from a learner)                        -> safe command
-3. stale sensor data (frame older than ``stale_after_s``)              -> safe command
+3. the rig or its link reports trouble (``Reading.faults`` holds one of  -> safe command
+   ``HALTING_FAULTS``: link down, heartbeat lost, the rig's own fault or
+   e-stop state, stale data as the driver judges it)
+   stale sensor data (frame older than ``stale_after_s``)              -> safe command
 4. missing or implausible sensor data for ``implausible_trip_ticks``   -> safe command
    consecutive ticks, or a non-finite state estimate
 5. clamp to +-``voltage_limit_V``
@@ -32,6 +35,7 @@ from hil.filters import State
 TRIP_KINDS = (
     "estop",
     "nonfinite_action",
+    "rig",
     "stale",
     "implausible",
     "nonfinite_state",
@@ -40,6 +44,12 @@ TRIP_KINDS = (
     "force_limit",
     "slew",
 )
+
+
+HALTING_FAULTS = frozenset({"link_down", "heartbeat_lost", "rig_fault", "rig_estop", "stale", "sensor_fault"})
+"""Faults a backend reports (``Reading.faults``) that stop control: a driver says ``stale`` by its
+own, tighter threshold (a CAN rig's 10 ms frames are stale after 100 ms, within two 50 ms ticks);
+``sensor_fault`` is the rig's own status bit saying its readings are not to be trusted."""
 
 
 class Decision(NamedTuple):
@@ -116,6 +126,8 @@ class SafetySupervisor:
         if not math.isfinite(request_V):
             return self._safe("nonfinite_action")
         reading = state.reading
+        if reading.faults and not HALTING_FAULTS.isdisjoint(reading.faults):
+            return self._safe("rig")
         if not reading.frame_age_s <= self.config.stale_after_s:  # NaN age: unknown, so stale
             return self._safe("stale")
         if self._implausible(state):

@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,15 +29,23 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from hil.backend import Command
+from hil.backend import Command, Reading
 from hil.checkpoint import CheckpointStore
 from hil.clock import Clock
 from hil.errors import CheckpointError, CorruptCheckpointError, HilError, LearnerStateError
 from hil.filters import State
 from hil.loop import STAGES, FixedRateLoop
 from hil.rig import Rig
+from hil.safety import Decision
 from hil.tasks.beam import RecoveryTimeout
 from learners.base import LearnerStateError as _LearnerStateMismatch
+
+CONTROL_MODES = ("inactive", "active", "fault", "estop")
+"""The daemon's control mode (DESIGN.md telemetry ``mode``): ``active`` while the learner's commands
+go to the rig, ``fault`` while the rig or its link is in trouble (the safe command goes out and
+control resumes by itself when the trouble clears), ``estop`` while the e-stop is latched."""
+FAULT_TRIPS = frozenset({"rig", "stale", "implausible", "nonfinite_state"})
+MODE_HISTORY = 200  # mode transitions kept for the summary (the full history goes to events)
 
 STAMP_BATCH = 2048  # ticks of stage time stamps buffered before binning (one list append per tick)
 
@@ -144,6 +152,9 @@ class Session:
         self._observe = getattr(rig.learner, "observe", None) if hasattr(rig.task, "mdp_state") else None
         self._pending = False  # the learner acted last tick and awaits its reinforcement
         self._fault: str | None = None
+        self.mode = "inactive"
+        self.mode_ticks: Counter[str] = Counter()
+        self.mode_changes: deque[dict[str, Any]] = deque(maxlen=MODE_HISTORY)
         self.trace: list[tuple[float, ...]] = []
         self.trace_columns: list[str] = []
         self._stamps: list[tuple[int, ...]] = []  # per-tick stage boundaries, ns; binned in batches
@@ -240,6 +251,7 @@ class Session:
             # Something other than the learner's action goes on the wire: no credit either way.
             rig.learner.interrupt()
             self._pending = False
+        self._follow_mode(k, reading, decision)
         t4 = ns()
         rig.backend.write(Command(np.array((decision.command_V,)), decision.enable))
         self._held_V = decision.command_V if decision.enable else 0.0
@@ -253,6 +265,30 @@ class Session:
         self.progress.ticks += 1
         self.session_ticks += 1
         return self._keep_going(state.t)
+
+    def _follow_mode(self, k: int, reading: Reading, decision: Decision) -> None:
+        """Update the control mode from this tick's reading and safety decision."""
+        if self.rig.safety.estopped:
+            mode = "estop"
+        elif decision.enable or FAULT_TRIPS.isdisjoint(decision.trips):
+            mode = "active"
+        else:
+            mode = "fault"
+        self.mode_ticks[mode] += 1
+        if mode == self.mode:
+            return
+        change = {
+            "tick": k,
+            "t": round(reading.t, 6),
+            "mode": mode,
+            "previous": self.mode,
+            "trips": list(decision.trips),
+            "faults": sorted(reading.faults),
+            "frame_age_s": reading.frame_age_s if math.isfinite(reading.frame_age_s) else None,
+        }
+        self.mode = mode
+        self.mode_changes.append(change)
+        self.event("mode", **change)
 
     def _flush_stage_times(self) -> None:
         """Bin the buffered stage time stamps (one tuple per tick) into the stage histograms."""
@@ -387,6 +423,7 @@ class Session:
         if self.options.resume:
             self.resume()
         rig.backend.open()  # a backend that cannot open raises here, before anything was driven
+        self.mode = "active"
         try:
             self._t_start = self.clock.now()
             self._next_checkpoint_s = self._checkpoint_clock() + rig.config.checkpoint.every_s
@@ -401,6 +438,7 @@ class Session:
             raise
         finally:
             self._wall_end = time.perf_counter()
+            self.mode = "inactive"
             rig.backend.safe()
             rig.backend.close()
             if self.options.close_learner:
@@ -451,6 +489,11 @@ class Session:
                 "trips": int(sum(self.rig.safety.trips.values())),
                 "by_kind": dict(self.rig.safety.trips),
             },
+            "control_mode": {
+                "ticks": dict(self.mode_ticks),
+                "changes": list(self.mode_changes),
+            },
+            "backend_stats": self.rig.backend.stats() if hasattr(self.rig.backend, "stats") else {},
             "filter_rejected": self.rig.filter.rejected_total,
             "totals": {"ticks": p.ticks, "failures": p.failures},
             "episode_ticks": list(p.episode_ticks[-self.session_failures :]) if self.session_failures else [],
