@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 CONFIG ?= deploy/beam-sim.toml
 
-.PHONY: run test lint venv clean experiment
+.PHONY: run test lint venv clean experiment emulate bench-wire
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -31,6 +31,21 @@ lint: $(STAMP)
 ## experiment: seed 000 Figs. 12/13 over 10 seeds in lockstep (summary and plots under var/)
 experiment: $(STAMP)
 	$(BIN)/hil experiment beam-learning --seeds 10 --summary var/beam-learning.json --plots var/plots
+
+## emulate: the beam rig emulated behind slcan on a pty, and the daemon running against it over the wire
+emulate: $(STAMP)
+	mkdir -p var/emulator
+	$(BIN)/hil emulate deploy/beam-sim.toml --transport can:slcan:pty --link var/emulator/beam-slcan \
+		--summary var/emulator/emulator.json & emu=$$!; \
+	trap 'kill -TERM $$emu; wait $$emu' EXIT INT TERM; \
+	for i in $$(seq 1 500); do [ -e var/emulator/beam-slcan ] && break; sleep 0.02; done; \
+	$(BIN)/hil run deploy/beam-emulated.toml --summary var/emulator/run-summary.json
+
+## bench-wire: command-to-sensor round trip over slcan-pty, udp-multicast (in a network namespace), serial-pty
+bench-wire: $(STAMP)
+	mkdir -p var
+	unshare -rn sh -c 'ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && \
+		$(BIN)/hil bench wire-roundtrip --summary var/bench-wire.json'
 
 clean:
 	rm -rf $(VENV) var build *.egg-info .pytest_cache .ruff_cache .hypothesis

@@ -1,9 +1,15 @@
 """The ``hil`` command line.
 
     hil run CONFIG [--lockstep] [--seed N] [--ticks N | --duration S] [--stop-when-balanced N]
-                   [--max-failures N] [--fresh | --resume] [--summary PATH] [--quiet]
+                   [--max-failures N] [--fresh | --resume] [--summary PATH] [--record-can FILE] [--quiet]
+    hil emulate CONFIG --transport can:slcan:pty|can:INTERFACE:CHANNEL|serial:pty|serial:PATH
+                   [--link PATH] [--fault KIND[:k=v,...]] [--duration S] [--summary PATH] [--echo]
+    hil teach CONFIG --out DIR [--seed N] [--trials N]
+    hil rules CHECKPOINT [--threshold C]
     hil experiment beam-learning --seeds N [--filter kalman|differencing] [--learner KIND]
                    --summary PATH --plots DIR [--config PATH] [--jobs N]
+    hil experiment gripper-sensor-failure [--seed N] [--tests N] --summary PATH [--plots DIR]
+    hil bench wire-roundtrip [--transport slcan-pty|udp-multicast|serial-pty] [--n N] [--summary PATH]
 
 Exit codes: 0 done, 1 runtime error (backend, checkpoint), 2 bad config or usage, 130 interrupted
 before the loop started.
@@ -94,6 +100,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--resume", action="store_true", help="in lockstep, continue from this seed's checkpoint"
     )
     run.add_argument("--summary", type=Path, metavar="PATH", help="write the run summary JSON here")
+    run.add_argument(
+        "--record-can",
+        type=Path,
+        metavar="FILE",
+        help="record every CAN frame received and sent (.blf, .asc, .log, .csv: python-can's Logger)",
+    )
     run.add_argument("--quiet", action="store_true", help="no progress line")
 
     teach = sub.add_parser(
@@ -125,6 +137,55 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--plots", type=Path, metavar="DIR", help="write fig12.png and fig13.png here")
     bl.add_argument("--jobs", type=_positive_int, default=min(2, os.cpu_count() or 1), help="parallel seeds")
     bl.add_argument("--quiet", action="store_true")
+    em = sub.add_parser(
+        "emulate",
+        help="run a simulated rig in real time behind the real wire (CAN or serial), speaking its ICD",
+        description="Runs the rig of CONFIG (a simulated backend) in real time as firmware would: sensor "
+        "frames, heartbeat, the 200 ms command watchdog. Prints the port to connect to.",
+    )
+    em.add_argument("config", type=Path, help="rig config with a simulated backend (deploy/beam-sim.toml)")
+    em.add_argument(
+        "--transport",
+        required=True,
+        help="can:slcan:pty | can:INTERFACE:CHANNEL (can:udp_multicast:239.74.163.2) | serial:pty | "
+        "serial:PATH",
+    )
+    em.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="KIND[:k=v,...]",
+        help="silence | unplug | frame_loss | corrupt_crc | repeat_counter | stuck, with start=S, "
+        "duration=S, p=P, sensor=NAME (e.g. silence:start=2,duration=1); repeatable",
+    )
+    em.add_argument(
+        "--link", type=Path, help="make this symlink to the pty (a stable name, like a udev rule)"
+    )
+    em.add_argument(
+        "--bus-option", action="append", default=[], metavar="KEY=VALUE", help="python-can Bus option"
+    )
+    em.add_argument("--dbc", type=Path, help="CAN database (default deploy/beam.dbc)")
+    em.add_argument("--seed", type=int, default=0)
+    em.add_argument("--duration", type=_positive_float, metavar="S", help="stop after S seconds")
+    em.add_argument("--summary", type=Path, metavar="PATH", help="write what the firmware saw here on exit")
+    em.add_argument(
+        "--echo",
+        action="store_true",
+        help="answer each valid command with one sensor frame and send no periodic ones (for benchmarks)",
+    )
+    bench = sub.add_parser("bench", help="measure the product's own numbers")
+    bench_sub = bench.add_subparsers(dest="bench", required=True)
+    wr = bench_sub.add_parser(
+        "wire-roundtrip", help="command-to-sensor round trip over slcan-pty, udp-multicast and serial-pty"
+    )
+    wr.add_argument(
+        "--transport",
+        action="append",
+        choices=("slcan-pty", "udp-multicast", "serial-pty"),
+        help="repeatable; default all three (udp-multicast needs a network namespace: make bench-wire)",
+    )
+    wr.add_argument("--n", type=_positive_int, default=2000, help="round trips per transport")
+    wr.add_argument("--summary", type=Path, metavar="PATH")
     gs = exp_sub.add_parser("gripper-sensor-failure", help="seed 001 Figs. 9-12: the force-sensor failure")
     gs.add_argument("--seed", type=int, default=0, help="seed of the teacher, the tests and the learners")
     gs.add_argument("--tests", type=_positive_int, default=10, help="tests per learner (default 10)")
@@ -147,6 +208,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_rules(args)
         if args.command == "teach":
             return cmd_teach(args)
+        if args.command == "emulate":
+            return cmd_emulate(args)
+        if args.command == "bench" and args.bench == "wire-roundtrip":
+            from hil.experiments.wire_roundtrip import cmd_wire_roundtrip
+
+            return cmd_wire_roundtrip(args)
         if args.command == "experiment" and args.experiment == "beam-learning":
             from hil.experiments.beam_learning import cmd_beam_learning
 
@@ -172,8 +239,22 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     config = load_config(args.config)
     clock = VirtualClock() if args.lockstep else MonotonicClock()
+    backend_options: dict[str, Any] = {}
+    if args.record_can is not None:
+        if config.backend.kind != "can":
+            raise ConfigError(args.config, "backend.kind", "--record-can needs a CAN backend")
+        import can
+
+        args.record_can.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            backend_options["recorder"] = can.Logger(args.record_can)
+        except ValueError as exc:  # an extension python-can has no writer for
+            print(f"hil: --record-can: {exc}", file=sys.stderr)
+            return EXIT_CONFIG
     try:
-        rig = build_rig(config, clock=clock, seed=args.seed, lockstep=args.lockstep)
+        rig = build_rig(
+            config, clock=clock, seed=args.seed, lockstep=args.lockstep, backend_options=backend_options
+        )
     except ValueError as exc:  # a rule base or dataset named by the config is missing or wrong
         raise ConfigError(args.config, "learner", str(exc)) from exc
     if args.lockstep and not rig.simulated:
@@ -223,6 +304,66 @@ def cmd_run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     return EXIT_OK if summary["fault"] is None else EXIT_ERROR
+
+
+def cmd_emulate(args: argparse.Namespace) -> int:
+    """``hil emulate``: see :mod:`sim_backends.emulator.runner`."""
+    import threading
+
+    from hil.config import load_config
+    from sim_backends.emulator import Emulator, EmulatorFault, Transport
+    from sim_backends.emulator.runner import DEFAULT_DBC
+
+    config = load_config(args.config)
+    try:
+        transport = Transport.parse(args.transport)
+        faults = tuple(EmulatorFault.parse(f) for f in args.fault)
+        options = dict(_key_value(o) for o in args.bus_option)
+    except ValueError as exc:
+        print(f"hil emulate: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    try:
+        emulator = Emulator(
+            config,
+            transport,
+            faults=faults,
+            seed=args.seed,
+            link=args.link,
+            bus_options=options,
+            dbc=args.dbc or DEFAULT_DBC,
+            config_path=str(args.config),
+            echo=args.echo,
+        )
+    except ValueError as exc:
+        print(f"hil emulate: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        summary = emulator.run(duration_s=args.duration, stop=stop, announce=sys.stdout)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    if args.summary is not None:
+        write_json_atomic(args.summary, summary)
+    print(
+        f"hil emulate: stopped after {summary['ran_s']} s: {summary['sensor_frames']} sensor frames, "
+        f"{summary['commands_valid']} valid commands, {summary['commands_rejected']} rejected, "
+        f"{summary['watchdog_trips']} watchdog trips",
+        file=sys.stderr,
+    )
+    return EXIT_OK
+
+
+def _key_value(text: str) -> tuple[str, str]:
+    key, sep, value = text.partition("=")
+    if not (key and sep):
+        raise ValueError(f"expected KEY=VALUE, got {text!r}")
+    return key, value
 
 
 def cmd_teach(args: argparse.Namespace) -> int:
