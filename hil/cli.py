@@ -107,6 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="record every CAN frame received and sent (.blf, .asc, .log, .csv: python-can's Logger)",
     )
     run.add_argument("--quiet", action="store_true", help="no progress line")
+    tel = run.add_mutually_exclusive_group()
+    tel.add_argument("--no-telemetry", action="store_true", help="do not publish over Zenoh")
+    tel.add_argument("--telemetry", action="store_true", help="publish over Zenoh in lockstep too")
 
     teach = sub.add_parser(
         "teach", help="record the scripted teacher's dataset and train the rules (seed 001)"
@@ -282,7 +285,16 @@ def cmd_run(args: argparse.Namespace) -> int:
         resume=resume,
         progress=progress,
     )
-    session = Session(rig, clock, options, checkpoint_dir=checkpoint_dir)
+    telemetry = None
+    if config.telemetry.enabled and not args.no_telemetry and (args.telemetry or not args.lockstep):
+        from hil.telemetry import Telemetry, token_from_config
+
+        telemetry = Telemetry(config.telemetry, config.rig.id, token=token_from_config(config.telemetry))
+    session = Session(rig, clock, options, checkpoint_dir=checkpoint_dir, telemetry=telemetry)
+    if telemetry is not None:
+        telemetry.stats_provider = session.telemetry_stats
+        telemetry.status_provider = session.telemetry_status
+        telemetry.start()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
         session.stop()
@@ -293,6 +305,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+        if telemetry is not None:
+            telemetry.close()
+    if telemetry is not None:
+        summary["telemetry"] = telemetry.stats()
+        if not telemetry.stats()["published"]:
+            print(f"hil: warning: telemetry published nothing ({telemetry.last_error})", file=sys.stderr)
     if args.summary is not None:
         write_json_atomic(args.summary, summary)
     loop = summary["loop"]

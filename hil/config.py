@@ -380,6 +380,34 @@ class GripperSafetyConfig:
 
 
 @dataclass(frozen=True)
+class TelemetryConfig:
+    """``[telemetry]``: the Zenoh session the daemon publishes on (DESIGN.md "Telemetry over Zenoh").
+
+    The default is a peer listening on loopback only, so ``hil monitor --connect tcp/127.0.0.1:7447``
+    on the same machine sees the rig and nothing is exposed to the network; a site points its rigs
+    at its routers with ``mode = "client"`` and ``connect = ["tcp/router:7447"]``.
+    """
+
+    enabled: bool = True
+    """Publish in real-time runs (``hil run --no-telemetry`` turns it off; lockstep runs only publish
+    with ``--telemetry``)."""
+    mode: Literal["peer", "client"] = "peer"
+    connect: tuple[str, ...] = ()
+    """Zenoh endpoints to connect to (``tcp/10.0.0.2:7447``): routers, or peers."""
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    """Endpoints to listen on (peers only): others connect here."""
+    multicast_scouting: bool = False
+    """Zenoh's multicast discovery; off so that a daemon never sprays a lab network uninvited."""
+    tls: dict[str, str] = field(default_factory=dict)
+    """Passed through to Zenoh's ``transport/link/tls/<key>`` (``root_ca_certificate``,
+    ``connect_certificate``, ``connect_private_key``, ``enable_mtls``, ...) for ``tls/`` endpoints."""
+    queue_size: int = field(default=4096, metadata=field_range(16, 10_000_000))
+    """Ticks of telemetry queued for the publisher thread; beyond it ticks are dropped and counted."""
+    token_file: str | None = None
+    """File with the token remote commands must carry (mode 0600); without it commands are refused."""
+
+
+@dataclass(frozen=True)
 class CheckpointConfig:
     """``[checkpoint]``: where and how often learned state is saved."""
 
@@ -420,6 +448,7 @@ class HilConfig:
     learner: LearnerConfig = field(default_factory=SRVBoxesConfig)
     safety: SafetyConfigs = field(default_factory=SafetyConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
 
     def validate(self) -> None:
         rig = self.rig.kind

@@ -75,6 +75,7 @@ class FixedRateLoop:
         self.period_s = period_s
         self.clock = clock
         self.busy = busy  # True while background work runs: its ticks are also counted apart
+        self.last_compute_us = 0.0  # the previous tick's compute time (telemetry's stats window)
         self.stats = LoopStats(period_s)
         self._stop = False
 
@@ -106,6 +107,7 @@ class FixedRateLoop:
             keep_going = tick(k, deadline)
             compute_us = (perf() - c0) * 1e6
             compute.record(compute_us)
+            self.last_compute_us = compute_us
             stats.ticks += 1
             k += 1
             if busy:

@@ -38,6 +38,7 @@ from hil.loop import STAGES, FixedRateLoop
 from hil.rig import Rig
 from hil.safety import Decision
 from hil.tasks.beam import RecoveryTimeout
+from hil.telemetry import RemoteCommand, Telemetry
 from learners.base import LearnerStateError as _LearnerStateMismatch
 
 CONTROL_MODES = ("inactive", "active", "fault", "estop")
@@ -132,8 +133,15 @@ class Session:
         options: RunOptions,
         checkpoint_dir: Path | None = None,
         on_event: Callable[[str, dict[str, Any]], None] | None = None,
+        telemetry: Telemetry | None = None,
     ) -> None:
         self.rig = rig
+        self.telemetry = telemetry
+        self.learning = True  # remote command "learning off" freezes the learner's weights
+        self._reward = math.nan
+        self._failure = False
+        self._episode_return = 0.0
+        self._started_s = time.monotonic()
         self.clock = clock
         self.options = options
         self.loop = FixedRateLoop(
@@ -177,9 +185,12 @@ class Session:
     # -- events ----------------------------------------------------------------------------------
     def event(self, kind: str, **detail: Any) -> None:
         """Record an event (and pass it to ``on_event``)."""
-        self.events.append((self.clock.now(), kind, detail))
+        now = self.clock.now()
+        self.events.append((now, kind, detail))
         if self._on_event is not None:
             self._on_event(kind, detail)
+        if self.telemetry is not None:
+            self.telemetry.publish("event", {"t": now, "kind": kind, "detail": detail})
 
     def _report_corrupt(self, err: CorruptCheckpointError) -> None:
         self.checkpoint_info["corrupt"].append({"path": err.path, "reason": err.reason})
@@ -239,6 +250,11 @@ class Session:
     def tick(self, k: int, deadline_s: float) -> bool:
         rig = self.rig
         ns = time.perf_counter_ns
+        tel = self.telemetry
+        if tel is not None:
+            lateness_us = (self.clock.now() - deadline_s) * 1e6
+            if tel.commands:
+                self._apply_command(tel.take_command(), k)  # type: ignore[arg-type]
         t0 = ns()
         reading = rig.backend.read()
         t1 = ns()
@@ -258,6 +274,21 @@ class Session:
         t5 = ns()
         if self.options.record_trace:
             self._record(state, request, decision.command_V)
+        if tel is not None:
+            tel.publish_tick(
+                reading.t,
+                k,
+                reading.values.tolist(),
+                state.x.tolist(),
+                request,
+                decision.command_V if decision.enable else 0.0,
+                self._reward,
+                self._failure,
+                decision.trips,
+                lateness_us,
+                self.loop.last_compute_us,
+                self.mode,
+            )
         stamps = self._stamps
         stamps.append((t0, t1, t2, t3, t4, t5, ns()))
         if len(stamps) >= STAMP_BATCH:
@@ -265,6 +296,66 @@ class Session:
         self.progress.ticks += 1
         self.session_ticks += 1
         return self._keep_going(state.t)
+
+    def _apply_command(self, cmd: RemoteCommand, k: int) -> None:
+        """Apply a remote command at the start of tick ``k`` (before this tick's safety check)."""
+        rig = self.rig
+        if cmd.kind == "estop":
+            rig.safety.estop("remote e-stop")
+            self.event("estop", source="remote", tick=k)
+            cmd.finish(ok=True, tick=k, reason="e-stop latched: the safe command from this tick on")
+        elif cmd.kind == "clear":
+            was = rig.safety.clear()
+            self._fault = None
+            self.event("estop_cleared", source="remote", tick=k, was_latched=was)
+            cmd.finish(ok=True, tick=k, was_latched=was)
+        elif cmd.kind == "learning":
+            self.learning = cmd.on
+            self.event("learning", on=cmd.on, tick=k)
+            cmd.finish(ok=True, tick=k, learning=cmd.on)
+        elif cmd.kind == "crush":
+            press = getattr(rig.backend, "press_crush_button", None)
+            if press is None:
+                cmd.finish(
+                    ok=False,
+                    tick=k,
+                    reason="this backend has no operator button (a simulator presses its own)",
+                )
+                return
+            press(cmd.on)
+            self.event("crush_button", pressed=cmd.on, tick=k)
+            cmd.finish(ok=True, tick=k, pressed=cmd.on)
+        else:
+            cmd.finish(ok=False, tick=k, reason=f"unknown command {cmd.kind!r}")
+
+    def telemetry_stats(self) -> dict[str, Any]:
+        """The 1 Hz ``stats`` payload (read from the telemetry thread: plain reads of counters)."""
+        loop = self.loop.stats
+        p = self.progress
+        backend_stats = self.rig.backend.stats() if hasattr(self.rig.backend, "stats") else {}
+        rejected = sum(
+            v for key, v in backend_stats.items() if key.startswith("rejected_") and isinstance(v, int)
+        )
+        now = time.monotonic()
+        last = getattr(self, "_rate_mark", None)
+        self._rate_mark = (now, loop.ticks)
+        rate = (loop.ticks - last[1]) / (now - last[0]) if last and now > last[0] else 0.0
+        learner_stats = getattr(self.rig.learner, "stats", None)
+        return {
+            "t": self.clock.now(),
+            "ticks": p.ticks,
+            "tick_rate_hz": round(rate, 2),
+            "failures": p.failures,
+            "longest_run_ticks": p.longest_run_ticks,
+            "mode": self.mode,
+            "learning": self.learning,
+            "loop": {"overruns": loop.overruns},  # lateness and compute: the telemetry thread's window
+            "frames_rejected": rejected,
+            "learner": learner_stats() if callable(learner_stats) else {},
+        }
+
+    def telemetry_status(self) -> dict[str, Any]:
+        return {"mode": self.mode, "config_digest": self.rig.config.digest(), "learning": self.learning}
 
     def _follow_mode(self, k: int, reading: Reading, decision: Decision) -> None:
         """Update the control mode from this tick's reading and safety decision."""
@@ -307,9 +398,13 @@ class Session:
         progress = self.progress
         evaluation = task.evaluate(state, self._held_V)
         observation = task.observation(state)
+        self._reward = evaluation.reinforcement
+        self._failure = evaluation.failure
         if self._pending:
-            rig.learner.learn(evaluation.reinforcement, observation, evaluation.failure)
+            if self.learning:
+                rig.learner.learn(evaluation.reinforcement, observation, evaluation.failure)
             self._pending = False
+            self._episode_return += evaluation.reinforcement
             if self._observe is not None:
                 self._observe(task.mdp_state, task.time_in_state_s)  # type: ignore[attr-defined]
             if evaluation.failure:
@@ -319,6 +414,17 @@ class Session:
                 self.event(
                     "failure", index=progress.failures, ticks=progress.run_ticks, cause=evaluation.cause
                 )
+                if self.telemetry is not None:
+                    self.telemetry.publish(
+                        "episode",
+                        {
+                            "index": progress.failures,
+                            "ticks": progress.run_ticks,
+                            "return": self._episode_return,
+                            "cause": evaluation.cause,
+                        },
+                    )
+                self._episode_return = 0.0
                 progress.run_ticks = 0
                 task.begin_recovery(evaluation, state.t)
             else:

@@ -1,0 +1,469 @@
+"""Telemetry over Eclipse Zenoh, and the few remote commands a rig accepts (DESIGN.md "Telemetry").
+
+The loop hands each tick's numbers to :meth:`Telemetry.publish_tick`, which only appends a tuple to
+a bounded queue (a few microseconds); everything else happens on the telemetry thread: opening the
+Zenoh session (and retrying while no router answers), JSON encoding, publishing with congestion
+control DROP at a priority per key, the 1 Hz ``stats``, the ``status`` queryable and the liveliness
+token ``hil/<rig>/alive``. A missing router, a slow subscriber or any Zenoh error never blocks or
+kills the loop: it is counted and reported in ``stats`` and the run summary.
+
+Remote commands (``hil/<rig>/cmd/{estop,clear,learning,crush}``) are queryables. Each query must
+carry the rig's token (from a 0600 file named in the config); a query without it, or malformed, is
+refused with the reason and recorded as an event. Accepted commands go to the loop, which applies
+them at its next tick and only then is the query answered, with the tick it took effect on.
+
+Keys (``hil/<rig_id>/...``): ``telemetry`` (every tick), ``episode`` (each failure), ``event``,
+``stats`` (1 Hz), ``status`` (queryable), ``alive`` (liveliness), ``cmd/*`` (queryables).
+"""
+
+from __future__ import annotations
+
+import hmac
+import json
+import math
+import os
+import stat
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from hil.errors import ConfigError
+
+COMMANDS = ("estop", "clear", "learning", "crush")
+COMMAND_TIMEOUT_S = 2.0  # a command the loop has not applied by then is answered as not applied
+STATS_PERIOD_S = 1.0
+DRAIN_PERIOD_S = 0.005  # the telemetry thread wakes this often (batching: no per-tick wake-up)
+
+
+def read_token(path: str | Path) -> str:
+    """The rig's command token from ``path``, which must be readable by its owner only.
+
+    Raises:
+        ConfigError: if the file is missing, empty, or readable by group or others (like ssh keys).
+    """
+    p = Path(path)
+    try:
+        mode = p.stat().st_mode
+        text = p.read_text().strip()
+    except OSError as exc:
+        raise ConfigError(str(p), "telemetry.token_file", f"cannot read the token: {exc.strerror}") from exc
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise ConfigError(
+            str(p), "telemetry.token_file", f"is mode {stat.S_IMODE(mode):04o}: make it 0600 (chmod 600 {p})"
+        )
+    if not text:
+        raise ConfigError(str(p), "telemetry.token_file", "is empty")
+    return text
+
+
+def _finite(values: Any) -> list[float | None]:
+    """JSON has no NaN: missing values go out as null."""
+    return [v if math.isfinite(v) else None for v in values]
+
+
+@dataclass
+class RemoteCommand:
+    """A command accepted from Zenoh, waiting for the loop to apply it."""
+
+    kind: str
+    on: bool = True
+    result: dict[str, Any] = field(default_factory=dict)
+    done: threading.Event = field(default_factory=threading.Event)
+
+    def finish(self, **result: Any) -> None:
+        """Called by the loop once applied (or refused)."""
+        self.result = result
+        self.done.set()
+
+
+class Telemetry:
+    """The rig's telemetry publisher and command server (see the module docstring).
+
+    Args:
+        config: the ``[telemetry]`` section.
+        rig_id: the rig's id (the keys' second level).
+        token: the command token (None: commands are refused with "no token configured").
+        zenoh_config: a ready ``zenoh.Config`` (tests); default built from ``config``.
+    """
+
+    def __init__(
+        self, config: Any, rig_id: str, *, token: str | None = None, zenoh_config: Any = None
+    ) -> None:
+        self.config = config
+        self.rig_id = rig_id
+        self.prefix = f"hil/{rig_id}"
+        self._token = token
+        self._zconfig = zenoh_config
+        self._ticks: deque[tuple[Any, ...]] = deque()
+        self._other: deque[tuple[str, dict[str, Any]]] = deque()
+        self._maxlen = config.queue_size
+        self.commands: deque[RemoteCommand] = deque()
+        self._queries: deque[Any] = deque()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"telemetry-{rig_id}", daemon=True)
+        self._cmd_thread = threading.Thread(
+            target=self._serve_commands, name=f"commands-{rig_id}", daemon=True
+        )
+        self._cmd_wake = threading.Event()
+        self.stats_provider: Callable[[], dict[str, Any]] | None = None
+        self.status_provider: Callable[[], dict[str, Any]] | None = None
+        self.last_stats: dict[str, Any] | None = None
+        self._window: list[
+            tuple[float, float]
+        ] = []  # (lateness, compute) us of the ticks since the last stats
+        self.counters = {
+            "queued": 0,
+            "published": 0,
+            "dropped": 0,
+            "errors": 0,
+            "open_attempts": 0,
+            "commands_accepted": 0,
+            "commands_refused": 0,
+        }
+        self.last_error = ""
+        self.session: Any = None
+        self._started = time.monotonic()
+
+    # -- the loop side (cheap, never blocks) ---------------------------------------------------
+    def publish_tick(
+        self,
+        t: float,
+        tick: int,
+        obs: list[float],
+        filtered: list[float],
+        action: float,
+        command: float,
+        reward: float,
+        failure: bool,
+        safety: tuple[str, ...],
+        lateness_us: float,
+        compute_prev_us: float,
+        mode: str,
+    ) -> None:
+        """Queue one tick's telemetry (``compute_prev_us``: the previous tick's compute time, for
+        ``stats``); dropped (and counted) when the queue is full."""
+        if len(self._ticks) >= self._maxlen:
+            self.counters["dropped"] += 1
+            return
+        self._ticks.append(
+            (
+                t,
+                tick,
+                obs,
+                filtered,
+                action,
+                command,
+                reward,
+                failure,
+                safety,
+                lateness_us,
+                compute_prev_us,
+                mode,
+            )
+        )
+        self.counters["queued"] += 1
+
+    def publish(self, kind: str, payload: dict[str, Any]) -> None:
+        """Queue an ``episode`` or ``event`` message (never dropped for room: they are rare)."""
+        self._other.append((kind, payload))
+
+    def take_command(self) -> RemoteCommand | None:
+        """The next accepted remote command, if any (the loop calls this every tick)."""
+        return self.commands.popleft() if self.commands else None
+
+    # -- life cycle ------------------------------------------------------------------------------
+    def start(self) -> None:
+        self._started = time.monotonic()
+        self._thread.start()
+        self._cmd_thread.start()
+
+    def close(self) -> None:
+        """Publish what is queued, undeclare everything and close the session (idempotent)."""
+        self._stop.set()
+        self._cmd_wake.set()
+        for t in (self._thread, self._cmd_thread):
+            if t.is_alive():
+                t.join(timeout=5.0)
+        for cmd in list(self.commands):
+            cmd.finish(ok=False, reason="the daemon is stopping")
+        self.commands.clear()
+
+    def stats(self) -> dict[str, Any]:
+        return {**self.counters, "connected": self.session is not None, "last_error": self.last_error}
+
+    # -- the telemetry thread --------------------------------------------------------------------
+    def _zenoh_config(self) -> Any:
+        import zenoh
+
+        if self._zconfig is not None:
+            return self._zconfig
+        c = self.config
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(c.mode))
+        conf.insert_json5("connect/endpoints", json.dumps(list(c.connect)))
+        conf.insert_json5("listen/endpoints", json.dumps(list(c.listen)))
+        conf.insert_json5("scouting/multicast/enabled", json.dumps(c.multicast_scouting))
+        for key, value in c.tls.items():
+            conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
+        return conf
+
+    def _open(self) -> bool:
+        import zenoh
+
+        self.counters["open_attempts"] += 1
+        try:
+            session = zenoh.open(self._zenoh_config())
+        except Exception as exc:  # zenoh raises ZError (no router reachable in client mode, port in use)
+            self.last_error = f"open: {exc}"
+            return False
+        try:
+            self._declare(session)
+        except Exception as exc:
+            self.last_error = f"declare: {exc}"
+            session.close()
+            return False
+        self.session = session
+        return True
+
+    def _declare(self, session: Any) -> None:
+        import zenoh
+
+        p = self.prefix
+        json_enc = zenoh.Encoding.APPLICATION_JSON
+        drop = zenoh.CongestionControl.DROP
+        self._pubs = {
+            "telemetry": session.declare_publisher(
+                f"{p}/telemetry", encoding=json_enc, congestion_control=drop, priority=zenoh.Priority.DATA_LOW
+            ),
+            "stats": session.declare_publisher(
+                f"{p}/stats", encoding=json_enc, congestion_control=drop, priority=zenoh.Priority.DATA_HIGH
+            ),
+            "episode": session.declare_publisher(
+                f"{p}/episode", encoding=json_enc, congestion_control=drop, priority=zenoh.Priority.DATA_HIGH
+            ),
+            "event": session.declare_publisher(
+                f"{p}/event",
+                encoding=json_enc,
+                congestion_control=drop,
+                priority=zenoh.Priority.INTERACTIVE_LOW,
+            ),
+        }
+        self._token_decl = session.liveliness().declare_token(f"{p}/alive")
+        self._queryables = [session.declare_queryable(f"{p}/status", self._on_status)]
+        for name in COMMANDS:
+            self._queryables.append(
+                session.declare_queryable(f"{p}/cmd/{name}", lambda q, n=name: self._on_command_query(n, q))
+            )
+
+    def _run(self) -> None:
+        backoff = 0.1
+        next_open = 0.0
+        next_stats = time.monotonic() + STATS_PERIOD_S
+        while True:
+            stopping = self._stop.is_set()
+            now = time.monotonic()
+            if self.session is None and now >= next_open and not stopping:
+                if self._open():
+                    backoff = 0.1
+                else:
+                    next_open = now + backoff
+                    backoff = min(backoff * 2, 5.0)
+            self._drain()
+            if now >= next_stats:
+                next_stats = now + STATS_PERIOD_S
+                self._publish_stats()
+            if stopping:
+                break
+            self._stop.wait(DRAIN_PERIOD_S)
+        self._shutdown_session()
+
+    def _put(self, kind: str, payload: dict[str, Any]) -> None:
+        if self.session is None:
+            self.counters["dropped"] += 1
+            return
+        try:
+            self._pubs[kind].put(json.dumps(payload, separators=(",", ":"), allow_nan=False))
+            self.counters["published"] += 1
+        except Exception as exc:
+            self.counters["errors"] += 1
+            self.last_error = f"put {kind}: {exc}"
+
+    def _drain(self) -> None:
+        ticks, other = self._ticks, self._other
+        while other:
+            kind, payload = other.popleft()
+            self._put(kind, _jsonable(payload))
+        window = self._window
+        while ticks:
+            t, tick, obs, filtered, action, command, reward, failure, safety, lateness, compute, mode = (
+                ticks.popleft()
+            )
+            window.append((lateness, compute))
+            self._put(
+                "telemetry",
+                {
+                    "t": t,
+                    "tick": tick,
+                    "obs": _finite(obs),
+                    "filtered": _finite(filtered),
+                    "action": action if math.isfinite(action) else None,
+                    "command": command,
+                    "reward": reward if math.isfinite(reward) else None,
+                    "failure": failure,
+                    "safety": list(safety),
+                    "lateness_us": round(lateness, 1),
+                    "mode": mode,
+                },
+            )
+
+    def _publish_stats(self) -> None:
+        if self.stats_provider is None:
+            return
+        try:
+            payload = _jsonable(self.stats_provider())
+        except Exception as exc:  # a racing read of the loop's numbers: skip this second
+            self.counters["errors"] += 1
+            self.last_error = f"stats: {exc}"
+            return
+        payload["telemetry"] = {k: self.counters[k] for k in ("queued", "published", "dropped")}
+        # The loop's timing over the last second, from the ticks drained since the last stats.
+        window, self._window = self._window, []
+        loop = payload.setdefault("loop", {})
+        for name, column in (("lateness_us", 0), ("compute_us", 1)):
+            values = sorted(w[column] for w in window)
+            loop[name] = _percentiles(values)
+        self.last_stats = payload
+        self._put("stats", payload)
+
+    def _shutdown_session(self) -> None:
+        session, self.session = self.session, None
+        if session is None:
+            return
+        try:
+            self._token_decl.undeclare()
+            for q in self._queryables:
+                q.undeclare()
+            for p in self._pubs.values():
+                p.undeclare()
+            session.close()
+        except Exception as exc:
+            self.last_error = f"close: {exc}"
+
+    # -- queries (Zenoh's threads: hand over quickly) ------------------------------------------
+    def _on_status(self, query: Any) -> None:
+        try:
+            status = self.status_provider() if self.status_provider is not None else {}
+            status = {
+                "rig": self.rig_id,
+                **status,
+                "uptime_s": round(time.monotonic() - self._started, 3),
+                "stats": self.last_stats,
+            }
+            query.reply(query.key_expr, json.dumps(_jsonable(status)))
+        except Exception as exc:
+            self.counters["errors"] += 1
+            self.last_error = f"status: {exc}"
+
+    def _on_command_query(self, name: str, query: Any) -> None:
+        self._queries.append((name, query))
+        self._cmd_wake.set()
+
+    def _serve_commands(self) -> None:
+        while not self._stop.is_set():
+            self._cmd_wake.wait(0.1)
+            self._cmd_wake.clear()
+            while self._queries:
+                name, query = self._queries.popleft()
+                self._answer(name, query)
+        while self._queries:
+            _, query = self._queries.popleft()
+            self._reply(query, {"ok": False, "reason": "the daemon is stopping"})
+
+    def _answer(self, name: str, query: Any) -> None:
+        refusal = self._check(query)
+        if refusal is not None:
+            self.counters["commands_refused"] += 1
+            self.publish("event", {"t": time.monotonic(), "kind": "command_refused",
+                                   "detail": {"command": name, "reason": refusal}})  # fmt: skip
+            self._reply(query, {"ok": False, "reason": refusal})
+            return
+        on = self._last_body.get("on", True)
+        cmd = RemoteCommand(name, bool(on))
+        self.counters["commands_accepted"] += 1
+        self.commands.append(cmd)
+        if not cmd.done.wait(COMMAND_TIMEOUT_S):
+            self._reply(
+                query, {"ok": False, "reason": f"not applied within {COMMAND_TIMEOUT_S} s (loop stopped?)"}
+            )
+            return
+        self._reply(query, {"command": name, **cmd.result})
+
+    def _check(self, query: Any) -> str | None:
+        """None if the query carries the token and a well-formed body, else the reason."""
+        self._last_body = {}
+        if self._token is None:
+            return "commands are disabled: no telemetry.token_file in the rig config"
+        payload = query.payload
+        if payload is None:
+            return 'no payload: send {"token": ...}'
+        try:
+            body = json.loads(payload.to_bytes())
+        except (ValueError, UnicodeDecodeError):
+            return "payload is not JSON"
+        if not isinstance(body, dict):
+            return "payload must be a JSON object"
+        token = body.get("token")
+        if not isinstance(token, str) or not hmac.compare_digest(token.encode(), self._token.encode()):
+            return "bad or missing token"
+        if "on" in body and not isinstance(body["on"], bool):
+            return '"on" must be true or false'
+        self._last_body = body
+        return None
+
+    def _reply(self, query: Any, payload: dict[str, Any]) -> None:
+        try:
+            query.reply(query.key_expr, json.dumps(_jsonable(payload)))
+        except Exception as exc:
+            self.counters["errors"] += 1
+            self.last_error = f"reply: {exc}"
+        finally:
+            drop = getattr(query, "drop", None)
+            if drop is not None:
+                drop()
+
+
+def _percentiles(sorted_values: list[float]) -> dict[str, float | None]:
+    """p50/p99/max of sorted samples (nearest rank), us; None when there are none."""
+    n = len(sorted_values)
+    if n == 0:
+        return {"p50": None, "p99": None, "max": None}
+
+    def rank(p: float) -> float:
+        return round(sorted_values[min(n - 1, max(0, math.ceil(n * p / 100.0) - 1))], 1)
+
+    return {"p50": rank(50), "p99": rank(99), "max": round(sorted_values[-1], 1)}
+
+
+def _jsonable(value: Any) -> Any:
+    """NaN/inf -> None, numpy scalars/arrays -> Python, tuples -> lists (JSON has no NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if hasattr(value, "tolist"):
+        return _jsonable(value.tolist())
+    return value
+
+
+def token_from_config(config: Any) -> str | None:
+    """The token named by ``[telemetry] token_file`` (None when the config names none)."""
+    path = config.token_file
+    if path is None:
+        return None
+    return read_token(os.path.expanduser(path))

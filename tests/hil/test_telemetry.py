@@ -1,0 +1,226 @@
+"""Telemetry and remote commands over real Zenoh sessions on loopback (a port picked per test).
+
+The daemon side is a real-time Session on the simulated beam in a thread with its Telemetry; the
+other side is a separate Zenoh session (a peer connected to the daemon's listen endpoint), as
+``hil monitor`` or an operator's script would be.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import pytest
+import zenoh
+
+from hil.clock import MonotonicClock
+from hil.config import load_config
+from hil.errors import ConfigError
+from hil.rig import build_rig
+from hil.session import RunOptions, Session
+from hil.telemetry import Telemetry, read_token
+
+ROOT = Path(__file__).resolve().parents[2]
+TOKEN = "s3cret-token-for-tests"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_for(predicate: Any, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.01)
+
+
+def client_session(port: int) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(conf)
+
+
+class Daemon:
+    """A real-time beam session with telemetry, run in a thread."""
+
+    def __init__(self, tmp: Path, port: int, duration_s: float, token: str | None) -> None:
+        config = load_config(ROOT / "deploy" / "beam-sim.toml")
+        tel_cfg = replace(config.telemetry, listen=(f"tcp/127.0.0.1:{port}",))
+        config = replace(config, telemetry=tel_cfg, rig=replace(config.rig, id="rigT"))
+        clock = MonotonicClock()
+        rig = build_rig(config, clock=clock, seed=0)
+        self.telemetry = Telemetry(tel_cfg, "rigT", token=token)
+        options = RunOptions(
+            seed=0, duration_s=duration_s, checkpoints=False, resume=False, record_trace=True
+        )
+        self.session = Session(rig, clock, options, telemetry=self.telemetry)
+        self.telemetry.stats_provider = self.session.telemetry_stats
+        self.telemetry.status_provider = self.session.telemetry_status
+        self.summary: dict[str, Any] = {}
+        self.thread = threading.Thread(target=self._run, name="daemon")
+
+    def _run(self) -> None:
+        self.summary = self.session.run()
+
+    def __enter__(self) -> Daemon:
+        self.telemetry.start()
+        self.thread.start()
+        wait_for(lambda: self.telemetry.session is not None, 10.0, "the daemon's Zenoh session")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.session.stop()
+        self.thread.join(timeout=10.0)
+        self.telemetry.close()
+
+
+@pytest.fixture
+def port() -> Iterator[int]:
+    yield free_port()
+
+
+def query(session: zenoh.Session, key: str, body: dict[str, Any] | None) -> dict[str, Any]:
+    payload = None if body is None else json.dumps(body)
+    replies = list(session.get(key, payload=payload, timeout=5.0))
+    assert len(replies) == 1, replies
+    assert replies[0].ok is not None, replies[0].err
+    return json.loads(replies[0].ok.payload.to_bytes())
+
+
+def test_every_tick_and_the_keys_arrive(tmp_path: Path, port: int) -> None:
+    got: dict[str, list[dict[str, Any]]] = {}
+    lock = threading.Lock()
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        with lock:
+            got.setdefault(str(sample.key_expr), []).append(json.loads(sample.payload.to_bytes()))
+
+    with Daemon(tmp_path, port, 4.0, TOKEN) as daemon:
+        sub_session = client_session(port)
+        try:
+            alive = []
+            token_sub = sub_session.liveliness().declare_subscriber("hil/*/alive", alive.append, history=True)
+            sub = sub_session.declare_subscriber("hil/rigT/**", on_sample)
+            wait_for(lambda: len(alive) > 0, 5.0, "the liveliness token")
+            status = query(sub_session, "hil/rigT/status", None)
+            assert status["rig"] == "rigT" and status["mode"] in ("active", "inactive")
+            assert len(status["config_digest"]) == 16
+            wait_for(lambda: "hil/rigT/stats" in got, 5.0, "a stats message")
+            daemon.thread.join(timeout=10.0)
+            wait_for(
+                lambda: daemon.telemetry.counters["queued"] == daemon.summary.get("ticks"), 5.0, "all ticks"
+            )
+            daemon.telemetry.close()  # drains the queue
+            first = got["hil/rigT/telemetry"][0]["tick"]
+            ticks = [m["tick"] for m in got["hil/rigT/telemetry"]]
+            sub.undeclare()
+            token_sub.undeclare()
+        finally:
+            sub_session.close()
+    # Every tick from the first one the subscriber saw, none missing, none twice, in order.
+    assert ticks == list(range(first, first + len(ticks)))
+    assert ticks[-1] == daemon.summary["ticks"] - 1
+    sample = got["hil/rigT/telemetry"][-1]
+    assert set(sample) == {"t", "tick", "obs", "filtered", "action", "command", "reward", "failure",
+                           "safety", "lateness_us", "mode"}  # fmt: skip
+    assert len(sample["obs"]) == 4 and len(sample["filtered"]) == 4
+    stats = got["hil/rigT/stats"][-1]
+    assert stats["loop"]["lateness_us"]["p99"] is not None and stats["telemetry"]["dropped"] == 0
+    assert 15 < stats["tick_rate_hz"] < 25 or stats["tick_rate_hz"] == 0.0
+
+
+def test_commands_need_the_token_and_estop_makes_the_next_command_safe(tmp_path: Path, port: int) -> None:
+    with Daemon(tmp_path, port, 30.0, TOKEN) as daemon:
+        s = client_session(port)
+        try:
+            wait_for(lambda: daemon.session.session_ticks > 5, 5.0, "the loop")
+            for body, reason in (
+                (None, "no payload"),
+                ({"token": "wrong"}, "bad or missing token"),
+                ({"on": True}, "bad or missing token"),
+                ({"token": TOKEN, "on": "yes"}, '"on" must be true or false'),
+            ):
+                reply = query(s, "hil/rigT/cmd/estop", body)
+                assert reply["ok"] is False and reason in reply["reason"], reply
+            assert not daemon.session.rig.safety.estopped
+            reply = query(s, "hil/rigT/cmd/estop", {"token": TOKEN})
+            assert reply["ok"] is True
+            k = reply["tick"]
+            assert daemon.session.rig.safety.estopped
+            wait_for(lambda: daemon.session.session_ticks > k + 3, 5.0, "three more ticks")
+            commands = daemon.session.trace_column("command_V")
+            assert all(c == 0.0 for c in commands[k : k + 3])
+            refused = [e for e in daemon.session.events if e[1] == "command_refused"]
+            assert refused == []  # refusals are telemetry events, not loop events
+            off = query(s, "hil/rigT/cmd/learning", {"token": TOKEN, "on": False})
+            assert off["ok"] is True and daemon.session.learning is False
+            crush = query(s, "hil/rigT/cmd/crush", {"token": TOKEN, "on": True})
+            assert crush["ok"] is False and "no operator button" in crush["reason"]
+            clear = query(s, "hil/rigT/cmd/clear", {"token": TOKEN})
+            assert clear["ok"] is True and clear["was_latched"] is True
+            assert not daemon.session.rig.safety.estopped
+        finally:
+            s.close()
+    assert daemon.telemetry.counters["commands_refused"] == 4
+    assert daemon.telemetry.counters["commands_accepted"] == 4
+
+
+def test_without_a_token_file_commands_are_refused(tmp_path: Path, port: int) -> None:
+    with Daemon(tmp_path, port, 30.0, None) as daemon:
+        s = client_session(port)
+        try:
+            reply = query(s, "hil/rigT/cmd/estop", {"token": TOKEN})
+        finally:
+            s.close()
+        assert reply["ok"] is False and "no telemetry.token_file" in reply["reason"]
+        assert not daemon.session.rig.safety.estopped
+
+
+def test_token_file_must_be_private(tmp_path: Path) -> None:
+    path = tmp_path / "token"
+    path.write_text(TOKEN + "\n")
+    os.chmod(path, 0o644)
+    with pytest.raises(ConfigError, match="make it 0600"):
+        read_token(path)
+    os.chmod(path, 0o600)
+    assert read_token(path) == TOKEN
+    path.write_text("")
+    with pytest.raises(ConfigError, match="is empty"):
+        read_token(path)
+    with pytest.raises(ConfigError, match="cannot read"):
+        read_token(tmp_path / "missing")
+
+
+def test_no_router_never_blocks_the_loop(tmp_path: Path) -> None:
+    """Client mode with nobody to connect to: the loop runs on, telemetry counts what it dropped."""
+    config = load_config(ROOT / "deploy" / "beam-sim.toml")
+    tel_cfg = replace(config.telemetry, mode="client", connect=(f"tcp/127.0.0.1:{free_port()}",), listen=())
+    clock = MonotonicClock()
+    rig = build_rig(config, clock=clock, seed=0)
+    telemetry = Telemetry(tel_cfg, "rigN")
+    session = Session(rig, clock, RunOptions(seed=0, duration_s=1.0, checkpoints=False, resume=False),
+                      telemetry=telemetry)  # fmt: skip
+    telemetry.stats_provider = session.telemetry_stats
+    telemetry.start()
+    try:
+        summary = session.run()
+    finally:
+        telemetry.close()
+    assert summary["ticks"] == 20 and summary["loop"]["overruns"] == 0
+    stats = telemetry.stats()
+    assert stats["connected"] is False and stats["open_attempts"] >= 1 and stats["published"] == 0
+    assert stats["dropped"] >= 20 and stats["last_error"].startswith("open")
