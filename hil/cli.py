@@ -9,6 +9,8 @@
     hil experiment beam-learning --seeds N [--filter kalman|differencing] [--learner KIND]
                    --summary PATH --plots DIR [--config PATH] [--jobs N]
     hil experiment gripper-sensor-failure [--seed N] [--tests N] --summary PATH [--plots DIR]
+    hil monitor [--connect ENDPOINT] [--mode peer|client] [--json] [RIG ...]
+    hil router [--listen ENDPOINT] [--config FILE.json5]
     hil bench wire-roundtrip [--transport slcan-pty|udp-multicast|serial-pty] [--n N] [--summary PATH]
 
 Exit codes: 0 done, 1 runtime error (backend, checkpoint), 2 bad config or usage, 130 interrupted
@@ -176,6 +178,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="answer each valid command with one sensor frame and send no periodic ones (for benchmarks)",
     )
+    from hil import monitor, router
+
+    mon = sub.add_parser("monitor", help="watch rigs' telemetry over Zenoh (live table, or --json lines)")
+    monitor.add_arguments(mon)
+    rt = sub.add_parser("router", help="run a Zenoh router (for sites without zenohd)")
+    router.add_arguments(rt)
     bench = sub.add_parser("bench", help="measure the product's own numbers")
     bench_sub = bench.add_subparsers(dest="bench", required=True)
     wr = bench_sub.add_parser(
@@ -213,6 +221,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_teach(args)
         if args.command == "emulate":
             return cmd_emulate(args)
+        if args.command == "monitor":
+            from hil import monitor
+
+            return monitor.run(args)
+        if args.command == "router":
+            from hil import router
+
+            return router.run(args)
         if args.command == "bench" and args.bench == "wire-roundtrip":
             from hil.experiments.wire_roundtrip import cmd_wire_roundtrip
 
