@@ -11,6 +11,8 @@
     hil experiment gripper-sensor-failure [--seed N] [--tests N] --summary PATH [--plots DIR]
     hil monitor [--connect ENDPOINT] [--mode peer|client] [--json] [RIG ...]
     hil router [--listen ENDPOINT] [--config FILE.json5]
+    hil record [--connect ENDPOINT] --out FILE.mcap [--duration S]
+    hil plot FILE.mcap --out DIR
     hil bench wire-roundtrip [--transport slcan-pty|udp-multicast|serial-pty] [--n N] [--summary PATH]
 
 Exit codes: 0 done, 1 runtime error (backend, checkpoint), 2 bad config or usage, 130 interrupted
@@ -178,12 +180,16 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="answer each valid command with one sensor frame and send no periodic ones (for benchmarks)",
     )
-    from hil import monitor, router
+    from hil import monitor, plot_mcap, record, router
 
     mon = sub.add_parser("monitor", help="watch rigs' telemetry over Zenoh (live table, or --json lines)")
     monitor.add_arguments(mon)
     rt = sub.add_parser("router", help="run a Zenoh router (for sites without zenohd)")
     router.add_arguments(rt)
+    rec = sub.add_parser("record", help="record every hil/** key to MCAP (Foxglove opens it)")
+    record.add_arguments(rec)
+    plot = sub.add_parser("plot", help="draw learning curves and time series from an MCAP recording")
+    plot_mcap.add_arguments(plot)
     bench = sub.add_parser("bench", help="measure the product's own numbers")
     bench_sub = bench.add_subparsers(dest="bench", required=True)
     wr = bench_sub.add_parser(
@@ -229,6 +235,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil import router
 
             return router.run(args)
+        if args.command == "record":
+            from hil import record
+
+            return record.run(args)
+        if args.command == "plot":
+            from hil import plot_mcap
+
+            return plot_mcap.run(args)
         if args.command == "bench" and args.bench == "wire-roundtrip":
             from hil.experiments.wire_roundtrip import cmd_wire_roundtrip
 

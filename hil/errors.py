@@ -9,7 +9,8 @@ handle "anything hil refused to do" catches one class::
     │   └── UnknownBackendError  no backend is registered under the configured name
     ├── CheckpointError        a checkpoint could not be written or read
     │   └── CorruptCheckpointError  a checkpoint file failed its checksum or could not be decoded
-    └── LearnerStateError      a learner state_dict does not fit the learner (version, shapes, kind)
+    ├── LearnerStateError      a learner state_dict does not fit the learner (version, shapes, kind)
+    └── RecordingError         an MCAP recording to plot is missing, not MCAP, or has no hil channels
 
 The CLI maps :class:`ConfigError` to exit code 2 and prints its one-line message.
 """
@@ -61,3 +62,7 @@ class CorruptCheckpointError(CheckpointError):
 
 class LearnerStateError(HilError):
     """A learner ``state_dict`` does not match the learner it is loaded into."""
+
+
+class RecordingError(HilError):
+    """The file to plot is missing, not MCAP, or holds no ``hil/...`` channels."""
