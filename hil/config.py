@@ -380,6 +380,31 @@ class GripperSafetyConfig:
 
 
 @dataclass(frozen=True)
+class LifecycleConfig:
+    """``[lifecycle]``: how the daemon's mode moves (inactive -> active -> fault | estop -> active)."""
+
+    resume_after_fault: Literal["clear", "auto"] = "clear"
+    """After a fault (link down, stale or implausible data, the rig's own fault state): ``clear``
+    keeps the safe command until an operator clears it (HTTP ``POST /clear``, Zenoh ``cmd/clear``),
+    even once the trouble is gone; ``auto`` resumes control by itself as soon as it is. An e-stop
+    always needs a clear."""
+    status_every_s: float = field(default=5.0, metadata=field_range(0.1, 3600.0))
+    """How often the loop sends systemd a ``STATUS=`` line (under systemd only), s."""
+
+
+@dataclass(frozen=True)
+class ApiConfig:
+    """``[api]``: the HTTP API and dashboard (aiohttp). Loopback by default: who may reach the rig's
+    e-stop over the network is the site's decision (a reverse proxy, or ``host = "0.0.0.0"``)."""
+
+    enabled: bool = True
+    """Serve in real-time runs (``hil run --no-api`` turns it off; lockstep runs never serve)."""
+    host: str = "127.0.0.1"
+    port: int = field(default=8080, metadata=field_range(0, 65535))
+    """TCP port (0: any free port, printed at start)."""
+
+
+@dataclass(frozen=True)
 class TelemetryConfig:
     """``[telemetry]``: the Zenoh session the daemon publishes on (DESIGN.md "Telemetry over Zenoh").
 
@@ -449,6 +474,8 @@ class HilConfig:
     safety: SafetyConfigs = field(default_factory=SafetyConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
+    lifecycle: LifecycleConfig = field(default_factory=LifecycleConfig)
+    api: ApiConfig = field(default_factory=ApiConfig)
 
     def validate(self) -> None:
         rig = self.rig.kind

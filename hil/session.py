@@ -32,20 +32,30 @@ import numpy as np
 from hil.backend import Command, Reading
 from hil.checkpoint import CheckpointStore
 from hil.clock import Clock
+from hil.control import CommandInbox, LiveFeed, RemoteCommand
 from hil.errors import CheckpointError, CorruptCheckpointError, HilError, LearnerStateError
 from hil.filters import State
 from hil.loop import STAGES, FixedRateLoop
 from hil.rig import Rig
 from hil.safety import Decision
+from hil.sdnotify import SystemdNotifier
 from hil.tasks.beam import RecoveryTimeout
-from hil.telemetry import RemoteCommand, Telemetry
+from hil.telemetry import Telemetry
 from learners.base import LearnerStateError as _LearnerStateMismatch
 
 CONTROL_MODES = ("inactive", "active", "fault", "estop")
-"""The daemon's control mode (DESIGN.md telemetry ``mode``): ``active`` while the learner's commands
-go to the rig, ``fault`` while the rig or its link is in trouble (the safe command goes out and
-control resumes by itself when the trouble clears), ``estop`` while the e-stop is latched."""
+"""The daemon's control mode (DESIGN.md telemetry ``mode``), the lifecycle of issue 6:
+
+* ``inactive`` until the first good sensor read (and after the run): the safe command;
+* ``active``: the learner's commands go to the rig (through the safety supervisor);
+* ``fault`` when the rig or its link is in trouble: the safe command, and it stays so until an
+  explicit clear (``[lifecycle] resume_after_fault = "clear"``, the default) or until the trouble is
+  gone (``"auto"``);
+* ``estop`` while the e-stop is latched: the safe command until an explicit clear.
+
+Actuator commands only while active; every transition is an event (and on Zenoh)."""
 FAULT_TRIPS = frozenset({"rig", "stale", "implausible", "nonfinite_state"})
+WATCHDOG_LATE_PERIODS = 10  # a tick this many periods late is not "keeping time": no WATCHDOG=1
 MODE_HISTORY = 200  # mode transitions kept for the summary (the full history goes to events)
 
 STAMP_BATCH = 2048  # ticks of stage time stamps buffered before binning (one list append per tick)
@@ -66,6 +76,7 @@ class RunOptions:
         checkpoints: whether to write checkpoints at all.
         progress: stream for the live progress line (None: quiet).
         progress_every_s: wall time between progress updates, s.
+        announce: stream for one-line notices (resumed from a checkpoint), also when quiet.
         record_trace: keep a per-tick trace (true and estimated state, command) for plots.
         close_learner: stop the learner's background work when the run ends (an experiment that
             hands the learner on to its next run says False and closes it itself).
@@ -81,6 +92,7 @@ class RunOptions:
     checkpoints: bool = True
     progress: TextIO | None = None
     progress_every_s: float = 0.5
+    announce: TextIO | None = None
     record_trace: bool = False
     close_learner: bool = True
 
@@ -134,14 +146,25 @@ class Session:
         checkpoint_dir: Path | None = None,
         on_event: Callable[[str, dict[str, Any]], None] | None = None,
         telemetry: Telemetry | None = None,
+        feed: LiveFeed | None = None,
+        notifier: SystemdNotifier | None = None,
     ) -> None:
         self.rig = rig
+        self.notifier = notifier if notifier is not None and notifier.enabled else None
+        self._ready_sent = False
+        self._next_watchdog_s = 0.0
+        self._next_status_s = 0.0
+        self._latch_faults = rig.config.lifecycle.resume_after_fault == "clear"
+        self._fault_latched = False
         self.telemetry = telemetry
+        self.feed = feed
+        self.last_tick_s = math.nan  # time.monotonic() at the end of the last tick (health checks)
+        self.inbox = telemetry.inbox if telemetry is not None else CommandInbox()
         self.learning = True  # remote command "learning off" freezes the learner's weights
         self._reward = math.nan
         self._failure = False
         self._episode_return = 0.0
-        self._started_s = time.monotonic()
+        self.started_s = time.monotonic()  # when the session was made (uptime), s on time.monotonic
         self.clock = clock
         self.options = options
         self.loop = FixedRateLoop(
@@ -229,6 +252,13 @@ class Session:
         self.progress = Progress.from_dict(payload["progress"])
         self.checkpoint_info["resumed_from"] = str(info.path)
         self.event("resumed", path=str(info.path), ticks=self.progress.ticks, failures=self.progress.failures)
+        if self.options.announce is not None:
+            print(
+                f"hil: resumed from {info.path} "
+                f"({self.progress.ticks} ticks, {self.progress.failures} failures)",
+                file=self.options.announce,
+                flush=True,
+            )
         return True
 
     def save_checkpoint(self, reason: str) -> None:
@@ -251,10 +281,9 @@ class Session:
         rig = self.rig
         ns = time.perf_counter_ns
         tel = self.telemetry
-        if tel is not None:
-            lateness_us = (self.clock.now() - deadline_s) * 1e6
-            if tel.commands:
-                self._apply_command(tel.take_command(), k)  # type: ignore[arg-type]
+        lateness_us = (self.clock.now() - deadline_s) * 1e6
+        if self.inbox:
+            self._apply_command(self.inbox.take(), k)  # type: ignore[arg-type]
         t0 = ns()
         reading = rig.backend.read()
         t1 = ns()
@@ -262,26 +291,31 @@ class Session:
         t2 = ns()
         request = self._decide(state)
         t3 = ns()
-        decision = rig.safety.check(request, state)
+        decision = self._lifecycle(k, reading, rig.safety.check(request, state))
         if decision.trips and decision.safe and self._pending:
             # Something other than the learner's action goes on the wire: no credit either way.
             rig.learner.interrupt()
             self._pending = False
-        self._follow_mode(k, reading, decision)
         t4 = ns()
         rig.backend.write(Command(np.array((decision.command_V,)), decision.enable))
         self._held_V = decision.command_V if decision.enable else 0.0
         t5 = ns()
         if self.options.record_trace:
             self._record(state, request, decision.command_V)
+        feed = self.feed
+        if tel is not None or feed is not None:
+            obs, filtered = reading.values.tolist(), state.x.tolist()
+            command = decision.command_V if decision.enable else 0.0
+        if feed is not None:
+            feed.append(reading.t, k, obs, filtered, command, self._reward, self.mode)
         if tel is not None:
             tel.publish_tick(
                 reading.t,
                 k,
-                reading.values.tolist(),
-                state.x.tolist(),
+                obs,
+                filtered,
                 request,
-                decision.command_V if decision.enable else 0.0,
+                command,
                 self._reward,
                 self._failure,
                 decision.trips,
@@ -295,18 +329,24 @@ class Session:
             self._flush_stage_times()
         self.progress.ticks += 1
         self.session_ticks += 1
+        self.last_tick_s = time.monotonic()
+        if self.notifier is not None:
+            self._feed_systemd(lateness_us)
         return self._keep_going(state.t)
 
     def _apply_command(self, cmd: RemoteCommand, k: int) -> None:
         """Apply a remote command at the start of tick ``k`` (before this tick's safety check)."""
+        if not cmd.claim():
+            return  # its sender gave up waiting and was told it was not applied
         rig = self.rig
         if cmd.kind == "estop":
             rig.safety.estop("remote e-stop")
             self.event("estop", source="remote", tick=k)
             cmd.finish(ok=True, tick=k, reason="e-stop latched: the safe command from this tick on")
         elif cmd.kind == "clear":
-            was = rig.safety.clear()
+            was = rig.safety.clear() or (self.mode == "fault" and self._fault_latched)
             self._fault = None
+            self._fault_latched = False
             self.event("estop_cleared", source="remote", tick=k, was_latched=was)
             cmd.finish(ok=True, tick=k, was_latched=was)
         elif cmd.kind == "learning":
@@ -357,22 +397,33 @@ class Session:
     def telemetry_status(self) -> dict[str, Any]:
         return {"mode": self.mode, "config_digest": self.rig.config.digest(), "learning": self.learning}
 
-    def _follow_mode(self, k: int, reading: Reading, decision: Decision) -> None:
-        """Update the control mode from this tick's reading and safety decision."""
+    def _lifecycle(self, k: int, reading: Reading, decision: Decision) -> Decision:
+        """Move the mode from this tick's reading and safety decision; the decision that may be
+        written (the safe one whenever the mode is not active)."""
+        trouble = not decision.enable and not FAULT_TRIPS.isdisjoint(decision.trips)
+        previous = self.mode
         if self.rig.safety.estopped:
             mode = "estop"
-        elif decision.enable or FAULT_TRIPS.isdisjoint(decision.trips):
-            mode = "active"
-        else:
+        elif trouble:
+            mode = "inactive" if previous == "inactive" else "fault"
+            self._fault_latched = self._latch_faults
+        elif previous == "fault" and self._fault_latched:
             mode = "fault"
+        else:
+            mode = "active"
         self.mode_ticks[mode] += 1
-        if mode == self.mode:
-            return
+        if mode != previous:
+            self._mode_changed(k, reading, decision, previous, mode)
+        if mode != "active" and decision.enable:
+            return Decision(0.0, False, (*decision.trips, f"mode_{mode}"))
+        return decision
+
+    def _mode_changed(self, k: int, reading: Reading, decision: Decision, previous: str, mode: str) -> None:
         change = {
             "tick": k,
             "t": round(reading.t, 6),
             "mode": mode,
-            "previous": self.mode,
+            "previous": previous,
             "trips": list(decision.trips),
             "faults": sorted(reading.faults),
             "frame_age_s": reading.frame_age_s if math.isfinite(reading.frame_age_s) else None,
@@ -380,6 +431,30 @@ class Session:
         self.mode = mode
         self.mode_changes.append(change)
         self.event("mode", **change)
+        notifier = self.notifier
+        if notifier is not None:
+            if mode == "active" and not self._ready_sent:
+                self._ready_sent = notifier.ready(self._status_line())
+            else:
+                notifier.status(self._status_line())
+
+    def _status_line(self) -> str:
+        p = self.progress
+        return f"{self.mode}: {p.ticks} ticks, {p.failures} failures, longest run {p.longest_run_ticks}"
+
+    def _feed_systemd(self, lateness_us: float) -> None:
+        """WATCHDOG=1 from the loop while it keeps time (a stalled or hopelessly late loop stops
+        feeding it, and systemd restarts the daemon); a STATUS= line now and then."""
+        notifier = self.notifier
+        if notifier is None:
+            return
+        now = time.monotonic()
+        if now >= self._next_watchdog_s and lateness_us < WATCHDOG_LATE_PERIODS * self.loop.period_s * 1e6:
+            notifier.watchdog()
+            self._next_watchdog_s = now + notifier.watchdog_interval_s
+        if now >= self._next_status_s:
+            notifier.status(self._status_line())
+            self._next_status_s = now + self.rig.config.lifecycle.status_every_s
 
     def _flush_stage_times(self) -> None:
         """Bin the buffered stage time stamps (one tuple per tick) into the stage histograms."""
@@ -425,6 +500,8 @@ class Session:
                         },
                     )
                 self._episode_return = 0.0
+                if self.feed is not None:
+                    self.feed.episode(progress.run_ticks)
                 progress.run_ticks = 0
                 task.begin_recovery(evaluation, state.t)
             else:
@@ -529,7 +606,7 @@ class Session:
         if self.options.resume:
             self.resume()
         rig.backend.open()  # a backend that cannot open raises here, before anything was driven
-        self.mode = "active"
+        self.mode = "inactive"  # until the first good sensor read
         try:
             self._t_start = self.clock.now()
             self._next_checkpoint_s = self._checkpoint_clock() + rig.config.checkpoint.every_s
@@ -544,6 +621,8 @@ class Session:
             raise
         finally:
             self._wall_end = time.perf_counter()
+            if self.notifier is not None:
+                self.notifier.stopping(f"stopping: {self.stop_reason or 'error'}")
             self.mode = "inactive"
             rig.backend.safe()
             rig.backend.close()

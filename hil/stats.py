@@ -8,6 +8,7 @@ below 1 ms and within 2 % above. ``record`` is one list append: it runs several 
 from __future__ import annotations
 
 import math
+import threading
 from typing import Any
 
 import numpy as np
@@ -25,9 +26,10 @@ class Histogram:
     Samples are buffered and binned in batches with numpy, so ``record`` costs one list append.
     """
 
-    __slots__ = ("_buffer", "_count", "_counts", "_max_us", "_total_us")
+    __slots__ = ("_buffer", "_count", "_counts", "_lock", "_max_us", "_total_us")
 
     def __init__(self) -> None:
+        self._lock = threading.Lock()  # readers in other threads (HTTP /metrics) flush too
         self._counts = np.zeros(_LINEAR_US + _LOG_BUCKETS, dtype=np.int64)
         self._buffer: list[float] = []
         self._count = 0
@@ -44,9 +46,10 @@ class Histogram:
     def _flush(self) -> None:
         if not self._buffer:
             return
-        values = np.asarray(self._buffer, dtype=float)
-        self._buffer.clear()
-        self.record_many(values)
+        # Swap the buffer rather than clear it, so a sample the recording thread appends meanwhile
+        # lands in the new buffer instead of being lost.
+        buffer, self._buffer = self._buffer, []
+        self.record_many(np.asarray(buffer, dtype=float))
 
     def record_many(self, values_us: np.ndarray) -> None:
         """Add many samples at once, us (negative values count as 0)."""
@@ -58,10 +61,12 @@ class Histogram:
         if high.any():
             log_index = _LINEAR_US + (np.log(values[high] / _LINEAR_US) / _LOG_GROWTH).astype(np.int64)
             index[high] = np.minimum(log_index, len(self._counts) - 1)
-        self._counts += np.bincount(index, minlength=len(self._counts))
-        self._count += len(values)
-        self._max_us = max(self._max_us, float(values.max()))
-        self._total_us += float(values.sum())
+        binned = np.bincount(index, minlength=len(self._counts))
+        with self._lock:
+            self._counts += binned
+            self._count += len(values)
+            self._max_us = max(self._max_us, float(values.max()))
+            self._total_us += float(values.sum())
 
     @property
     def count(self) -> int:
@@ -98,6 +103,24 @@ class Histogram:
             "max": round(self._max_us, 1),
             "mean": round(self._total_us / self._count, 1),
         }
+
+    def cumulative(self, edges_us: tuple[float, ...]) -> tuple[list[int], int, float]:
+        """Counts of samples <= each edge (us), the total count and the sum (us): what a Prometheus
+        histogram exposes. Bucket resolution is this histogram's (1 us below 1 ms, 2 % above), so
+        an edge counts the bucket it falls in. Safe to call from another thread."""
+        self._flush()
+        with self._lock:
+            counts = self._counts.copy()
+            total, sum_us = self._count, self._total_us
+        cum = np.cumsum(counts)
+        out = []
+        for edge in edges_us:
+            if edge < _LINEAR_US:
+                i = max(0, int(edge) - 1)
+            else:
+                i = min(len(counts) - 1, _LINEAR_US + int(math.log(edge / _LINEAR_US) / _LOG_GROWTH) - 1)
+            out.append(int(cum[i]))
+        return out, total, sum_us
 
     def merge(self, other: Histogram) -> None:
         """Add another histogram's counts to this one."""

@@ -27,13 +27,12 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from hil.control import COMMANDS, CommandInbox
 from hil.errors import ConfigError
 
-COMMANDS = ("estop", "clear", "learning", "crush")
 COMMAND_TIMEOUT_S = 2.0  # a command the loop has not applied by then is answered as not applied
 STATS_PERIOD_S = 1.0
 DRAIN_PERIOD_S = 0.005  # the telemetry thread wakes this often (batching: no per-tick wake-up)
@@ -65,21 +64,6 @@ def _finite(values: Any) -> list[float | None]:
     return [v if math.isfinite(v) else None for v in values]
 
 
-@dataclass
-class RemoteCommand:
-    """A command accepted from Zenoh, waiting for the loop to apply it."""
-
-    kind: str
-    on: bool = True
-    result: dict[str, Any] = field(default_factory=dict)
-    done: threading.Event = field(default_factory=threading.Event)
-
-    def finish(self, **result: Any) -> None:
-        """Called by the loop once applied (or refused)."""
-        self.result = result
-        self.done.set()
-
-
 class Telemetry:
     """The rig's telemetry publisher and command server (see the module docstring).
 
@@ -87,11 +71,18 @@ class Telemetry:
         config: the ``[telemetry]`` section.
         rig_id: the rig's id (the keys' second level).
         token: the command token (None: commands are refused with "no token configured").
+        inbox: where accepted commands go (the session's); a new one if None.
         zenoh_config: a ready ``zenoh.Config`` (tests); default built from ``config``.
     """
 
     def __init__(
-        self, config: Any, rig_id: str, *, token: str | None = None, zenoh_config: Any = None
+        self,
+        config: Any,
+        rig_id: str,
+        *,
+        token: str | None = None,
+        inbox: CommandInbox | None = None,
+        zenoh_config: Any = None,
     ) -> None:
         self.config = config
         self.rig_id = rig_id
@@ -101,7 +92,7 @@ class Telemetry:
         self._ticks: deque[tuple[Any, ...]] = deque()
         self._other: deque[tuple[str, dict[str, Any]]] = deque()
         self._maxlen = config.queue_size
-        self.commands: deque[RemoteCommand] = deque()
+        self.inbox = inbox if inbox is not None else CommandInbox()
         self._queries: deque[Any] = deque()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"telemetry-{rig_id}", daemon=True)
@@ -171,10 +162,6 @@ class Telemetry:
         """Queue an ``episode`` or ``event`` message (never dropped for room: they are rare)."""
         self._other.append((kind, payload))
 
-    def take_command(self) -> RemoteCommand | None:
-        """The next accepted remote command, if any (the loop calls this every tick)."""
-        return self.commands.popleft() if self.commands else None
-
     # -- life cycle ------------------------------------------------------------------------------
     def start(self) -> None:
         self._started = time.monotonic()
@@ -188,9 +175,6 @@ class Telemetry:
         for t in (self._thread, self._cmd_thread):
             if t.is_alive():
                 t.join(timeout=5.0)
-        for cmd in list(self.commands):
-            cmd.finish(ok=False, reason="the daemon is stopping")
-        self.commands.clear()
 
     def stats(self) -> dict[str, Any]:
         return {**self.counters, "connected": self.session is not None, "last_error": self.last_error}
@@ -392,15 +376,15 @@ class Telemetry:
             self._reply(query, {"ok": False, "reason": refusal})
             return
         on = self._last_body.get("on", True)
-        cmd = RemoteCommand(name, bool(on))
+        cmd = self.inbox.submit(name, bool(on), source="zenoh")
         self.counters["commands_accepted"] += 1
-        self.commands.append(cmd)
-        if not cmd.done.wait(COMMAND_TIMEOUT_S):
+        result = cmd.result_within(COMMAND_TIMEOUT_S)
+        if result is None:
             self._reply(
                 query, {"ok": False, "reason": f"not applied within {COMMAND_TIMEOUT_S} s (loop stopped?)"}
             )
             return
-        self._reply(query, {"command": name, **cmd.result})
+        self._reply(query, {"command": name, **result})
 
     def _check(self, query: Any) -> str | None:
         """None if the query carries the token and a well-formed body, else the reason."""
