@@ -15,9 +15,17 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
-## run: the beam rig on the simulated backend, learning on-line in real time (Ctrl-C stops it cleanly)
-run: $(STAMP)
-	$(BIN)/hil run $(CONFIG) --summary var/run-summary.json
+TOKEN ?= var/dashboard.token
+
+## run: the beam rig on the simulated backend, learning on-line in real time, telemetry on Zenoh
+## (tcp/127.0.0.1:7447) and the dashboard on http://127.0.0.1:8080/ (Ctrl-C stops it cleanly)
+run: $(STAMP) $(TOKEN)
+	@echo "dashboard: http://127.0.0.1:8080/  (e-stop/clear token: $$(cat $(TOKEN)))"
+	$(BIN)/hil run $(CONFIG) --token-file $(TOKEN) --summary var/run-summary.json
+
+$(TOKEN):
+	mkdir -p $(dir $(TOKEN))
+	umask 077 && $(BIN)/python -c 'import secrets; print(secrets.token_urlsafe(24))' > $(TOKEN)
 
 ## test: lint and the whole test suite
 test: $(STAMP)

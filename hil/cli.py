@@ -114,6 +114,13 @@ def build_parser() -> argparse.ArgumentParser:
     tel = run.add_mutually_exclusive_group()
     tel.add_argument("--no-telemetry", action="store_true", help="do not publish over Zenoh")
     tel.add_argument("--telemetry", action="store_true", help="publish over Zenoh in lockstep too")
+    run.add_argument("--no-api", action="store_true", help="no HTTP API and dashboard")
+    run.add_argument(
+        "--token-file",
+        type=Path,
+        metavar="PATH",
+        help="the command token (mode 0600); overrides [telemetry] token_file",
+    )
 
     teach = sub.add_parser(
         "teach", help="record the scripted teacher's dataset and train the rules (seed 001)"
@@ -314,17 +321,45 @@ def cmd_run(args: argparse.Namespace) -> int:
         max_failures=args.max_failures,
         resume=resume,
         progress=progress,
+        announce=sys.stderr,
     )
+    from hil.control import LiveFeed
+    from hil.sdnotify import SystemdNotifier
+    from hil.telemetry import token_from_config
+
+    if args.token_file is not None:
+        from hil.telemetry import read_token
+
+        token: str | None = read_token(args.token_file)
+    else:
+        token = token_from_config(config.telemetry)
     telemetry = None
     if config.telemetry.enabled and not args.no_telemetry and (args.telemetry or not args.lockstep):
-        from hil.telemetry import Telemetry, token_from_config
+        from hil.telemetry import Telemetry
 
-        telemetry = Telemetry(config.telemetry, config.rig.id, token=token_from_config(config.telemetry))
-    session = Session(rig, clock, options, checkpoint_dir=checkpoint_dir, telemetry=telemetry)
+        telemetry = Telemetry(config.telemetry, config.rig.id, token=token)
+    feed = LiveFeed(sensor_names=tuple(c.name for c in rig.backend.spec.sensors))
+    notifier = SystemdNotifier()
+    session = Session(
+        rig, clock, options, checkpoint_dir=checkpoint_dir, telemetry=telemetry, feed=feed, notifier=notifier
+    )
     if telemetry is not None:
         telemetry.stats_provider = session.telemetry_stats
         telemetry.status_provider = session.telemetry_status
         telemetry.start()
+    api = None
+    if config.api.enabled and not args.no_api and not args.lockstep:
+        from hil.api import ApiServer
+
+        api = ApiServer(session, token, config.api.host, config.api.port)
+        try:
+            api.start()
+        except OSError as exc:  # the port is taken: the rig still runs, without its web side
+            print(f"hil: warning: HTTP API not started on {config.api.host}:{config.api.port}: {exc}",
+                  file=sys.stderr)  # fmt: skip
+            api = None
+        else:
+            print(f"hil: {config.rig.id}: dashboard and API on {api.url}/", file=sys.stderr, flush=True)
 
     def on_signal(signum: int, frame: FrameType | None) -> None:
         session.stop()
@@ -335,8 +370,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+        if api is not None:
+            api.stop()
         if telemetry is not None:
             telemetry.close()
+        notifier.close()
     if telemetry is not None:
         summary["telemetry"] = telemetry.stats()
         if not telemetry.stats()["published"]:

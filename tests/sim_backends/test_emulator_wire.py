@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -46,6 +47,12 @@ def daemon_config(tmp_path: Path, base: str, replacements: dict[str, str]) -> Pa
         assert old in text, f"{base} no longer has {old!r}"
         text = text.replace(old, new)
     text = text.replace('dbc = "beam.dbc"', f'dbc = "{ROOT / "deploy" / "beam.dbc"}"')
+    text = re.sub(r"^token_file = .*$", "", text, flags=re.M)  # no /etc/hil here: commands are not tested
+    if "[lifecycle]" not in text:
+        # Issue 4: control resumes by itself once the rig talks again (the production default waits
+        # for an operator's clear; see tests/hil/test_control_mode.py).
+        text += '\n[lifecycle]\nresume_after_fault = "auto"\n'
+    text += "\n[api]\nenabled = false\n"
     cfg = tmp_path / base
     cfg.write_text(text)
     return cfg
