@@ -131,29 +131,23 @@ class UpdateCursor:
     def __init__(self) -> None:
         self.seq = 0
         self.first = True
-        self._episodes_len = 0  # length of the episode deque at the last message
-        self._episodes_failures = 0  # progress.failures at the last message
+        self._episodes_total = 0  # feed.episodes_total at the last message
         self.episodes_sent = 0
 
-    def _new_episodes(self, feed: LiveFeed, failures: int) -> list[int]:
-        """Episode lengths appended to the feed since the last message.
-
-        The deque only grows until it is full, so while it is not full its length says exactly
-        what is new. Once full, old entries fall off the front and the length stays put: then the
-        failure count (incremented just before each append) says how many are new. That can be one
-        off if a failure lands between the two reads; a plot point, not a count anyone relies on
-        (the failure count itself is sent exactly).
-        """
-        snapshot = list(feed.episodes)  # a copy: the loop may append meanwhile
+    def _new_episodes(self, feed: LiveFeed) -> list[int]:
+        """Episode lengths appended to the feed since the last message (``feed.episodes_total``
+        counts every append, also those the full deque has dropped since)."""
+        for _ in range(10):  # the loop may append between the reads: retry until they agree
+            total = feed.episodes_total
+            snapshot = list(feed.episodes)  # a copy: the loop may append meanwhile
+            if feed.episodes_total == total:
+                break
         if self.first:
             new = snapshot
-        elif feed.episodes.maxlen is None or len(snapshot) < feed.episodes.maxlen:
-            new = snapshot[self._episodes_len :]
         else:
-            d = failures - self._episodes_failures
+            d = total - self._episodes_total
             new = snapshot[len(snapshot) - min(max(d, 0), len(snapshot)) :]
-        self._episodes_len = len(snapshot)
-        self._episodes_failures = failures
+        self._episodes_total = total
         self.episodes_sent += len(new)
         return [int(v) for v in new]
 
@@ -170,7 +164,7 @@ class UpdateCursor:
                 if rows:
                     self.seq = rows[-1][0]
                     ticks = [_tick_object(row) for row in rows]
-            episodes = self._new_episodes(feed, failures)
+            episodes = self._new_episodes(feed)
         self.first = False
         return {
             "type": "update",
