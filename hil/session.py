@@ -18,7 +18,9 @@ for ``stop_when_balanced`` consecutive ticks.
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import sys
 import time
 from collections import Counter, deque
@@ -55,6 +57,7 @@ CONTROL_MODES = ("inactive", "active", "fault", "estop")
 
 Actuator commands only while active; every transition is an event (and on Zenoh)."""
 FAULT_TRIPS = frozenset({"rig", "stale", "implausible", "nonfinite_state"})
+ESTOP_MARKER = "ESTOP"  # in the checkpoint directory while an e-stop is latched
 WATCHDOG_LATE_PERIODS = 10  # a tick this many periods late is not "keeping time": no WATCHDOG=1
 MODE_HISTORY = 200  # mode transitions kept for the summary (the full history goes to events)
 
@@ -196,6 +199,9 @@ class Session:
             "written": 0,
             "corrupt": [],
         }
+        # An e-stop outlives the process: a marker next to the checkpoints, removed by a clear, so a
+        # daemon restarted by systemd (or by hand) comes back e-stopped, not driving.
+        self._estop_marker = checkpoint_dir / ESTOP_MARKER if checkpoint_dir is not None else None
         if checkpoint_dir is not None and options.checkpoints:
             self.checkpoints = CheckpointStore(
                 checkpoint_dir, keep=rig.config.checkpoint.keep, on_corrupt=self._report_corrupt
@@ -340,11 +346,12 @@ class Session:
             return  # its sender gave up waiting and was told it was not applied
         rig = self.rig
         if cmd.kind == "estop":
-            rig.safety.estop("remote e-stop")
+            self._latch_estop(f"remote e-stop ({cmd.source or 'unknown source'})")
             self.event("estop", source="remote", tick=k)
             cmd.finish(ok=True, tick=k, reason="e-stop latched: the safe command from this tick on")
         elif cmd.kind == "clear":
             was = rig.safety.clear() or (self.mode == "fault" and self._fault_latched)
+            self._clear_estop_marker()
             self._fault = None
             self._fault_latched = False
             self.event("estop_cleared", source="remote", tick=k, was_latched=was)
@@ -367,6 +374,42 @@ class Session:
             cmd.finish(ok=True, tick=k, pressed=cmd.on)
         else:
             cmd.finish(ok=False, tick=k, reason=f"unknown command {cmd.kind!r}")
+
+    def _latch_estop(self, reason: str) -> None:
+        """Latch the e-stop now and on disk (it survives a restart until a clear)."""
+        self.rig.safety.estop(reason)
+        marker = self._estop_marker
+        if marker is None or self.options.lockstep:
+            return
+        try:
+            marker.parent.mkdir(parents=True, exist_ok=True)
+            tmp = marker.with_name(marker.name + ".tmp")
+            tmp.write_text(json.dumps({"reason": reason, "t": time.time()}) + "\n")
+            os.replace(tmp, marker)
+        except OSError as exc:  # the latch in memory holds; say that the one on disk does not
+            self.event("estop_marker_failed", error=str(exc))
+
+    def _clear_estop_marker(self) -> None:
+        if self._estop_marker is not None and not self.options.lockstep:
+            try:
+                self._estop_marker.unlink(missing_ok=True)
+            except OSError as exc:
+                self.event("estop_marker_failed", error=str(exc))
+
+    def _restore_estop(self) -> None:
+        """Start e-stopped if the previous process was (its marker is still there)."""
+        marker = self._estop_marker
+        if marker is None or self.options.lockstep or not marker.exists():
+            return
+        try:
+            reason = json.loads(marker.read_text()).get("reason", "?")
+        except (OSError, ValueError):
+            reason = "unreadable marker"
+        self.rig.safety.estop(f"e-stopped before the restart: {reason}")
+        self.event("estop_restored", reason=reason, marker=str(marker))
+        if self.options.announce is not None:
+            print(f"hil: still e-stopped from before the restart ({reason}); clear it to drive",
+                  file=self.options.announce, flush=True)  # fmt: skip
 
     def telemetry_stats(self) -> dict[str, Any]:
         """The 1 Hz ``stats`` payload (read from the telemetry thread: plain reads of counters)."""
@@ -515,7 +558,7 @@ class Session:
                 voltage = task.recovery_command(state)
             except RecoveryTimeout as exc:
                 self._fault = str(exc)
-                rig.safety.estop(f"recovery timeout: {exc}")
+                self._latch_estop(f"recovery timeout: {exc}")
                 self.event("fault", reason=str(exc))
                 return 0.0
             if voltage is not None:
@@ -605,6 +648,7 @@ class Session:
         rig = self.rig
         if self.options.resume:
             self.resume()
+        self._restore_estop()
         rig.backend.open()  # a backend that cannot open raises here, before anything was driven
         self.mode = "inactive"  # until the first good sensor read
         try:
