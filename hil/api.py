@@ -54,6 +54,7 @@ from prometheus_client.metrics_core import (
 from prometheus_client.registry import Collector, CollectorRegistry
 from prometheus_client.utils import floatToGoString
 
+from hil.jsonsafe import jsonable
 from hil.session import CONTROL_MODES, Session
 
 COMMAND_TIMEOUT_S = 2.0
@@ -350,17 +351,6 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 
 
 # -- helpers --------------------------------------------------------------------------------------
-def _jsonable(value: Any) -> Any:
-    """NaN/inf -> None, numpy scalars/arrays -> Python, tuples -> lists (JSON has no NaN)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if hasattr(value, "tolist"):
-        return _jsonable(value.tolist())
-    return value
 
 
 def _snapshot(counter: Mapping[str, int]) -> dict[str, int]:
@@ -575,7 +565,7 @@ class _Api:
             "backend_stats": backend.stats() if hasattr(backend, "stats") else {},
             "config_digest": cfg.digest(),
         }
-        return web.json_response(_jsonable(body))
+        return web.json_response(jsonable(body))
 
     async def metrics(self, request: web.Request) -> web.Response:
         """Prometheus text, or OpenMetrics when the ``Accept`` header asks for it."""
@@ -636,7 +626,7 @@ class _Api:
                 f"not applied within {self.command_timeout_s:g} s ({why}); it was withdrawn and will "
                 "not be applied",
             )
-        body = _jsonable({"command": kind, **result})
+        body = jsonable({"command": kind, **result})
         if not result.get("ok", False):
             return web.json_response({"error": str(result.get("reason", "refused")), **body}, status=409)
         return web.json_response(body)

@@ -46,6 +46,8 @@ from rich.live import Live
 from rich.table import Table
 from rich.text import Text
 
+from hil.zenoh_tools import tool_session_config
+
 EXIT_OK = 0
 EXIT_ERROR = 1
 EXIT_USAGE = 2
@@ -442,24 +444,15 @@ def _positive_float(text: str) -> float:
 
 
 def session_config(connect: Sequence[str], mode: str, scout: bool) -> zenoh.Config:
-    """A tool's zenoh.Config: ``mode``, ``connect/endpoints``, no listeners, multicast only if ``scout``.
+    """A tool's zenoh.Config (see :func:`hil.zenoh_tools.tool_session_config`).
 
     Raises:
         MonitorUsageError: an endpoint is malformed, or ``mode`` is not peer or client.
     """
-    if mode not in ("peer", "client"):
-        raise MonitorUsageError(f"--mode: expected peer or client, got {mode!r}")
-    conf = zenoh.Config()
     try:
-        conf.insert_json5("mode", json.dumps(mode))
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-        # A monitor only reads: it has no reason to accept connections (zenoh's peer default listens on
-        # every interface).
-        conf.insert_json5("listen/endpoints", "[]")
-        conf.insert_json5("scouting/multicast/enabled", "true" if scout else "false")
-    except zenoh.ZError as e:
-        raise MonitorUsageError(f"--connect {' '.join(connect)}: {e}") from e
-    return conf
+        return tool_session_config(connect, mode, scout)
+    except ValueError as e:
+        raise MonitorUsageError(str(e)) from e
 
 
 def _check_rig_id(rig: str) -> None:

@@ -531,24 +531,14 @@ def _timestamp_ns(sample: Any) -> int | None:
 
 
 def session_config(connect: Sequence[str], mode: str = "peer", scout: bool = False) -> Any:
-    """A ``zenoh.Config`` for a tool: ``mode``, ``connect/endpoints``, no listening, no multicast
-    scouting unless ``scout``.
+    """A tool's ``zenoh.Config`` (see :func:`hil.zenoh_tools.tool_session_config`).
 
     Raises:
         ValueError: ``mode`` is not peer or client, or an endpoint is malformed.
     """
-    zenoh = _zenoh()
-    if mode not in ("peer", "client"):
-        raise ValueError(f"--mode must be peer or client, got {mode!r}")
-    config = zenoh.Config()
-    try:
-        config.insert_json5("mode", json.dumps(mode))
-        config.insert_json5("connect/endpoints", json.dumps(list(connect)))
-        config.insert_json5("listen/endpoints", "[]")  # a tool is reached through the daemon or router
-        config.insert_json5("scouting/multicast/enabled", "true" if scout else "false")
-    except zenoh.ZError as exc:
-        raise ValueError(f"bad Zenoh endpoint in {list(connect)}: {_zenoh_message(exc)}") from exc
-    return config
+    from hil.zenoh_tools import tool_session_config
+
+    return tool_session_config(connect, mode, scout)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -32,6 +32,7 @@ from typing import Any
 
 from hil.control import COMMANDS, CommandInbox
 from hil.errors import ConfigError
+from hil.jsonsafe import jsonable
 
 COMMAND_TIMEOUT_S = 2.0  # a command the loop has not applied by then is answered as not applied
 STATS_PERIOD_S = 1.0
@@ -280,7 +281,7 @@ class Telemetry:
         ticks, other = self._ticks, self._other
         while other:
             kind, payload = other.popleft()
-            self._put(kind, _jsonable(payload))
+            self._put(kind, jsonable(payload))
         window = self._window
         while ticks:
             t, tick, obs, filtered, action, command, reward, failure, safety, lateness, compute, mode = (
@@ -308,7 +309,7 @@ class Telemetry:
         if self.stats_provider is None:
             return
         try:
-            payload = _jsonable(self.stats_provider())
+            payload = jsonable(self.stats_provider())
         except Exception as exc:  # a racing read of the loop's numbers: skip this second
             self.counters["errors"] += 1
             self.last_error = f"stats: {exc}"
@@ -347,7 +348,7 @@ class Telemetry:
                 "uptime_s": round(time.monotonic() - self._started, 3),
                 "stats": self.last_stats,
             }
-            query.reply(query.key_expr, json.dumps(_jsonable(status)))
+            query.reply(query.key_expr, json.dumps(jsonable(status)))
         except Exception as exc:
             self.counters["errors"] += 1
             self.last_error = f"status: {exc}"
@@ -410,7 +411,7 @@ class Telemetry:
 
     def _reply(self, query: Any, payload: dict[str, Any]) -> None:
         try:
-            query.reply(query.key_expr, json.dumps(_jsonable(payload)))
+            query.reply(query.key_expr, json.dumps(jsonable(payload)))
         except Exception as exc:
             self.counters["errors"] += 1
             self.last_error = f"reply: {exc}"
@@ -430,19 +431,6 @@ def _percentiles(sorted_values: list[float]) -> dict[str, float | None]:
         return round(sorted_values[min(n - 1, max(0, math.ceil(n * p / 100.0) - 1))], 1)
 
     return {"p50": rank(50), "p99": rank(99), "max": round(sorted_values[-1], 1)}
-
-
-def _jsonable(value: Any) -> Any:
-    """NaN/inf -> None, numpy scalars/arrays -> Python, tuples -> lists (JSON has no NaN)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if hasattr(value, "tolist"):
-        return _jsonable(value.tolist())
-    return value
 
 
 def token_from_config(config: Any) -> str | None:
