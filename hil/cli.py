@@ -278,6 +278,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     from hil.session import RunOptions, Session
 
     config = load_config(args.config)
+    # The command token first: a bad token file is a config error, found before anything is touched.
+    from hil.telemetry import read_token, token_from_config
+
+    token = (
+        read_token(args.token_file) if args.token_file is not None else token_from_config(config.telemetry)
+    )
     clock = VirtualClock() if args.lockstep else MonotonicClock()
     backend_options: dict[str, Any] = {}
     if args.record_can is not None:
@@ -325,14 +331,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     from hil.control import LiveFeed
     from hil.sdnotify import SystemdNotifier
-    from hil.telemetry import token_from_config
 
-    if args.token_file is not None:
-        from hil.telemetry import read_token
-
-        token: str | None = read_token(args.token_file)
-    else:
-        token = token_from_config(config.telemetry)
     telemetry = None
     if config.telemetry.enabled and not args.no_telemetry and (args.telemetry or not args.lockstep):
         from hil.telemetry import Telemetry
