@@ -194,6 +194,7 @@ BackendFactory = Callable[..., Backend]
 # so that importing hil never imports a transport library that this rig does not need.
 BACKENDS: dict[str, str] = {
     "sim": "sim_backends:create_analytic",
+    "bullet": "sim_backends.bullet:create_bullet",
     "can": "drivers.can:create_can_backend",
     "serial": "drivers.serial:create_serial_backend",
 }

@@ -1,0 +1,30 @@
+"""pybullet rigs behind hil's backend contract, registered in :mod:`hil.backend` as ``"bullet"``.
+
+pybullet is imported only when a backend is created, so importing :mod:`hil` (or this package) never
+loads it.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from hil.backend import SimulatedBackend
+    from hil.clock import Clock
+
+
+def create_bullet(config: Any, *, clock: Clock, seed: int = 0) -> SimulatedBackend:
+    """The pybullet simulator named by ``config.model``.
+
+    Raises:
+        BackendError: for an unknown model, or if pybullet is not installed or cannot connect.
+    """
+    from hil.errors import BackendError
+
+    if config.model == "beam":
+        try:
+            from sim_backends.bullet.beam import BulletBeam
+        except ImportError as exc:
+            raise BackendError(f"bullet backend needs pybullet: {exc}") from exc
+        return BulletBeam(config, clock=clock, seed=seed)
+    raise BackendError(f"no pybullet simulator for model {config.model!r}")
