@@ -8,6 +8,7 @@
     hil rules CHECKPOINT [--threshold C]
     hil experiment beam-learning --seeds N [--filter kalman|differencing] [--learner KIND]
                    --summary PATH --plots DIR [--config PATH] [--jobs N]
+    hil experiment beam-crosscheck [--seed N] [--summary PATH] [--plots DIR]
     hil experiment gripper-sensor-failure [--seed N] [--tests N] --summary PATH [--plots DIR]
     hil monitor [--connect ENDPOINT] [--mode peer|client] [--json] [RIG ...]
     hil router [--listen ENDPOINT] [--config FILE.json5]
@@ -210,6 +211,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     wr.add_argument("--n", type=_positive_int, default=2000, help="round trips per transport")
     wr.add_argument("--summary", type=Path, metavar="PATH")
+    from hil.experiments import beam_crosscheck
+
+    bc = exp_sub.add_parser(
+        "beam-crosscheck", help="the analytic and the pybullet beam under the same commands: how far apart"
+    )
+    beam_crosscheck.add_arguments(bc)
     gs = exp_sub.add_parser("gripper-sensor-failure", help="seed 001 Figs. 9-12: the force-sensor failure")
     gs.add_argument("--seed", type=int, default=0, help="seed of the teacher, the tests and the learners")
     gs.add_argument("--tests", type=_positive_int, default=10, help="tests per learner (default 10)")
@@ -258,6 +265,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.experiments.beam_learning import cmd_beam_learning
 
             return cmd_beam_learning(args)
+        if args.command == "experiment" and args.experiment == "beam-crosscheck":
+            from hil.experiments import beam_crosscheck
+
+            return beam_crosscheck.run(args)
         if args.command == "experiment" and args.experiment == "gripper-sensor-failure":
             from hil.experiments.gripper_sensor_failure import cmd_gripper_sensor_failure
 
