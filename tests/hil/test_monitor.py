@@ -8,7 +8,6 @@ import json
 import os
 import selectors
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -20,6 +19,7 @@ from typing import Any
 import pytest
 import zenoh
 from rich.console import Console
+from support import free_port
 
 from hil import monitor
 from hil.monitor import MonitorState, decode_payload, parse_key
@@ -232,12 +232,6 @@ def test_rig_filter_shows_requested_rigs_and_ignores_others() -> None:
 
 
 # --------------------------------------------------------------------------------------- Zenoh plumbing
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def parse(argv: list[str]) -> argparse.Namespace:

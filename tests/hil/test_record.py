@@ -14,7 +14,6 @@ import os
 import re
 import select
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -24,6 +23,7 @@ from typing import Any
 
 import pytest
 from mcap.reader import make_reader
+from support import free_port
 
 from hil import record
 from hil.record import SCHEMAS, McapSink, Recorder, alive_payload, schema_kind
@@ -277,12 +277,6 @@ def test_unreachable_router_is_a_runtime_error(tmp_path: Path, capsys: pytest.Ca
 
 
 # -- end to end over Zenoh ------------------------------------------------------------------------------
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture
