@@ -438,7 +438,13 @@ class Session:
         }
 
     def telemetry_status(self) -> dict[str, Any]:
-        return {"mode": self.mode, "config_digest": self.rig.config.digest(), "learning": self.learning}
+        return {
+            "mode": self.mode,
+            "config_digest": self.rig.config.digest(),
+            "learning": self.learning,
+            # The names and units of telemetry's "obs" entries, in order (the payload carries numbers only).
+            "sensors": [{"name": c.name, "unit": c.unit} for c in self.rig.backend.spec.sensors],
+        }
 
     def _lifecycle(self, k: int, reading: Reading, decision: Decision) -> Decision:
         """Move the mode from this tick's reading and safety decision; the decision that may be

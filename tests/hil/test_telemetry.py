@@ -104,6 +104,7 @@ def test_every_tick_and_the_keys_arrive(tmp_path: Path, port: int) -> None:
             status = query(sub_session, "hil/rigT/status", None)
             assert status["rig"] == "rigT" and status["mode"] in ("active", "inactive")
             assert len(status["config_digest"]) == 16
+            assert [c["name"] for c in status["sensors"]][:2] == ["ball_position_m", "beam_angle_rad"]
             wait_for(lambda: "hil/rigT/stats" in got, 5.0, "a stats message")
             daemon.thread.join(timeout=10.0)
             wait_for(
