@@ -211,12 +211,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     wr.add_argument("--n", type=_positive_int, default=2000, help="round trips per transport")
     wr.add_argument("--summary", type=Path, metavar="PATH")
-    from hil.experiments import beam_crosscheck
+    from hil.experiments import beam_crosscheck, peg_learning
 
     bc = exp_sub.add_parser(
         "beam-crosscheck", help="the analytic and the pybullet beam under the same commands: how far apart"
     )
     beam_crosscheck.add_arguments(bc)
+    pl = exp_sub.add_parser(
+        "peg-learning", help="seed 000 Fig. 7: SRV back-propagation on the pybullet peg-in-hole"
+    )
+    peg_learning.add_arguments(pl)
     gs = exp_sub.add_parser("gripper-sensor-failure", help="seed 001 Figs. 9-12: the force-sensor failure")
     gs.add_argument("--seed", type=int, default=0, help="seed of the teacher, the tests and the learners")
     gs.add_argument("--tests", type=_positive_int, default=10, help="tests per learner (default 10)")
@@ -265,6 +269,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.experiments.beam_learning import cmd_beam_learning
 
             return cmd_beam_learning(args)
+        if args.command == "experiment" and args.experiment == "peg-learning":
+            from hil.experiments import peg_learning
+
+            return peg_learning.run(args)
         if args.command == "experiment" and args.experiment == "beam-crosscheck":
             from hil.experiments import beam_crosscheck
 
