@@ -27,7 +27,22 @@ STEP_LIMIT = np.array([0.5, 0.5, 1.0, 0.5, 0.5])  # mm, mm, mm, deg, deg per ste
 SMOOTH = 25  # Fig. 7: "a moving-average window of 25 consecutive values"
 
 
-def run_trials(seed: int, trials: int, progress: bool = True) -> dict[str, list[float]]:
+LEARNING_RATE = 0.05
+"""Learning rate of the hidden layers, the SRV outputs and the r_hat weights (the paper gives none).
+Success over trials 400-800 (seed 0): 0.05 -> 22.5 %, 0.01 -> 2.5 %, 0.005 -> 8 %; 0.02 with
+``--sigma-scale 0.5`` -> 98.5 % on seed 0 but 8, 23 and 2 % on seeds 1-3: not yet a robust setting."""
+SIGMA_SCALE = 1.0
+"""Exploration sigma = SIGMA_SCALE * s(r_hat); 1.0 is the paper's SRV unit."""
+
+
+def run_trials(
+    seed: int,
+    trials: int,
+    progress: bool = True,
+    *,
+    learning_rate: float = LEARNING_RATE,
+    sigma_scale: float = SIGMA_SCALE,
+) -> dict[str, list[float]]:
     """Run ``trials`` learning trials; returns per-trial final evaluation, success (0/1) and steps."""
     from hil.tasks.peg import PegTask
     from learners.srv_backprop import SRVBackpropNetwork
@@ -35,7 +50,16 @@ def run_trials(seed: int, trials: int, progress: bool = True) -> dict[str, list[
 
     rng = np.random.default_rng(seed)
     net = SRVBackpropNetwork(
-        N_SENSED, rng, hidden=(30, 30), n_outputs=N_COMMAND, action_low=-1.0, action_high=1.0
+        N_SENSED,
+        rng,
+        hidden=(30, 30),
+        n_outputs=N_COMMAND,
+        action_low=-1.0,
+        action_high=1.0,
+        alpha_hidden=learning_rate,
+        alpha_output=learning_rate,
+        beta=learning_rate,
+        sigma_scale=sigma_scale,
     )
     task = PegTask()
     out: dict[str, list[float]] = {"final_evaluation": [], "success": [], "steps": []}
@@ -131,6 +155,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trials", type=int, default=800, help="number of trials (paper: 800)")
     parser.add_argument("--summary", type=Path, metavar="PATH", help="write the summary JSON here")
     parser.add_argument("--plots", type=Path, metavar="DIR", help="write peg_learning.png here")
+    parser.add_argument("--learning-rate", type=float, default=LEARNING_RATE, help="all three rates")
+    parser.add_argument(
+        "--sigma-scale", type=float, default=SIGMA_SCALE, help="exploration scale (1 = the paper's SRV unit)"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -139,8 +167,15 @@ def run(args: argparse.Namespace) -> int:
     from hil.cli import write_json_atomic
 
     t0 = time.monotonic()
-    results = run_trials(args.seed, args.trials, progress=not args.quiet)
+    results = run_trials(
+        args.seed,
+        args.trials,
+        progress=not args.quiet,
+        learning_rate=args.learning_rate,
+        sigma_scale=args.sigma_scale,
+    )
     summary = summarize(results, args.seed, time.monotonic() - t0)
+    summary["learning_rate"], summary["sigma_scale"] = args.learning_rate, args.sigma_scale
     if args.summary is not None:
         write_json_atomic(args.summary, summary)
     if args.plots is not None:
