@@ -8,6 +8,8 @@
     hil rules CHECKPOINT [--threshold C]
     hil experiment beam-learning --seeds N [--filter kalman|differencing] [--learner KIND]
                    --summary PATH --plots DIR [--config PATH] [--jobs N]
+    hil experiment peg-learning [--seed N] [--trials 800] [--summary PATH] [--plots DIR]
+    hil experiment snake-headlift [--seed N] [--episodes 500] [--summary PATH] [--plots DIR]
     hil experiment beam-crosscheck [--seed N] [--summary PATH] [--plots DIR]
     hil experiment gripper-sensor-failure [--seed N] [--tests N] --summary PATH [--plots DIR]
     hil monitor [--connect ENDPOINT] [--mode peer|client] [--json] [RIG ...]
@@ -211,7 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     wr.add_argument("--n", type=_positive_int, default=2000, help="round trips per transport")
     wr.add_argument("--summary", type=Path, metavar="PATH")
-    from hil.experiments import beam_crosscheck, peg_learning
+    from hil.experiments import beam_crosscheck, peg_learning, snake_headlift
 
     bc = exp_sub.add_parser(
         "beam-crosscheck", help="the analytic and the pybullet beam under the same commands: how far apart"
@@ -221,6 +223,10 @@ def build_parser() -> argparse.ArgumentParser:
         "peg-learning", help="seed 000 Fig. 7: SRV back-propagation on the pybullet peg-in-hole"
     )
     peg_learning.add_arguments(pl)
+    sh = exp_sub.add_parser(
+        "snake-headlift", help="seed 002: CACLA with an RBF network lifts the PIKo's head"
+    )
+    snake_headlift.add_arguments(sh)
     gs = exp_sub.add_parser("gripper-sensor-failure", help="seed 001 Figs. 9-12: the force-sensor failure")
     gs.add_argument("--seed", type=int, default=0, help="seed of the teacher, the tests and the learners")
     gs.add_argument("--tests", type=_positive_int, default=10, help="tests per learner (default 10)")
@@ -269,6 +275,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.experiments.beam_learning import cmd_beam_learning
 
             return cmd_beam_learning(args)
+        if args.command == "experiment" and args.experiment == "snake-headlift":
+            from hil.experiments import snake_headlift
+
+            return snake_headlift.run(args)
         if args.command == "experiment" and args.experiment == "peg-learning":
             from hil.experiments import peg_learning
 

@@ -283,11 +283,12 @@ def _close_rig(rig: Rig) -> None:
 
 
 def register_envs() -> None:
-    """Register ``hil/BallBeam-v0``, ``hil/Gripper-v0`` and ``hil/PegInHole-v0`` with gymnasium
-    (idempotent)."""
-    from sim_backends import gym_peg
+    """Register ``hil/BallBeam-v0``, ``hil/Gripper-v0``, ``hil/PegInHole-v0`` and
+    ``hil/SnakeHeadLift-v0`` with gymnasium (idempotent)."""
+    from sim_backends import gym_peg, gym_snake
 
     gym_peg.register()
+    gym_snake.register()
     entry = f"{__name__}:HilRigEnv"
     for env_id, rig, steps in ((BEAM_ID, "beam", 1200), (GRIPPER_ID, "gripper", 600)):
         if env_id not in gymnasium.registry:
