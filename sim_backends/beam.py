@@ -25,6 +25,7 @@ import numpy as np
 
 from hil.backend import BackendSpec, ChannelSpec, Command, Fault, Reading, SimulatedBackend
 from hil.errors import BackendError
+from sim_backends.beam_sensors import BeamSensorModel
 from sim_backends.faults import FaultInjector
 
 if TYPE_CHECKING:
@@ -36,11 +37,8 @@ BALL_FACTOR = 5.0 / 7.0  # solid sphere rolling without slipping: m / (m + I/r^2
 SENSOR_NAMES = ("ball_position_m", "beam_angle_rad", "left_contact", "right_contact")
 POSITION, ANGLE, LEFT, RIGHT = range(4)
 
-# Random numbers are drawn in blocks: one numpy call per few thousand ticks instead of three per tick.
-_BLOCK = 4096
 
-
-class BeamSim(SimulatedBackend):
+class BeamSim(BeamSensorModel, SimulatedBackend):
     """The ball-on-beam rig as an analytic model behind the backend contract.
 
     Args:
@@ -182,43 +180,5 @@ class BeamSim(SimulatedBackend):
         self._x, self._v, self._th, self._w = x, v, th, w
         self._t += dt_s
 
-    def _roughness(self, n: int) -> list[float]:
-        """``n`` standard normal draws for the surface-roughness random walk, from the block."""
-        if self._walk_i + n > len(self._walk):
-            self._walk = self._rng.standard_normal(max(_BLOCK, n)).tolist()
-            self._walk_i = 0
-        i = self._walk_i
-        self._walk_i = i + n
-        return self._walk[i : i + n]
-
-    # -- sensors -------------------------------------------------------------------------------
-    def _refill(self) -> None:
-        self._normals = self._rng.standard_normal((_BLOCK, 2)).tolist()
-        self._uniforms = self._rng.random((_BLOCK, 2)).tolist()
-        self._draw = 0
-        self._walk = self._rng.standard_normal(_BLOCK).tolist()
-        self._walk_i = 0
-
-    def _sample(self) -> Reading:
-        noise = self.config.noise
-        if self._draw >= _BLOCK:
-            self._refill()
-        n_pos, n_ang = self._normals[self._draw]
-        u_out, u_mag = self._uniforms[self._draw]
-        self._draw += 1
-        pos = self._x + noise.position_sigma_m * n_pos
-        if u_out < noise.outlier_probability:
-            pos += (2.0 * u_mag - 1.0) * noise.outlier_max_m  # the ball jumps on the pressure strip
-        ang = self._th + noise.angle_sigma_rad * n_ang
-        q = noise.position_quantum_m
-        if q > 0:
-            pos = round(pos / q) * q
-        q = noise.angle_quantum_rad
-        if q > 0:
-            ang = round(ang / q) * q
-        lim = self.spec.sensors[POSITION].hi
-        pos = min(max(pos, -lim), lim)
-        left = 1.0 if self._x <= -self._end else 0.0
-        right = 1.0 if self._x >= self._end else 0.0
-        values = np.array((pos, ang, left, right))
-        return self._injector.reading(self._t, values)
+    def _true_position_angle(self) -> tuple[float, float]:
+        return self._x, self._th

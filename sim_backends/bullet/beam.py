@@ -41,6 +41,7 @@ import pybullet as p
 
 from hil.backend import BackendSpec, ChannelSpec, Command, Fault, Reading, SimulatedBackend
 from hil.errors import BackendError
+from sim_backends.beam_sensors import BeamSensorModel
 from sim_backends.faults import FaultInjector
 
 if TYPE_CHECKING:
@@ -63,11 +64,10 @@ ROLLING_MASS_FACTOR = 7.0 / 5.0  # force at the centre of a rolling solid sphere
 SENSOR_NAMES = ("ball_position_m", "beam_angle_rad", "left_contact", "right_contact")
 POSITION, ANGLE, LEFT, RIGHT = range(4)
 
-_BLOCK = 4096  # random numbers are drawn in blocks, as in the analytic beam
 _STEP_EPS = 1e-6  # in steps: clock times a rounding error short of a step boundary still reach it
 
 
-class BulletBeam(SimulatedBackend):
+class BulletBeam(BeamSensorModel, SimulatedBackend):
     """The ball-on-beam rig in pybullet behind the backend contract.
 
     Args:
@@ -78,6 +78,8 @@ class BulletBeam(SimulatedBackend):
     Raises:
         BackendError: if pybullet cannot connect (e.g. ``gui`` without a display).
     """
+
+    end_contact_tol_m = END_CONTACT_TOL_M
 
     def __init__(self, config: BulletBeamConfig, *, clock: Clock, seed: int = 0) -> None:
         self.config = config
@@ -366,47 +368,9 @@ class BulletBeam(SimulatedBackend):
         v = vx * ct + vz * st + w * (dz * ct - dx * st)
         return x, v, th, w, by - py
 
-    def _roughness(self, n: int) -> list[float]:
-        """``n`` standard normal draws for the surface-roughness random walk, from the block."""
-        if self._walk_i + n > len(self._walk):
-            self._walk = self._rng.standard_normal(max(_BLOCK, n)).tolist()
-            self._walk_i = 0
-        i = self._walk_i
-        self._walk_i = i + n
-        return self._walk[i : i + n]
-
-    # -- sensors (the analytic beam's model) ---------------------------------------------------
-    def _refill(self) -> None:
-        self._normals = self._rng.standard_normal((_BLOCK, 2)).tolist()
-        self._uniforms = self._rng.random((_BLOCK, 2)).tolist()
-        self._draw = 0
-        self._walk = self._rng.standard_normal(_BLOCK).tolist()
-        self._walk_i = 0
-
-    def _sample(self) -> Reading:
-        noise = self.config.noise
-        if self._draw >= _BLOCK:
-            self._refill()
-        n_pos, n_ang = self._normals[self._draw]
-        u_out, u_mag = self._uniforms[self._draw]
-        self._draw += 1
+    def _true_position_angle(self) -> tuple[float, float]:
         x, _, th, _, _ = self._state()
-        pos = x + noise.position_sigma_m * n_pos
-        if u_out < noise.outlier_probability:
-            pos += (2.0 * u_mag - 1.0) * noise.outlier_max_m  # the ball jumps on the pressure strip
-        ang = th + noise.angle_sigma_rad * n_ang
-        q = noise.position_quantum_m
-        if q > 0:
-            pos = round(pos / q) * q
-        q = noise.angle_quantum_rad
-        if q > 0:
-            ang = round(ang / q) * q
-        lim = self.spec.sensors[POSITION].hi
-        pos = min(max(pos, -lim), lim)
-        left = 1.0 if x <= -self._end + END_CONTACT_TOL_M else 0.0
-        right = 1.0 if x >= self._end - END_CONTACT_TOL_M else 0.0
-        values = np.array((pos, ang, left, right))
-        return self._injector.reading(self._t, values)
+        return x, th
 
 
 __all__ = ["BulletBeam"]
