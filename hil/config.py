@@ -554,11 +554,16 @@ def config_from_dict(table: dict[str, Any], *, source: str = "<dict>") -> HilCon
 
 
 # At the end: config_gripper imports FaultConfig from this module.
-from hil.config_bullet import BulletBeamConfig  # noqa: E402
+from hil.config_bullet import BulletBeamConfig, BulletGripperConfig  # noqa: E402
 from hil.config_drivers import CanBackendConfig, SerialBackendConfig  # noqa: E402
 from hil.config_gripper import GripperSimConfig  # noqa: E402
 
 BackendConfig = (
-    SimBackendConfig | GripperSimConfig | CanBackendConfig | SerialBackendConfig | BulletBeamConfig
+    SimBackendConfig
+    | GripperSimConfig
+    | CanBackendConfig
+    | SerialBackendConfig
+    | BulletBeamConfig
+    | BulletGripperConfig
 )
 SafetyConfigs = SafetyConfig | GripperSafetyConfig

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from hil.config import BeamInitial, BeamNoise, BeamPhysics, FaultConfig
+from hil.config_gripper import GripperInitial, GripperNoise, GripperPhysics
 from hil.tomlconf import field_range
 
 
@@ -38,3 +39,23 @@ class BulletBeamConfig:
     ball_friction: float = field(default=0.6, metadata=field_range(0.0, 10.0))
     """Coulomb friction of ball on beam (steel on aluminium); high enough that the ball rolls
     without slipping up to the bumpers' 20 deg (needs mu > (2/7) tan 20 deg = 0.10)."""
+
+
+@dataclass(frozen=True)
+class BulletGripperConfig:
+    """``[backend]`` of the two-finger gripper simulated in pybullet (``model = "gripper"``).
+
+    The physical, sensor and initial-state tables are the analytic gripper's; the experimenter's
+    script, crushing and the force-offset failure are not modelled (:mod:`sim_backends.bullet.gripper`).
+    """
+
+    kind: Literal["bullet"] = "bullet"
+    model: Literal["gripper"] = "gripper"
+    physics: GripperPhysics = field(default_factory=GripperPhysics)
+    noise: GripperNoise = field(default_factory=GripperNoise)
+    initial: GripperInitial = field(default_factory=GripperInitial)
+    faults: tuple[FaultConfig, ...] = ()
+    gui: bool = False
+    """Open the pybullet GUI (needs a display). False: headless DIRECT."""
+    timestep_s: float = field(default=1.0 / 1000.0, metadata=field_range(1e-4, 0.01))
+    """pybullet step, s (the physics advances in whole steps to the clock)."""

@@ -27,4 +27,10 @@ def create_bullet(config: Any, *, clock: Clock, seed: int = 0) -> SimulatedBacke
         except ImportError as exc:
             raise BackendError(f"bullet backend needs pybullet: {exc}") from exc
         return BulletBeam(config, clock=clock, seed=seed)
+    if config.model == "gripper":
+        try:
+            from sim_backends.bullet.gripper import BulletGripper
+        except ImportError as exc:
+            raise BackendError(f"bullet backend needs pybullet: {exc}") from exc
+        return BulletGripper(config, clock=clock, seed=seed)
     raise BackendError(f"no pybullet simulator for model {config.model!r}")

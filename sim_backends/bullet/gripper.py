@@ -1,0 +1,424 @@
+"""Two-finger gripper holding a can (seed 001 section 2) simulated in pybullet.
+
+The same rig as :mod:`sim_backends.gripper`, with the can's contact and friction left to a rigid-body
+engine:
+
+* **World** (one pybullet client per instance, DIRECT unless ``gui``): a fixed base with two
+  prismatic fingers (box pads ``contact_length_mm`` long) closing along x, and a can (a cylinder of
+  ``can_diameter_mm``, mass ``can_mass_g`` + the extra mass, changeable with
+  :meth:`BulletGripper.set_extra_mass_g`) standing upright between them under gravity, and a floor.
+* **Drive**: the analytic model's stall-force drive, closing speed v' = (v* - v) / tau with
+  v* = K_v (u - F / stall_force_mN_per_V) (F the measured grip force, self-locking: v* >= 0 for
+  u >= 0), integrated exactly per step and imposed, half on each finger, as the target of
+  pybullet's velocity motors with a force limit.
+* **Contact**: soft contacts, stiffness per contact point chosen so that the two pads in series
+  give the analytic ``contact_stiffness_mN_per_mm`` once a pad rests flat on the can (4 points);
+  Coulomb friction ``mu_static`` (pads 1, can mu: Bullet multiplies the two).
+* **Experimenter**: holds the can (a fixed constraint) until the grip can carry its weight
+  (2 mu_static F >= m g), then lets go. No scripted pulls, no putting a dropped can back.
+
+Sensors as the analytic gripper's (same spec, noise, quantisation and clipping): force is the sum
+of the normal forces between one finger and the can; slip is the mean speed of the can along
+gravity relative to the fingers over the sample interval while the roller reaches it; the gap comes
+from the joint positions; ``contact`` is force > 0; ``crush_button`` is always 0 (the can is rigid:
+no crushing); ``dropped`` is 1 once the can has fallen below the fingers.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pybullet as p
+
+from hil.backend import BackendSpec, ChannelSpec, Command, Fault, Reading, SimulatedBackend
+from hil.errors import BackendError
+from sim_backends.faults import FaultInjector
+
+if TYPE_CHECKING:
+    from hil.clock import Clock
+    from hil.config_bullet import BulletGripperConfig
+
+SENSOR_NAMES = ("slip_mm_s", "force_mN", "finger_gap_mm", "contact", "crush_button", "dropped")
+
+BASE_HEIGHT_M = 0.3  # pad centres above the floor
+PAD_HALF_THICKNESS_M = 0.005
+PAD_HALF_WIDTH_M = 0.02
+FINGER_MASS_KG = 0.05
+CAN_HEIGHT_M = 0.1
+# Bullet keeps CONTACT_POINTS points between a pad and the can, each with the contact stiffness:
+# 2 k / CONTACT_POINTS per point makes the two pads in series the analytic k.
+CONTACT_POINTS = 4
+CONTACT_DAMPING = 2.5  # N s/m per point
+HOLD_FORCE_N = 100.0  # the experimenter's hand
+SLIP_DEADBAND_MM_S = 0.05  # a resting can's solver jitter does not turn the roller
+
+_BLOCK = 4096
+_STEP_EPS = 1e-6
+
+
+class BulletGripper(SimulatedBackend):
+    """The two-finger gripper and its can in pybullet behind the backend contract.
+
+    Args:
+        config: physics, sensor, initial-state and pybullet parameters.
+        clock: the loop's clock; the physics is advanced to ``clock.now()`` on every read and write.
+        seed: seed of the sensor noise.
+
+    Raises:
+        BackendError: if pybullet cannot connect (e.g. ``gui`` without a display).
+    """
+
+    def __init__(self, config: BulletGripperConfig, *, clock: Clock, seed: int = 0) -> None:
+        self.config = config
+        self._clock = clock
+        ph = config.physics
+        n = config.noise
+        self._h = config.timestep_s
+        self._stall_inv = 0.0 if math.isinf(ph.stall_force_mN_per_V) else 1.0 / ph.stall_force_mN_per_V
+        self._umin, self._umax = ph.voltage_min_V, ph.voltage_max_V
+        self.spec = BackendSpec(
+            sensors=(
+                ChannelSpec("slip_mm_s", "mm/s", 0.0, n.slip_max_mm_s),
+                ChannelSpec("force_mN", "mN", 0.0, n.force_max_mN),
+                ChannelSpec("finger_gap_mm", "mm", 0.0, ph.gap_max_mm),
+                ChannelSpec("contact", "1", 0.0, 1.0),
+                ChannelSpec("crush_button", "1", 0.0, 1.0),
+                ChannelSpec("dropped", "1", 0.0, 1.0),
+            ),
+            actuators=(ChannelSpec("motor_voltage_V", "V", ph.voltage_min_V, ph.voltage_max_V, 0.0),),
+        )
+        self._opened = False
+        self._cid = -1
+        self._rng = np.random.default_rng(seed)
+        self._injector = FaultInjector(self.spec, self._rng)
+        self._connect()
+        self.reset(seed)
+
+    # -- contract ------------------------------------------------------------------------------
+    def open(self) -> None:
+        """Start using the rig at the clock's current time (reconnects after ``close``)."""
+        if self._cid < 0:
+            self._connect()
+            self.reset()
+        self._opened = True
+        self._restart_clock()
+
+    def close(self) -> None:
+        """Put the motor in its safe state and disconnect the pybullet client (idempotent)."""
+        if self._opened:
+            self.safe()
+        self._opened = False
+        if self._cid >= 0:
+            if p.isConnected(physicsClientId=self._cid):
+                p.disconnect(physicsClientId=self._cid)
+            self._cid = -1
+
+    def safe(self) -> None:
+        """0 V: the self-locking drive holds the grip (idempotent)."""
+        if self._cid >= 0:
+            self._sync()
+        self._u = 0.0
+
+    def read(self) -> Reading:
+        """The sensors at the clock's time. Raises BackendError before ``open``."""
+        if not self._opened:
+            raise BackendError("bullet gripper: read() before open()")
+        self._sync()
+        return self._sample()
+
+    def write(self, command: Command) -> None:
+        """Hold ``command``'s motor voltage from now on (clamped to the amplifier's range).
+
+        Raises:
+            BackendError: before ``open``, or for a non-finite voltage (the previous one stays).
+        """
+        if not self._opened:
+            raise BackendError("bullet gripper: write() before open()")
+        self._sync()
+        u = float(command.values[0]) if command.enable else 0.0
+        if not math.isfinite(u):
+            raise BackendError(f"bullet gripper: non-finite motor voltage {u!r}")
+        self._u = min(max(u, self._umin), self._umax)
+
+    def reset(self, seed: int | None = None) -> None:
+        """Rebuild the world: fingers at the initial gap, the can held between them."""
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        init = self.config.initial
+        self._extra_g = init.extra_mass_g
+        gap = min(max(init.gap_mm, 0.0), self.config.physics.gap_max_mm)
+        self._build_world(gap, init.can_present)
+        self._u = 0.0
+        self._v = 0.0  # closing speed state of the drive, mm/s
+        self._force = 0.0  # grip force (normal force on one finger), mN
+        self._roller = 0.0  # can travel along gravity since the previous sample, mm
+        self._slip_reading = 0.0
+        self._restart_clock()
+        self._sample_t = self._t
+        self._injector.rng = self._rng
+        self._injector.reset(self._t)
+        self._refill()
+
+    def inject(self, fault: Fault) -> None:
+        """Schedule ``fault`` (see :meth:`FaultInjector.inject`)."""
+        self._injector.inject(fault)
+
+    def set_extra_mass_g(self, grams: float) -> None:
+        """Put ``grams`` of extra mass into the can (from now on; the physics is first advanced)."""
+        if not (math.isfinite(grams) and grams >= 0.0):
+            raise BackendError(f"bullet gripper: extra mass must be finite and >= 0, got {grams!r}")
+        if self._cid >= 0 and self._opened:
+            self._sync()
+        self._extra_g = float(grams)
+        if self._cid >= 0:
+            p.changeDynamics(self._can, -1, mass=self._mass_kg(), physicsClientId=self._cid)
+
+    @property
+    def truth(self) -> dict[str, float]:
+        """True state: time, gap mm, closing speed mm/s, grip force mN, can height and vertical
+        speed (mm, mm/s, relative to its start), extra mass g, held and dropped flags."""
+        z, w = self._can_z_w()
+        return {
+            "t": self._t,
+            "motor_voltage_V": self._u,
+            "finger_gap_mm": self._gap_mm(),
+            "finger_speed_mm_s": self._v,
+            "grip_force_mN": self._force,
+            "can_height_mm": z,
+            "can_velocity_mm_s": w,
+            "extra_mass_g": self._extra_g,
+            "held_by_experimenter": 1.0 if self._hold >= 0 else 0.0,
+            "dropped": 1.0 if self._dropped() else 0.0,
+        }
+
+    @property
+    def physics_client_id(self) -> int:
+        """The pybullet client of this rig (-1 once closed)."""
+        return self._cid
+
+    # -- world ---------------------------------------------------------------------------------
+    def _connect(self) -> None:
+        try:
+            cid = p.connect(p.GUI if self.config.gui else p.DIRECT)
+        except p.error as exc:
+            raise BackendError(f"bullet gripper: cannot connect to pybullet: {exc}") from exc
+        if cid < 0:
+            raise BackendError("bullet gripper: cannot connect to pybullet")
+        self._cid = cid
+
+    def _mass_kg(self) -> float:
+        return (self.config.physics.can_mass_g + self._extra_g) / 1000.0
+
+    def _build_world(self, gap_mm: float, can_present: bool) -> None:
+        cid = self._cid
+        ph = self.config.physics
+        p.resetSimulation(physicsClientId=cid)
+        p.setGravity(0.0, 0.0, -ph.g_m_s2, physicsClientId=cid)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=self._h, numSubSteps=0, deterministicOverlappingPairs=1, physicsClientId=cid
+        )
+        floor = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=cid)
+        p.createMultiBody(0.0, floor, physicsClientId=cid)
+        half_len = ph.contact_length_mm / 2000.0
+        self._pad_half_len = half_len
+        pad = p.createCollisionShape(
+            p.GEOM_BOX,
+            halfExtents=(PAD_HALF_THICKNESS_M, PAD_HALF_WIDTH_M, half_len),
+            physicsClientId=cid,
+        )
+        open_half = ph.gap_max_mm / 2000.0 + PAD_HALF_THICKNESS_M  # pad centre at q = 0 (fully open)
+        self._fingers = p.createMultiBody(
+            baseMass=0.0,
+            basePosition=(0.0, 0.0, BASE_HEIGHT_M),
+            linkMasses=[FINGER_MASS_KG, FINGER_MASS_KG],
+            linkCollisionShapeIndices=[pad, pad],
+            linkVisualShapeIndices=[-1, -1],
+            linkPositions=[[-open_half, 0.0, 0.0], [open_half, 0.0, 0.0]],
+            linkOrientations=[[0.0, 0.0, 0.0, 1.0]] * 2,
+            linkInertialFramePositions=[[0.0, 0.0, 0.0]] * 2,
+            linkInertialFrameOrientations=[[0.0, 0.0, 0.0, 1.0]] * 2,
+            linkParentIndices=[0, 0],
+            linkJointTypes=[p.JOINT_PRISMATIC, p.JOINT_PRISMATIC],
+            linkJointAxis=[[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]],  # positive q closes
+            physicsClientId=cid,
+        )
+        q0 = (ph.gap_max_mm - gap_mm) / 2000.0
+        for link in (0, 1):
+            p.changeDynamics(
+                self._fingers,
+                link,
+                jointLowerLimit=0.0,
+                jointUpperLimit=ph.gap_max_mm / 2000.0,
+                lateralFriction=1.0,
+                restitution=0.0,
+                linearDamping=0.0,
+                angularDamping=0.0,
+                physicsClientId=cid,
+            )
+            p.resetJointState(self._fingers, link, q0, 0.0, physicsClientId=cid)
+        radius = ph.can_diameter_mm / 2000.0
+        can_shape = p.createCollisionShape(
+            p.GEOM_CYLINDER, radius=radius, height=CAN_HEIGHT_M, physicsClientId=cid
+        )
+        z0 = BASE_HEIGHT_M if can_present else CAN_HEIGHT_M / 2.0 + 0.001  # away: on the floor, aside
+        x0 = 0.0 if can_present else 0.5
+        self._can = p.createMultiBody(
+            baseMass=self._mass_kg(),
+            baseCollisionShapeIndex=can_shape,
+            basePosition=(x0, 0.0, z0),
+            physicsClientId=cid,
+        )
+        p.changeDynamics(
+            self._can,
+            -1,
+            lateralFriction=ph.mu_static,
+            restitution=0.0,
+            linearDamping=0.0,
+            angularDamping=0.0,
+            contactStiffness=ph.contact_stiffness_mN_per_mm * 2.0 / CONTACT_POINTS,  # mN/mm = N/m
+            contactDamping=CONTACT_DAMPING,
+            physicsClientId=cid,
+        )
+        self._z0 = BASE_HEIGHT_M
+        self._hold = -1
+        self._away = not can_present
+        if can_present:
+            self._hold = p.createConstraint(
+                self._can, -1, -1, -1, p.JOINT_FIXED, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
+                (x0, 0.0, z0), physicsClientId=cid,
+            )  # fmt: skip
+            p.changeConstraint(self._hold, maxForce=HOLD_FORCE_N, physicsClientId=cid)
+
+    # -- physics -------------------------------------------------------------------------------
+    def _restart_clock(self) -> None:
+        self._t = self._clock.now()
+        self._t0 = self._t
+        self._steps = 0
+
+    def _sync(self) -> None:
+        dt = self._clock.now() - self._t
+        if dt > 0:
+            self.advance(dt)
+
+    def advance(self, dt_s: float) -> None:
+        """Simulate ``dt_s`` seconds with the held voltage, in whole pybullet steps.
+
+        Raises:
+            BackendError: once closed.
+        """
+        if dt_s <= 0:
+            return
+        if self._cid < 0:
+            raise BackendError("bullet gripper: advance() after close()")
+        self._t += dt_s
+        target = math.floor((self._t - self._t0) / self._h + _STEP_EPS)
+        n = target - self._steps
+        if n <= 0:
+            return
+        self._steps = target
+        cid, fingers = self._cid, self._fingers
+        ph = self.config.physics
+        h = self._h
+        e = math.exp(-h / ph.tau_s)
+        kv, u = ph.speed_per_V_mm_s, self._u
+        limit = 2.0 * ph.stall_force_mN_per_V * ph.voltage_max_V / 1000.0 if self._stall_inv else 1e3
+        weight = self._mass_kg() * ph.g_m_s2 * 1000.0  # mN
+        reach = ph.can_diameter_mm + ph.roller_reach_mm
+        for _ in range(n):
+            vs = kv * (u - self._force * self._stall_inv)
+            if ph.self_locking and (u >= 0.0 and vs < 0.0):
+                vs = 0.0
+            elif ph.self_locking and u < 0.0:
+                vs = kv * u
+            self._v = vs + (self._v - vs) * e
+            q_rate = self._v / 2000.0  # each finger moves half the gap rate, m/s
+            for link in (0, 1):
+                p.setJointMotorControl2(
+                    fingers, link, p.VELOCITY_CONTROL, targetVelocity=q_rate, force=limit,
+                    physicsClientId=cid,
+                )  # fmt: skip
+            p.stepSimulation(physicsClientId=cid)
+            self._force = self._measure_force()
+            if self._hold >= 0 and self._force > 0.0 and 2.0 * ph.mu_static * self._force >= weight:
+                p.removeConstraint(self._hold, physicsClientId=cid)  # the grip carries: let go
+                self._hold = -1
+            if not self._away and self._dropped():
+                self._away = True
+            if not self._away and self._hold < 0 and self._gap_mm() <= reach:
+                (_, _, vz), _ = p.getBaseVelocity(self._can, physicsClientId=cid)
+                w = -vz * 1000.0  # mm/s, positive down (slipping out with gravity)
+                if abs(w) > SLIP_DEADBAND_MM_S:
+                    self._roller += w * h
+
+    def _measure_force(self) -> float:
+        points = p.getContactPoints(self._fingers, self._can, 0, -1, physicsClientId=self._cid)
+        return 1000.0 * sum(pt[9] for pt in points)
+
+    def _gap_mm(self) -> float:
+        ql = p.getJointState(self._fingers, 0, physicsClientId=self._cid)[0]
+        qr = p.getJointState(self._fingers, 1, physicsClientId=self._cid)[0]
+        return self.config.physics.gap_max_mm - 1000.0 * (ql + qr)
+
+    def _can_z_w(self) -> tuple[float, float]:
+        (_, _, z), _ = p.getBasePositionAndOrientation(self._can, physicsClientId=self._cid)
+        (_, _, vz), _ = p.getBaseVelocity(self._can, physicsClientId=self._cid)
+        return 1000.0 * (z - self._z0), 1000.0 * vz
+
+    def _dropped(self) -> bool:
+        if self._away:
+            return True
+        (_, _, z), _ = p.getBasePositionAndOrientation(self._can, physicsClientId=self._cid)
+        return z + CAN_HEIGHT_M / 2.0 < BASE_HEIGHT_M - self._pad_half_len  # can top below the pads
+
+    # -- sensors -------------------------------------------------------------------------------
+    def _refill(self) -> None:
+        self._normals = self._rng.standard_normal((_BLOCK, 3)).tolist()
+        self._draw = 0
+
+    def _sample(self) -> Reading:
+        noise = self.config.noise
+        if self._draw >= _BLOCK:
+            self._refill()
+        n_slip, n_force, n_gap = self._normals[self._draw]
+        self._draw += 1
+        interval = self._t - self._sample_t
+        if interval > 0.0:
+            slip = abs(self._roller) / interval
+            if self._roller != 0.0:
+                slip = abs(slip + noise.slip_sigma_mm_s * n_slip)
+            q = noise.slip_quantum_mm_s
+            if q > 0:
+                slip = round(slip / q) * q
+            slip = min(slip, noise.slip_max_mm_s)
+            self._slip_reading = slip
+            self._roller = 0.0
+            self._sample_t = self._t
+        else:
+            slip = self._slip_reading
+        force = self._force + noise.force_sigma_mN * n_force
+        q = noise.force_quantum_mN
+        if q > 0:
+            force = round(force / q) * q
+        force = min(max(force, 0.0), noise.force_max_mN)
+        gap_max = self.config.physics.gap_max_mm
+        gap = self._gap_mm() + noise.gap_sigma_mm * n_gap
+        q = noise.gap_quantum_mm
+        if q > 0:
+            gap = round(gap / q) * q
+        gap = min(max(gap, 0.0), gap_max)
+        values = np.array(
+            (
+                slip,
+                force,
+                gap,
+                1.0 if self._force > 0.0 else 0.0,
+                0.0,
+                1.0 if self._dropped() else 0.0,
+            )
+        )
+        return self._injector.reading(self._t, values)
+
+
+__all__ = ["SENSOR_NAMES", "BulletGripper"]
