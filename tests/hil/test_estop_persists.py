@@ -36,7 +36,8 @@ def test_estop_survives_a_restart_until_cleared(tmp_path: Path) -> None:
     try:
         wait_until(lambda: first.mode == "active")
         assert first.inbox.submit("estop", source="test").wait(5.0)["ok"] is True
-        assert first.mode == "estop"
+        # Applied at the start of a tick; the mode follows in the same tick's lifecycle step.
+        wait_until(lambda: first.mode == "estop")
     finally:
         first.stop()
         thread.join(timeout=10)
