@@ -39,9 +39,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pybullet as p
 
-from hil.backend import BackendSpec, ChannelSpec, Command, Fault, Reading, SimulatedBackend
+from hil.backend import BackendSpec, ChannelSpec, Command, Fault
 from hil.errors import BackendError
 from sim_backends.beam_sensors import BeamSensorModel
+from sim_backends.bullet.client import BulletClientBackend
 from sim_backends.faults import FaultInjector
 
 if TYPE_CHECKING:
@@ -67,7 +68,7 @@ POSITION, ANGLE, LEFT, RIGHT = range(4)
 _STEP_EPS = 1e-6  # in steps: clock times a rounding error short of a step boundary still reach it
 
 
-class BulletBeam(BeamSensorModel, SimulatedBackend):
+class BulletBeam(BeamSensorModel, BulletClientBackend):
     """The ball-on-beam rig in pybullet behind the backend contract.
 
     Args:
@@ -78,6 +79,8 @@ class BulletBeam(BeamSensorModel, SimulatedBackend):
     Raises:
         BackendError: if pybullet cannot connect (e.g. ``gui`` without a display).
     """
+
+    label = "bullet beam"
 
     end_contact_tol_m = END_CONTACT_TOL_M
 
@@ -107,41 +110,6 @@ class BulletBeam(BeamSensorModel, SimulatedBackend):
         self.reset(seed)
 
     # -- contract ------------------------------------------------------------------------------
-    def open(self) -> None:
-        """Start using the rig at the clock's current time (reconnects after ``close``).
-
-        Raises:
-            BackendError: if pybullet cannot connect.
-        """
-        if self._cid < 0:
-            self._connect()
-            self.reset()
-        self._opened = True
-        self._restart_clock()
-
-    def close(self) -> None:
-        """Put the motor in its safe state and disconnect the pybullet client (idempotent)."""
-        if self._opened:
-            self.safe()
-        self._opened = False
-        if self._cid >= 0:
-            if p.isConnected(physicsClientId=self._cid):
-                p.disconnect(physicsClientId=self._cid)
-            self._cid = -1
-
-    def safe(self) -> None:
-        """Zero the motor voltage (idempotent)."""
-        if self._cid >= 0:
-            self._sync()
-        self._u = 0.0
-
-    def read(self) -> Reading:
-        """The sensors at the clock's time. Raises BackendError before ``open``."""
-        if not self._opened:
-            raise BackendError("bullet beam: read() before open()")
-        self._sync()
-        return self._sample()
-
     def write(self, command: Command) -> None:
         """Hold ``command``'s motor voltage from now on (clamped to the amplifier's +-voltage_max_V).
 
@@ -197,21 +165,7 @@ class BulletBeam(BeamSensorModel, SimulatedBackend):
             "ball_lateral_m": y,
         }
 
-    @property
-    def physics_client_id(self) -> int:
-        """The pybullet client of this rig (-1 once closed)."""
-        return self._cid
-
     # -- world ---------------------------------------------------------------------------------
-    def _connect(self) -> None:
-        try:
-            cid = p.connect(p.GUI if self.config.gui else p.DIRECT)
-        except p.error as exc:  # pybullet raises its own error type when a GUI cannot open
-            raise BackendError(f"bullet beam: cannot connect to pybullet: {exc}") from exc
-        if cid < 0:
-            raise BackendError("bullet beam: cannot connect to pybullet")
-        self._cid = cid
-
     def _build_world(self, x0: float, v0: float, th0: float) -> None:
         cid = self._cid
         p.resetSimulation(physicsClientId=cid)
@@ -297,16 +251,6 @@ class BulletBeam(BeamSensorModel, SimulatedBackend):
         self._pivot = pivot
 
     # -- physics -------------------------------------------------------------------------------
-    def _restart_clock(self) -> None:
-        self._t = self._clock.now()
-        self._t0 = self._t  # the time of pybullet step 0
-        self._steps = 0
-
-    def _sync(self) -> None:
-        dt = self._clock.now() - self._t
-        if dt > 0:
-            self.advance(dt)
-
     def advance(self, dt_s: float) -> None:
         """Simulate ``dt_s`` seconds with the held voltage, in whole pybullet steps.
 

@@ -32,8 +32,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pybullet as p
 
-from hil.backend import BackendSpec, ChannelSpec, Command, Fault, Reading, SimulatedBackend
+from hil.backend import BackendSpec, ChannelSpec, Command, Fault, Reading
 from hil.errors import BackendError
+from sim_backends.bullet.client import BulletClientBackend
 from sim_backends.faults import FaultInjector
 
 if TYPE_CHECKING:
@@ -58,7 +59,7 @@ _BLOCK = 4096
 _STEP_EPS = 1e-6
 
 
-class BulletGripper(SimulatedBackend):
+class BulletGripper(BulletClientBackend):
     """The two-finger gripper and its can in pybullet behind the backend contract.
 
     Args:
@@ -69,6 +70,8 @@ class BulletGripper(SimulatedBackend):
     Raises:
         BackendError: if pybullet cannot connect (e.g. ``gui`` without a display).
     """
+
+    label = "bullet gripper"
 
     def __init__(self, config: BulletGripperConfig, *, clock: Clock, seed: int = 0) -> None:
         self.config = config
@@ -97,37 +100,6 @@ class BulletGripper(SimulatedBackend):
         self.reset(seed)
 
     # -- contract ------------------------------------------------------------------------------
-    def open(self) -> None:
-        """Start using the rig at the clock's current time (reconnects after ``close``)."""
-        if self._cid < 0:
-            self._connect()
-            self.reset()
-        self._opened = True
-        self._restart_clock()
-
-    def close(self) -> None:
-        """Put the motor in its safe state and disconnect the pybullet client (idempotent)."""
-        if self._opened:
-            self.safe()
-        self._opened = False
-        if self._cid >= 0:
-            if p.isConnected(physicsClientId=self._cid):
-                p.disconnect(physicsClientId=self._cid)
-            self._cid = -1
-
-    def safe(self) -> None:
-        """0 V: the self-locking drive holds the grip (idempotent)."""
-        if self._cid >= 0:
-            self._sync()
-        self._u = 0.0
-
-    def read(self) -> Reading:
-        """The sensors at the clock's time. Raises BackendError before ``open``."""
-        if not self._opened:
-            raise BackendError("bullet gripper: read() before open()")
-        self._sync()
-        return self._sample()
-
     def write(self, command: Command) -> None:
         """Hold ``command``'s motor voltage from now on (clamped to the amplifier's range).
 
@@ -193,21 +165,7 @@ class BulletGripper(SimulatedBackend):
             "dropped": 1.0 if self._dropped() else 0.0,
         }
 
-    @property
-    def physics_client_id(self) -> int:
-        """The pybullet client of this rig (-1 once closed)."""
-        return self._cid
-
     # -- world ---------------------------------------------------------------------------------
-    def _connect(self) -> None:
-        try:
-            cid = p.connect(p.GUI if self.config.gui else p.DIRECT)
-        except p.error as exc:
-            raise BackendError(f"bullet gripper: cannot connect to pybullet: {exc}") from exc
-        if cid < 0:
-            raise BackendError("bullet gripper: cannot connect to pybullet")
-        self._cid = cid
-
     def _mass_kg(self) -> float:
         return (self.config.physics.can_mass_g + self._extra_g) / 1000.0
 
@@ -292,16 +250,6 @@ class BulletGripper(SimulatedBackend):
             p.changeConstraint(self._hold, maxForce=HOLD_FORCE_N, physicsClientId=cid)
 
     # -- physics -------------------------------------------------------------------------------
-    def _restart_clock(self) -> None:
-        self._t = self._clock.now()
-        self._t0 = self._t
-        self._steps = 0
-
-    def _sync(self) -> None:
-        dt = self._clock.now() - self._t
-        if dt > 0:
-            self.advance(dt)
-
     def advance(self, dt_s: float) -> None:
         """Simulate ``dt_s`` seconds with the held voltage, in whole pybullet steps.
 
