@@ -16,6 +16,7 @@
     hil router [--listen ENDPOINT] [--config FILE.json5]
     hil record [--connect ENDPOINT] --out FILE.mcap [--duration S]
     hil plot FILE.mcap --out DIR
+    hil bench [--json PATH] [--duration S] [--periods 17,50] [--sched-fifo PRIO] [--cpu N]
     hil bench wire-roundtrip [--transport slcan-pty|udp-multicast|serial-pty] [--n N] [--summary PATH]
 
 Exit codes: 0 done, 1 runtime error (backend, checkpoint), 2 bad config or usage, 130 interrupted
@@ -25,6 +26,8 @@ before the loop started.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import json
 import os
 import signal
@@ -33,7 +36,7 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
-from typing import Any
+from typing import Any, NoReturn
 
 from hil.errors import ConfigError, HilError
 
@@ -119,6 +122,18 @@ def build_parser() -> argparse.ArgumentParser:
     tel.add_argument("--telemetry", action="store_true", help="publish over Zenoh in lockstep too")
     run.add_argument("--no-api", action="store_true", help="no HTTP API and dashboard")
     run.add_argument(
+        "--sched-fifo",
+        type=int,
+        metavar="PRIO",
+        help="SCHED_FIFO priority 1-99 of the loop thread (overrides [realtime] sched_fifo_priority; 0: off)",
+    )
+    run.add_argument(
+        "--cpu",
+        type=lambda s: tuple(int(c) for c in s.split(",") if c),
+        metavar="LIST",
+        help="CPUs the loop thread runs on, e.g. 1 or 0,1 (overrides [realtime] cpu_affinity)",
+    )
+    run.add_argument(
         "--token-file",
         type=Path,
         metavar="PATH",
@@ -200,8 +215,16 @@ def build_parser() -> argparse.ArgumentParser:
     record.add_arguments(rec)
     plot = sub.add_parser("plot", help="draw learning curves and time series from an MCAP recording")
     plot_mcap.add_arguments(plot)
-    bench = sub.add_parser("bench", help="measure the product's own numbers")
-    bench_sub = bench.add_subparsers(dest="bench", required=True)
+    bench = sub.add_parser(
+        "bench",
+        help="measure the product's own numbers (docs/BENCHMARKS.md)",
+        description="Without a sub-command: every benchmark in one run (loops, compute, lockstep, "
+        "Zenoh, wire); see hil/experiments/bench.py.",
+    )
+    from hil.experiments import bench as bench_all
+
+    bench_all.add_arguments(bench)
+    bench_sub = bench.add_subparsers(dest="bench", required=False)
     wr = bench_sub.add_parser(
         "wire-roundtrip", help="command-to-sensor round trip over slcan-pty, udp-multicast and serial-pty"
     )
@@ -239,8 +262,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def entry() -> NoReturn:
+    """The ``hil`` console script: :func:`main`, then exit without racing Zenoh's threads.
+
+    Zenoh's runtime threads outlive ``session.close()``; when the interpreter finalises while one
+    of them calls back into Python, glibc aborts the process ("FATAL: exception not rethrown",
+    SIGABRT, exit status 134): measured on ``hil run deploy/gripper-sim.toml --duration 2``, 6 of 60
+    runs with telemetry, 0 of 60 without. Everything hil writes is on disk by the time ``main``
+    returns (checkpoints and summaries are fsynced and renamed), so once Zenoh was loaded the
+    process flushes its streams and leaves with ``os._exit``, skipping only the finalisation.
+    """
+    code = main()
+    if "zenoh" in sys.modules:
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(OSError, ValueError):  # a closed or broken pipe: nothing to say
+                stream.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``hil`` console script. Returns the process exit code."""
+    """The ``hil`` command line, in-process (tests call it). Returns the process exit code."""
     args = build_parser().parse_args(argv)
     try:
         if args.command == "run":
@@ -271,6 +313,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.experiments.wire_roundtrip import cmd_wire_roundtrip
 
             return cmd_wire_roundtrip(args)
+        if args.command == "bench":
+            from hil.experiments import bench as bench_all
+
+            return bench_all.run(args)
         if args.command == "experiment" and args.experiment == "beam-learning":
             from hil.experiments.beam_learning import cmd_beam_learning
 
@@ -301,19 +347,30 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from hil.clock import MonotonicClock, VirtualClock
+    from hil.clock import VirtualClock
     from hil.config import load_config
+    from hil.realtime import SlackCollector, SpinClock, apply_realtime
     from hil.rig import build_rig
     from hil.session import RunOptions, Session
 
     config = load_config(args.config)
+    if args.sched_fifo is not None or args.cpu is not None:
+        if args.sched_fifo is not None and not 0 <= args.sched_fifo <= 99:
+            raise ConfigError(args.config, "realtime.sched_fifo_priority", "--sched-fifo must be 0-99")
+        rt = config.realtime
+        rt = dataclasses.replace(
+            rt,
+            sched_fifo_priority=rt.sched_fifo_priority if args.sched_fifo is None else args.sched_fifo,
+            cpu_affinity=rt.cpu_affinity if args.cpu is None else args.cpu,
+        )
+        config = dataclasses.replace(config, realtime=rt)
     # The command token first: a bad token file is a config error, found before anything is touched.
     from hil.telemetry import read_token, token_from_config
 
     token = (
         read_token(args.token_file) if args.token_file is not None else token_from_config(config.telemetry)
     )
-    clock = VirtualClock() if args.lockstep else MonotonicClock()
+    clock = VirtualClock() if args.lockstep else SpinClock(config.realtime.spin_us * 1e-6)
     backend_options: dict[str, Any] = {}
     if args.record_can is not None:
         if config.backend.kind != "can":
@@ -366,7 +423,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         from hil.telemetry import Telemetry
 
         telemetry = Telemetry(config.telemetry, config.rig.id, token=token)
-    feed = LiveFeed(sensor_names=tuple(c.name for c in rig.backend.spec.sensors))
+    # The live feed serves the dashboard, which lockstep runs never start: no per-tick copy there.
+    feed = None if args.lockstep else LiveFeed(sensor_names=tuple(c.name for c in rig.backend.spec.sensors))
     notifier = SystemdNotifier()
     session = Session(
         rig, clock, options, checkpoint_dir=checkpoint_dir, telemetry=telemetry, feed=feed, notifier=notifier
@@ -393,16 +451,35 @@ def cmd_run(args: argparse.Namespace) -> int:
         session.stop()
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    realtime, collector = None, None
+    if not args.lockstep:
+        # Here, on the loop's thread, after the telemetry and HTTP threads exist: they stay SCHED_OTHER.
+        realtime = apply_realtime(config.realtime)
+        for line in realtime.warnings:
+            print(f"hil: warning: realtime: {line}", file=sys.stderr, flush=True)
+        if config.realtime.spin_needs_realtime and not realtime.realtime_policy:
+            clock.spin_s = 0.0  # type: ignore[attr-defined]  # see RealtimeConfig.spin_needs_realtime
+        if config.realtime.gc_freeze:
+            collector = SlackCollector(config.realtime.gc_slack_us * 1e-6, clock.now)
+            session.loop.on_slack = collector
     try:
         summary = session.run()
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+        if collector is not None:
+            collector.close()
         if api is not None:
             api.stop()
         if telemetry is not None:
             telemetry.close()
         notifier.close()
+    if realtime is not None:
+        summary["realtime"] = {
+            **realtime.to_dict(),
+            "spin_us": round(clock.spin_s * 1e6, 3),  # type: ignore[attr-defined]
+            "gc": collector.stats() if collector is not None else None,
+        }
     if telemetry is not None:
         summary["telemetry"] = telemetry.stats()
         if not telemetry.stats()["published"]:
@@ -568,4 +645,4 @@ def archive_checkpoints(directory: Path) -> Path | None:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    entry()

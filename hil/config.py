@@ -447,6 +447,42 @@ class CheckpointConfig:
 
 
 @dataclass(frozen=True)
+class RealtimeConfig:
+    """``[realtime]``: how punctual the loop is on real time (ignored in lockstep).
+
+    The loop sleeps with the OS timer until ``spin_us`` before each deadline and then spins on the
+    clock, because the timer's wake-up jitter (50-500 us on a VM) is what sets lateness otherwise.
+    The scheduling, affinity and memory locking apply to the loop's thread only (the telemetry,
+    HTTP and learner threads are started before and stay SCHED_OTHER); each is tried and, where the
+    process is not permitted, one warning says so and the loop runs without it.
+    """
+
+    spin_us: float = field(default=400.0, metadata=field_range(0.0, 100_000.0))
+    """Sleep until this long before each deadline, then busy-wait (0: sleep only), us."""
+    spin_needs_realtime: bool = True
+    """Spin only when the loop's thread runs SCHED_FIFO/SCHED_RR (from ``sched_fifo_priority`` or
+    the systemd unit). Under the normal scheduler a spinning thread spends its fair share and is
+    then preempted for a whole time slice: measured on a loaded 2-core VM at 17 ms, lateness p99
+    4.1 ms spinning vs 2.3 ms sleeping."""
+    sched_fifo_priority: int = field(default=0, metadata=field_range(0, 99))
+    """SCHED_FIFO priority of the loop thread (0: leave the scheduling alone; under systemd the unit
+    sets it for the whole process instead)."""
+    cpu_affinity: tuple[int, ...] = ()
+    """CPUs the loop thread may run on (empty: any)."""
+    mlockall: bool = False
+    """Lock all current and future memory (no page faults in the loop); needs CAP_IPC_LOCK or a
+    large enough RLIMIT_MEMLOCK."""
+    gc_freeze: bool = True
+    """After start-up, move every object to the permanent generation (gc.freeze) and stop
+    automatic collection; young generations are collected in the slack after a tick instead."""
+    gc_slack_us: float = field(default=3000.0, metadata=field_range(0.0, 1e7))
+    """Collect garbage only when at least this much time is left before the next deadline, us."""
+    gil_switch_us: float = field(default=200.0, metadata=field_range(0.0, 100_000.0))
+    """Python's GIL switch interval while the loop runs (0: leave the default 5000 us): how long
+    the loop's thread can wait for another thread to hand over the interpreter, us."""
+
+
+@dataclass(frozen=True)
 class RigConfig:
     """``[rig]``: identity and timing."""
 
@@ -476,6 +512,7 @@ class HilConfig:
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
     lifecycle: LifecycleConfig = field(default_factory=LifecycleConfig)
     api: ApiConfig = field(default_factory=ApiConfig)
+    realtime: RealtimeConfig = field(default_factory=RealtimeConfig)
 
     def validate(self) -> None:
         rig = self.rig.kind

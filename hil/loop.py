@@ -67,14 +67,25 @@ class FixedRateLoop:
     Args:
         period_s: the sample period, s.
         clock: real (:class:`~hil.clock.MonotonicClock`) or virtual time.
+        busy: True while background work runs (those ticks are also counted apart).
+        on_slack: called after every tick with the next deadline (s), outside the measured compute
+            time: garbage collection (:class:`hil.realtime.SlackCollector`).
     """
 
-    def __init__(self, period_s: float, clock: Clock, busy: Callable[[], bool] | None = None) -> None:
+    def __init__(
+        self,
+        period_s: float,
+        clock: Clock,
+        busy: Callable[[], bool] | None = None,
+        on_slack: Callable[[float], None] | None = None,
+    ) -> None:
         if not period_s > 0:
             raise ValueError(f"period_s must be > 0, got {period_s}")
         self.period_s = period_s
         self.clock = clock
         self.busy = busy  # True while background work runs: its ticks are also counted apart
+        # Called after each tick with the next deadline: work that must stay out of the tick (GC).
+        self.on_slack = on_slack
         self.last_compute_us = 0.0  # the previous tick's compute time (telemetry's stats window)
         self.stats = LoopStats(period_s)
         self._stop = False
@@ -125,3 +136,5 @@ class FixedRateLoop:
                 if busy:
                     stats.busy_overruns += missed
                 k += missed
+            if self.on_slack is not None:
+                self.on_slack(start + k * period)

@@ -1,0 +1,429 @@
+"""``hil bench``: the product's own numbers, all measured in one run on the machine at hand.
+
+Sections (see docs/BENCHMARKS.md for the table and how to read it):
+
+* **loops**: the real daemon (``hil run`` in a child process, telemetry on, HTTP off) at 17 ms
+  (the gripper: GARIC) and 50 ms (the beam: SRV + boxes, Kalman filter), each three ways:
+
+  - ``naive``: every punctuality measure of :mod:`hil.realtime` off, i.e. ``time.sleep`` to
+    absolute deadlines with Python's default GC and GIL switch interval. This is the loop a careful
+    user writes by hand (absolute deadlines, so no drift); a ``time.sleep(period)`` loop would
+    also drift by the compute time every tick.
+  - ``hil``: sleep-then-spin, GC in the slack, GIL switch interval 200 us; SCHED_OTHER.
+  - ``hil_fifo``: the same plus SCHED_FIFO (``--sched-fifo``, default 50) and the loop pinned to
+    one CPU (``--cpu``, default the last one), where permitted.
+
+  Reported: lateness p50/p99/max per variant, and the naive/hil p99 ratios.
+* **compute**: per-stage compute p50/p99 (read, filter, learn, safety, write, publish) and the
+  total per tick, from the ``hil_fifo`` runs of the beam and the gripper.
+* **lockstep**: ticks per second of each simulated rig on virtual time (``hil run --lockstep``),
+  and steps per second of the pybullet peg and snake worlds.
+* **zenoh**: the in-loop publish cost (the ``publish`` stage: queueing a tick for the telemetry
+  thread) and the telemetry thread's own ``put`` of a tick-sized payload on a real peer session.
+* **wire**: command-to-sensor round trip over each emulated transport (:mod:`wire_roundtrip`);
+  udp-multicast runs in a network namespace of its own (``unshare -rn``) or is reported skipped.
+
+Every variant runs in a fresh process with its own checkpoint directory and a free telemetry port,
+so the numbers do not depend on what ran before, and nothing the user has is touched.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+LOOP_RIGS = {17: "deploy/gripper-sim.toml", 50: "deploy/beam-sim.toml"}
+LOCKSTEP_RIGS = {
+    "beam (analytic)": "deploy/beam-sim.toml",
+    "gripper (analytic)": "deploy/gripper-sim.toml",
+    "beam (pybullet)": "deploy/beam-bullet.toml",
+    "gripper (pybullet)": "deploy/gripper-bullet.toml",
+}
+VARIANTS = ("naive", "hil", "hil_fifo")
+NAIVE_REALTIME = {"spin_us": 0.0, "gc_freeze": False, "gil_switch_us": 0.0, "sched_fifo_priority": 0}
+HIL_REALTIME = {"sched_fifo_priority": 0}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"no TOML for {v!r}")
+
+
+def variant_config(
+    base: Path, out: Path, rig_id: str, checkpoints: Path, sections: dict[str, dict[str, Any]]
+) -> Path:
+    """Write ``base`` with another rig id, checkpoint directory and extra sections to ``out``.
+
+    Raises:
+        ValueError: if ``base`` has no ``[rig] id`` or checkpoint ``directory`` line to replace, or
+            already has one of the ``sections``.
+    """
+    text = base.read_text()
+    text, n_id = re.subn(r'(?m)^id = "[^"]*"', f"id = {json.dumps(rig_id)}", text, count=1)
+    text, n_dir = re.subn(
+        r'(?m)^directory = "[^"]*"', f"directory = {json.dumps(str(checkpoints))}", text, count=1
+    )
+    if not (n_id and n_dir):
+        raise ValueError(f"{base}: expected an 'id = ...' and a checkpoint 'directory = ...' line")
+    for name, keys in sections.items():
+        if re.search(rf"(?m)^\[{re.escape(name)}\]", text):
+            raise ValueError(f"{base}: already has a [{name}] section")
+        text += f"\n[{name}]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in keys.items())
+    out.write_text(text)
+    return out
+
+
+def _hil(*args: str, timeout_s: float) -> subprocess.CompletedProcess[str]:
+    cmd = [sys.executable, "-m", "hil.cli", *args]
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s, check=False)
+
+
+def run_loop_variant(
+    period_ms: int, variant: str, duration_s: float, tmp: Path, fifo: int, cpu: int | None
+) -> dict[str, Any]:
+    """One real-time ``hil run`` of the rig at ``period_ms`` in ``variant``; its loop numbers."""
+    base = ROOT / LOOP_RIGS[period_ms]
+    port = _free_port()
+    realtime = dict(NAIVE_REALTIME if variant == "naive" else HIL_REALTIME)
+    name = f"bench-{period_ms}ms-{variant}"
+    config = variant_config(
+        base,
+        tmp / f"{name}.toml",
+        name,
+        tmp / name / "checkpoints",
+        {
+            "realtime": realtime,
+            "telemetry": {"listen": [f"tcp/127.0.0.1:{port}"]},
+            "api": {"enabled": False},
+        },
+    )
+    summary = tmp / f"{name}.json"
+    extra: list[str] = []
+    if variant == "hil_fifo":
+        extra += ["--sched-fifo", str(fifo)]
+        if cpu is not None:
+            extra += ["--cpu", str(cpu)]
+    proc = _hil(
+        "run", str(config), "--duration", str(duration_s), "--quiet", "--summary", str(summary), *extra,
+        timeout_s=duration_s * 2 + 120,
+    )  # fmt: skip
+    if proc.returncode != 0 or not summary.exists():
+        raise RuntimeError(f"{name}: hil run exited {proc.returncode}: {proc.stderr.strip()[-500:]}")
+    s = json.loads(summary.read_text())
+    loop = s["loop"]
+    return {
+        "rig": LOOP_RIGS[period_ms],
+        "learner": s.get("learner", {}).get("kind")
+        if isinstance(s.get("learner"), dict)
+        else s.get("learner"),
+        "ticks": loop["ticks"],
+        "overruns": loop["overruns"],
+        "lateness_us": loop["lateness_us"],
+        "compute_us": loop["compute_us"],
+        "stages_us": loop["stages_us"],
+        "realtime": s.get("realtime"),
+        "telemetry": {k: s.get("telemetry", {}).get(k) for k in ("published", "dropped", "errors")},
+        "warnings": [line for line in proc.stderr.splitlines() if "warning" in line],
+    }
+
+
+def run_lockstep(config: str, duration_s: float, tmp: Path) -> dict[str, Any]:
+    """Ticks per second of ``config``'s simulated rig on virtual time (learning on)."""
+    base = ROOT / config
+    if not base.exists():
+        return {"config": config, "skipped": "no such config"}
+    name = "bench-lockstep-" + base.stem
+    cfg = variant_config(base, tmp / f"{name}.toml", name, tmp / name / "checkpoints", {})
+    summary = tmp / f"{name}.json"
+    proc = _hil(
+        "run", str(cfg), "--lockstep", "--duration", str(duration_s), "--quiet", "--no-telemetry",
+        "--summary", str(summary), timeout_s=600,
+    )  # fmt: skip
+    if proc.returncode != 0 or not summary.exists():
+        return {"config": config, "error": proc.stderr.strip()[-300:]}
+    s = json.loads(summary.read_text())
+    return {
+        "config": config,
+        "ticks": s["ticks"],
+        "ticks_per_s": round(float(s["ticks_per_s"]), 0),
+        "compute_p99_us": s["loop"]["compute_us"]["p99"],
+    }
+
+
+def run_worlds(steps: int) -> dict[str, Any]:
+    """Steps per second of the pybullet peg and snake worlds under fixed commands."""
+    out: dict[str, Any] = {}
+    from sim_backends.bullet.peg import PegWorld
+
+    with PegWorld(seed=0) as world:
+        world.reset()
+        cmd = world.command.copy()
+        t0 = time.perf_counter()
+        for i in range(steps):
+            if i % 100 == 0:
+                world.reset()
+                cmd = world.command.copy()
+            cmd[2] -= 0.2
+            world.step(cmd)
+        out["peg (pybullet, 50 ms steps)"] = round(steps / (time.perf_counter() - t0), 0)
+    from hil.tasks.snake import HeadLiftConfig
+    from sim_backends.bullet.snake import N_JOINTS, BulletSnake
+
+    period = HeadLiftConfig().control_period_s
+    with BulletSnake() as snake:
+        rng = np.random.default_rng(0)
+        t0 = time.perf_counter()
+        for i in range(steps):
+            if i % 100 == 0:
+                snake.reset()
+            snake.set_targets(rng.uniform(0.0, 1.0, N_JOINTS))
+            snake.step(period)
+        out[f"snake (pybullet, {period * 1e3:.0f} ms control steps)"] = round(
+            steps / (time.perf_counter() - t0), 0
+        )
+    return out
+
+
+def run_zenoh_put(n: int) -> dict[str, Any]:
+    """``put`` of a tick-sized JSON payload to a subscriber in another session, us.
+
+    Two peer sessions on loopback (one listening on a free port, the other connected with a
+    subscriber), so each put really serialises and sends; a put nobody subscribes to is a no-op.
+    """
+    import threading
+
+    import zenoh
+
+    port = _free_port()
+    conf_pub = zenoh.Config()
+    conf_pub.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf_pub.insert_json5("scouting/multicast/enabled", "false")
+    conf_sub = zenoh.Config()
+    conf_sub.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf_sub.insert_json5("scouting/multicast/enabled", "false")
+    payload = json.dumps({"t": 1.0, "k": 1, "obs": [0.1] * 6, "filtered": [0.1] * 6, "command": 1.0}).encode()
+    received = [0]
+    first = threading.Event()
+
+    def on_sample(sample: Any) -> None:
+        received[0] += 1
+        first.set()
+
+    pub_session = zenoh.open(conf_pub)
+    sub_session = zenoh.open(conf_sub)
+    try:
+        sub = sub_session.declare_subscriber("hil/bench/telemetry", on_sample)
+        drop = zenoh.CongestionControl.DROP
+        pub = pub_session.declare_publisher("hil/bench/telemetry", congestion_control=drop)
+        deadline = time.monotonic() + 10.0
+        while not first.is_set() and time.monotonic() < deadline:  # until the route exists
+            pub.put(payload)
+            first.wait(0.05)
+        if not first.is_set():
+            raise RuntimeError("zenoh bench: the subscriber received nothing in 10 s")
+        received[0] = 0
+        times = []
+        for _ in range(n):
+            t0 = time.perf_counter_ns()
+            pub.put(payload)
+            times.append((time.perf_counter_ns() - t0) / 1e3)
+            time.sleep(0.0005)  # telemetry's pace is one batch per 5 ms, not a flood
+        end = time.monotonic() + 5.0
+        while received[0] < n and time.monotonic() < end:
+            time.sleep(0.01)
+        pub.undeclare()
+        sub.undeclare()
+    finally:
+        sub_session.close()
+        pub_session.close()
+    arr = np.asarray(times)
+    return {
+        "n": n,
+        "received": received[0],
+        "p50_us": round(float(np.percentile(arr, 50)), 1),
+        "p99_us": round(float(np.percentile(arr, 99)), 1),
+        "max_us": round(float(arr.max()), 1),
+    }
+
+
+def run_wire(n: int, tmp: Path) -> list[dict[str, Any]]:
+    """Round trips over slcan-pty and serial-pty here, udp-multicast inside its own network namespace."""
+    from hil.experiments.wire_roundtrip import run_transport
+
+    results = [run_transport(name, n) for name in ("slcan-pty", "serial-pty")]
+    out = tmp / "wire-udp.json"
+    script = (
+        "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && "
+        f"{sys.executable} -m hil.cli bench wire-roundtrip --transport udp-multicast --n {n} --summary {out}"
+    )
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        results.append(
+            {"transport": "udp-multicast", "skipped": "needs unshare and ip (util-linux, iproute2)"}
+        )
+        return results
+    proc = subprocess.run(
+        ["unshare", "-rn", "sh", "-c", script],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    if proc.returncode == 0 and out.exists():
+        results.extend(json.loads(out.read_text())["results"])
+    else:
+        results.append({"transport": "udp-multicast", "skipped": proc.stderr.strip()[-300:]})
+    return results
+
+
+def machine() -> dict[str, Any]:
+    """What the numbers were measured on."""
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpus": os.cpu_count(),
+        "cpu_model": model,
+        "kernel": platform.release(),
+        "python": platform.python_version(),
+        "load_average_at_start": list(os.getloadavg()),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+    }
+
+
+def _ratio(a: float | None, b: float | None) -> float | None:
+    return round(a / b, 1) if a is not None and b else None
+
+
+def run_bench(args: argparse.Namespace) -> dict[str, Any]:
+    """Every section in order; progress on stderr."""
+
+    def say(msg: str) -> None:
+        if not args.quiet:
+            print(f"bench: {msg}", file=sys.stderr, flush=True)
+
+    cpu = args.cpu if args.cpu is not None else max(os.sched_getaffinity(0))
+    result: dict[str, Any] = {"machine": machine(), "duration_s": args.duration}
+    with tempfile.TemporaryDirectory(prefix="hil-bench-") as tmp_name:
+        tmp = Path(tmp_name)
+        loops: dict[str, Any] = {}
+        for period in args.periods:
+            row: dict[str, Any] = {}
+            for variant in VARIANTS:
+                say(f"{period} ms loop, {variant}, {args.duration:.0f} s ...")
+                row[variant] = run_loop_variant(period, variant, args.duration, tmp, args.sched_fifo, cpu)
+                lat = row[variant]["lateness_us"]
+                say(f"  lateness p50 {lat['p50']} p99 {lat['p99']} max {lat['max']} us")
+            naive99 = row["naive"]["lateness_us"]["p99"]
+            row["ratio_p99_naive_over_hil"] = _ratio(naive99, row["hil"]["lateness_us"]["p99"])
+            row["ratio_p99_naive_over_hil_fifo"] = _ratio(naive99, row["hil_fifo"]["lateness_us"]["p99"])
+            loops[f"{period}ms"] = row
+        result["loops"] = loops
+        result["compute"] = {
+            LOOP_RIGS[p]: {
+                "total_us": loops[f"{p}ms"]["hil_fifo"]["compute_us"],
+                "stages_us": loops[f"{p}ms"]["hil_fifo"]["stages_us"],
+            }
+            for p in args.periods
+        }
+        if not args.skip_lockstep:
+            lock: dict[str, Any] = {}
+            for label, config in LOCKSTEP_RIGS.items():
+                say(f"lockstep {label} ...")
+                lock[label] = run_lockstep(config, args.lockstep_duration, tmp)
+                say(f"  {lock[label].get('ticks_per_s', lock[label])} ticks/s")
+            say("pybullet peg and snake worlds ...")
+            lock["worlds_steps_per_s"] = run_worlds(args.world_steps)
+            result["lockstep"] = lock
+        say("zenoh put ...")
+        result["zenoh"] = {
+            "put": run_zenoh_put(args.zenoh_n),
+            "publish_stage_in_loop_us": {
+                f"{p}ms": loops[f"{p}ms"]["hil_fifo"]["stages_us"].get("publish") for p in args.periods
+            },
+        }
+        if not args.skip_wire:
+            say("wire round trips ...")
+            result["wire"] = run_wire(args.wire_n, tmp)
+    return result
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``hil bench``'s own options (the ``wire-roundtrip`` sub-command keeps its own)."""
+    parser.add_argument("--json", type=Path, metavar="PATH", help="write every number here")
+    parser.add_argument(
+        "--duration", type=float, default=60.0, help="seconds of each real-time loop run (default 60)"
+    )
+    parser.add_argument(
+        "--periods",
+        type=lambda s: tuple(int(p) for p in s.split(",")),
+        default=(17, 50),
+        help="loop periods to run, ms: 17 (gripper), 50 (beam) or both (default 17,50)",
+    )
+    parser.add_argument("--sched-fifo", type=int, default=50, metavar="PRIO", help="priority of hil_fifo")
+    parser.add_argument("--cpu", type=int, help="CPU of the hil_fifo loop thread (default: the last one)")
+    parser.add_argument("--lockstep-duration", type=float, default=600.0, help="virtual seconds per rig")
+    parser.add_argument("--world-steps", type=int, default=300, help="peg/snake steps timed")
+    parser.add_argument("--zenoh-n", type=int, default=5000, help="puts timed")
+    parser.add_argument("--wire-n", type=int, default=1000, help="round trips per transport")
+    parser.add_argument("--skip-lockstep", action="store_true")
+    parser.add_argument("--skip-wire", action="store_true")
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the benchmark; returns the exit code (0, or 1 when a section failed)."""
+    from hil.cli import write_json_atomic
+
+    bad = [p for p in args.periods if p not in LOOP_RIGS]
+    if bad:
+        print(f"hil bench: --periods: no rig for {bad} ms (have {sorted(LOOP_RIGS)})", file=sys.stderr)
+        return 2
+    try:
+        result = run_bench(args)
+    except (RuntimeError, subprocess.TimeoutExpired) as exc:
+        print(f"hil bench: {exc}", file=sys.stderr)
+        return 1
+    if args.json is not None:
+        write_json_atomic(args.json, result)
+    for key, row in result["loops"].items():
+        naive, hil, fifo = (row[v]["lateness_us"] for v in VARIANTS)
+        print(
+            f"{key}: lateness p99 naive {naive['p99']} us, hil {hil['p99']} us, hil+fifo {fifo['p99']} us "
+            f"(max {fifo['max']} us); naive/hil {row['ratio_p99_naive_over_hil']}x, "
+            f"naive/hil+fifo {row['ratio_p99_naive_over_hil_fifo']}x",
+            file=sys.stderr,
+        )
+    return 0
