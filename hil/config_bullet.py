@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from hil.config import BeamInitial, BeamNoise, BeamPhysics, FaultConfig
-from hil.config_gripper import GripperInitial, GripperNoise, GripperPhysics
+from hil.config_gripper import DisturbanceConfig, GripperInitial, GripperNoise, GripperPhysics
 from hil.tomlconf import field_range
 
 
@@ -45,14 +45,18 @@ class BulletBeamConfig:
 class BulletGripperConfig:
     """``[backend]`` of the two-finger gripper simulated in pybullet (``model = "gripper"``).
 
-    The physical, sensor and initial-state tables are the analytic gripper's; the experimenter's
-    script, crushing and the force-offset failure are not modelled (:mod:`sim_backends.bullet.gripper`).
+    The physical, sensor, experimenter (``[backend.disturbance]``) and initial-state tables are the
+    analytic gripper's, so the same numbers and the same scripted experimenter
+    (:class:`sim_backends.gripper.Experimenter`) drive both simulators. Crushing is the analytic
+    yield rule laid over the rigid pybullet can; ``substep_s``, ``mu_kinetic``, ``mu_per_mm_s`` and
+    the force-offset failure are not used (:mod:`sim_backends.bullet.gripper` says why).
     """
 
     kind: Literal["bullet"] = "bullet"
     model: Literal["gripper"] = "gripper"
     physics: GripperPhysics = field(default_factory=GripperPhysics)
     noise: GripperNoise = field(default_factory=GripperNoise)
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
     initial: GripperInitial = field(default_factory=GripperInitial)
     faults: tuple[FaultConfig, ...] = ()
     gui: bool = False

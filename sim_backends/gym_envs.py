@@ -59,6 +59,7 @@ DEFAULT_CONFIGS: dict[tuple[str, str], Path] = {
     ("beam", "analytic"): DEPLOY / "beam-sim.toml",
     ("gripper", "analytic"): DEPLOY / "gripper-sim.toml",
     ("beam", "bullet"): DEPLOY / "beam-bullet.toml",
+    ("gripper", "bullet"): DEPLOY / "gripper-bullet.toml",
 }
 BACKENDS = ("analytic", "bullet")
 

@@ -14,14 +14,43 @@ engine:
 * **Contact**: soft contacts, stiffness per contact point chosen so that the two pads in series
   give the analytic ``contact_stiffness_mN_per_mm`` once a pad rests flat on the can (4 points);
   Coulomb friction ``mu_static`` (pads 1, can mu: Bullet multiplies the two).
-* **Experimenter**: holds the can (a fixed constraint) until the grip can carry its weight
-  (2 mu_static F >= m g), then lets go. No scripted pulls, no putting a dropped can back.
+  Bullet's friction is Coulomb with one coefficient (``mu_kinetic`` is not used). The pads' rate
+  strengthening, which bullet lacks, is an analytic overlay: while the grip carries the can, a
+  force -2 mu_per_mm_s F w (mN; w the can's speed along gravity, mm/s) acts on it, applied
+  explicitly before each step (stable: 2 mu_v F h / m < 1 for the defaults). Without it a can
+  whose load exceeds the grip accelerates freely: at a 1.5 N grip the paper's 1.4 N major pull
+  drops it (with it, the can slides ~20 mm and stays; the analytic can slides ~2 mm). The bullet
+  can still slides further than the analytic one, and it is 100 mm tall, so it leaves the pads
+  after ~70 mm of slide where the analytic can leaves after ``contact_length_mm``.
+* **Experimenter**: the analytic gripper's own :class:`sim_backends.gripper.Experimenter`, built
+  from the same ``[backend.disturbance]`` table and seed rule (``disturbance.seed``, else the
+  backend's seed) and played on the backend's trial time (whole pybullet steps since ``reset``),
+  so lockstep runs are deterministic. It holds a can put between the fingers (a fixed constraint)
+  until the grip can carry its weight (2 mu_static F >= m g), then lets go; it sets the scripted
+  extra mass (``changeDynamics`` mass) at the first step at or after its time; while the grip
+  carries the can, it pulls (down) or pushes (up) with the script's force, applied to the can's
+  centre along gravity before every physics step (``applyExternalForce``: bullet clears it after
+  each step). A can that leaves the pads (its top below them, or its bottom above them) is
+  dropped: the experimenter takes it aside (off the fingers, on the floor) and puts it back
+  between the fingers, held again, once ``replace_after_s`` has passed since the drop and the gap
+  is at least the can diameter plus ``replace_clearance_mm`` (the analytic rule, with the rigid
+  can's diameter: a deformed can must still fit the undeformed bullet shape).
+* **Crushing: an analytic overlay.** The can is a rigid body in bullet, and its collision shape
+  cannot yield. The analytic model's elastic-plastic wall is therefore kept as state beside the
+  world: after every step, when the grip force F measured from the contact normals exceeds the
+  yield force crush_force_mN + crush_hardening_mN_per_mm d (d the permanent deformation, mm), the
+  analytic return mapping adds (F - yield) / (k + H) to d. The geometry does not shrink, so the
+  force is not capped by the yield as in the analytic model; it is limited by the drive's stall
+  force instead (at full voltage both end at 2500 mN with d = 2.5 mm with the defaults). The
+  deformation persists through drops (the same can is put back) until ``reset``.
 
 Sensors as the analytic gripper's (same spec, noise, quantisation and clipping): force is the sum
 of the normal forces between one finger and the can; slip is the mean speed of the can along
 gravity relative to the fingers over the sample interval while the roller reaches it; the gap comes
-from the joint positions; ``contact`` is force > 0; ``crush_button`` is always 0 (the can is rigid:
-no crushing); ``dropped`` is 1 once the can has fallen below the fingers.
+from the joint positions; ``contact`` is force > 0; ``crush_button`` is the analytic rule: 1 while
+the grip force exceeds ``crush_force_mN`` or when the deformation grew since the previous sample;
+``dropped`` is 1 from a drop until the can is put back. The force-offset failure of the analytic
+config is not modelled (use a fault of kind ``offset``).
 """
 
 from __future__ import annotations
@@ -36,6 +65,7 @@ from hil.backend import BackendSpec, ChannelSpec, Command, Fault, Reading
 from hil.errors import BackendError
 from sim_backends.bullet.client import BulletClientBackend
 from sim_backends.faults import FaultInjector
+from sim_backends.gripper import Experimenter
 
 if TYPE_CHECKING:
     from hil.clock import Clock
@@ -53,6 +83,7 @@ CAN_HEIGHT_M = 0.1
 CONTACT_POINTS = 4
 CONTACT_DAMPING = 2.5  # N s/m per point
 HOLD_FORCE_N = 100.0  # the experimenter's hand
+ASIDE_M = (0.5, 0.0, CAN_HEIGHT_M / 2.0 + 0.001)  # where a can that is away stands: on the floor, aside
 SLIP_DEADBAND_MM_S = 0.05  # a resting can's solver jitter does not turn the roller
 
 _BLOCK = 4096
@@ -94,6 +125,7 @@ class BulletGripper(BulletClientBackend):
         )
         self._opened = False
         self._cid = -1
+        self._seed = seed
         self._rng = np.random.default_rng(seed)
         self._injector = FaultInjector(self.spec, self._rng)
         self._connect()
@@ -115,10 +147,21 @@ class BulletGripper(BulletClientBackend):
         self._u = min(max(u, self._umin), self._umax)
 
     def reset(self, seed: int | None = None) -> None:
-        """Rebuild the world: fingers at the initial gap, the can held between them."""
+        """Rebuild the world: fingers at the initial gap, a fresh (undeformed) can held between
+        them; the experimenter's script restarts at trial time 0 (replayed identically unless
+        ``seed`` changes it)."""
         if seed is not None:
+            self._seed = seed
             self._rng = np.random.default_rng(seed)
-        init = self.config.initial
+        cfg = self.config
+        init = cfg.initial
+        script_seed = cfg.disturbance.seed if cfg.disturbance.seed is not None else self._seed
+        self.experimenter = Experimenter(cfg.disturbance, script_seed)
+        self._trial_steps = 0  # pybullet steps since reset: the experimenter's trial time
+        self._away_since = 0.0  # trial time of the last drop, s (a can not present is put in later)
+        self._deform = 0.0  # permanent deformation of the can wall (analytic overlay), mm
+        self._deform_sampled = 0.0  # ... at the previous sample
+        self._pull = 0.0  # the experimenter's force on the can in the last step, mN (positive down)
         self._extra_g = init.extra_mass_g
         gap = min(max(init.gap_mm, 0.0), self.config.physics.gap_max_mm)
         self._build_world(gap, init.can_present)
@@ -143,24 +186,43 @@ class BulletGripper(BulletClientBackend):
             raise BackendError(f"bullet gripper: extra mass must be finite and >= 0, got {grams!r}")
         if self._cid >= 0 and self._opened:
             self._sync()
-        self._extra_g = float(grams)
+        self._set_mass(float(grams))
+
+    def _set_mass(self, grams: float) -> None:
+        """Set the extra mass without advancing the physics (the script calls it mid-step)."""
+        self._extra_g = grams
         if self._cid >= 0:
             p.changeDynamics(self._can, -1, mass=self._mass_kg(), physicsClientId=self._cid)
 
     @property
     def truth(self) -> dict[str, float]:
-        """True state: time, gap mm, closing speed mm/s, grip force mN, can height and vertical
-        speed (mm, mm/s, relative to its start), extra mass g, held and dropped flags."""
+        """True state: time and trial time s, gap mm, closing speed mm/s, grip force mN, the
+        overlay's deformation mm and can width mm, can height and vertical speed (mm, mm/s,
+        relative to where it is put), extra and total mass g, the experimenter's force mN
+        (positive down), held and dropped flags.
+
+        Raises:
+            BackendError: once closed (the world is gone with the pybullet client).
+        """
+        if self._cid < 0:
+            raise BackendError("bullet gripper: truth after close()")
         z, w = self._can_z_w()
+        ph = self.config.physics
         return {
             "t": self._t,
+            "trial_time_s": self._trial_steps * self._h,
             "motor_voltage_V": self._u,
             "finger_gap_mm": self._gap_mm(),
             "finger_speed_mm_s": self._v,
             "grip_force_mN": self._force,
+            "crush_deformation_mm": self._deform,
+            "can_width_mm": ph.can_diameter_mm - self._deform,
+            "crushing": 1.0 if self._force > ph.crush_force_mN else 0.0,
             "can_height_mm": z,
             "can_velocity_mm_s": w,
             "extra_mass_g": self._extra_g,
+            "mass_g": ph.can_mass_g + self._extra_g,
+            "disturbance_mN": self._pull,
             "held_by_experimenter": 1.0 if self._hold >= 0 else 0.0,
             "dropped": 1.0 if self._dropped() else 0.0,
         }
@@ -220,8 +282,7 @@ class BulletGripper(BulletClientBackend):
         can_shape = p.createCollisionShape(
             p.GEOM_CYLINDER, radius=radius, height=CAN_HEIGHT_M, physicsClientId=cid
         )
-        z0 = BASE_HEIGHT_M if can_present else CAN_HEIGHT_M / 2.0 + 0.001  # away: on the floor, aside
-        x0 = 0.0 if can_present else 0.5
+        x0, _, z0 = (0.0, 0.0, BASE_HEIGHT_M) if can_present else ASIDE_M
         self._can = p.createMultiBody(
             baseMass=self._mass_kg(),
             baseCollisionShapeIndex=can_shape,
@@ -243,11 +304,22 @@ class BulletGripper(BulletClientBackend):
         self._hold = -1
         self._away = not can_present
         if can_present:
-            self._hold = p.createConstraint(
-                self._can, -1, -1, -1, p.JOINT_FIXED, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
-                (x0, 0.0, z0), physicsClientId=cid,
-            )  # fmt: skip
-            p.changeConstraint(self._hold, maxForce=HOLD_FORCE_N, physicsClientId=cid)
+            self._grab()
+
+    def _grab(self) -> None:
+        """The experimenter's hand: a fixed constraint holding the can where it is put."""
+        cid = self._cid
+        self._hold = p.createConstraint(
+            self._can, -1, -1, -1, p.JOINT_FIXED, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
+            (0.0, 0.0, BASE_HEIGHT_M), physicsClientId=cid,
+        )  # fmt: skip
+        p.changeConstraint(self._hold, maxForce=HOLD_FORCE_N, physicsClientId=cid)
+
+    def _move_can(self, position: tuple[float, float, float]) -> None:
+        """Teleport the can, upright and at rest (the experimenter's hand)."""
+        cid = self._cid
+        p.resetBasePositionAndOrientation(self._can, position, (0.0, 0.0, 0.0, 1.0), physicsClientId=cid)
+        p.resetBaseVelocity(self._can, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), physicsClientId=cid)
 
     # -- physics -------------------------------------------------------------------------------
     def advance(self, dt_s: float) -> None:
@@ -268,13 +340,48 @@ class BulletGripper(BulletClientBackend):
         self._steps = target
         cid, fingers = self._cid, self._fingers
         ph = self.config.physics
+        dist = self.config.disturbance
         h = self._h
+        script = self.experimenter
+        te0 = self._trial_steps * h
+        script.ensure(te0 + n * h)
+        next_mass = script.next_mass_time()
+        pulsing = script.pulse_active(te0, te0 + n * h)
+        k, fc, hard = ph.contact_stiffness_mN_per_mm, ph.crush_force_mN, ph.crush_hardening_mN_per_mm
+        fit_gap = ph.can_diameter_mm + dist.replace_clearance_mm
+        mu_v2 = 2.0 * ph.mu_per_mm_s
         e = math.exp(-h / ph.tau_s)
         kv, u = ph.speed_per_V_mm_s, self._u
         limit = 2.0 * ph.stall_force_mN_per_V * ph.voltage_max_V / 1000.0 if self._stall_inv else 1e3
         weight = self._mass_kg() * ph.g_m_s2 * 1000.0  # mN
         reach = ph.can_diameter_mm + ph.roller_reach_mm
         for _ in range(n):
+            ts = self._trial_steps * h  # trial time at the start of this step
+            self._trial_steps += 1
+            if ts >= next_mass:
+                new = script.take_mass(ts)
+                if new is not None:
+                    self._set_mass(new)
+                    weight = self._mass_kg() * ph.g_m_s2 * 1000.0
+                next_mass = script.next_mass_time()
+            if self._away and ts + h - self._away_since >= dist.replace_after_s and self._gap_mm() >= fit_gap:
+                self._move_can((0.0, 0.0, BASE_HEIGHT_M))  # the experimenter puts it back
+                self._grab()
+                self._away = False
+            pull = 0.0
+            if self._hold < 0 and not self._away:
+                if pulsing:
+                    pull = script.pulse_mN(ts + 0.5 * h)  # the analytic model's mid-step value
+                # The pads' rate strengthening (not in bullet's Coulomb friction): -2 mu_v F w, mN.
+                (_, _, vz), _ = p.getBaseVelocity(self._can, physicsClientId=cid)
+                # The net force along gravity, mN, positive down (vz is up: a falling can is braked).
+                down = pull + mu_v2 * self._force * vz * 1000.0
+                if down != 0.0:
+                    pos, _ = p.getBasePositionAndOrientation(self._can, physicsClientId=cid)
+                    p.applyExternalForce(
+                        self._can, -1, (0.0, 0.0, -down / 1000.0), pos, p.WORLD_FRAME, physicsClientId=cid
+                    )
+            self._pull = pull
             vs = kv * (u - self._force * self._stall_inv)
             if ph.self_locking and (u >= 0.0 and vs < 0.0):
                 vs = 0.0
@@ -288,12 +395,23 @@ class BulletGripper(BulletClientBackend):
                     physicsClientId=cid,
                 )  # fmt: skip
             p.stepSimulation(physicsClientId=cid)
-            self._force = self._measure_force()
-            if self._hold >= 0 and self._force > 0.0 and 2.0 * ph.mu_static * self._force >= weight:
+            force = self._force = self._measure_force()
+            # The analytic wall's yield (return mapping) on the measured force: see the docstring.
+            yield_mN = fc + hard * self._deform
+            if force > yield_mN:
+                self._deform += (force - yield_mN) / (k + hard)
+            if self._hold >= 0 and force > 0.0 and 2.0 * ph.mu_static * force >= weight:
                 p.removeConstraint(self._hold, physicsClientId=cid)  # the grip carries: let go
                 self._hold = -1
-            if not self._away and self._dropped():
+            if not self._away and self._off_pads():
+                if self._hold >= 0:
+                    p.removeConstraint(self._hold, physicsClientId=cid)
+                    self._hold = -1
+                self._move_can(ASIDE_M)  # dropped: the experimenter takes it aside
                 self._away = True
+                self._away_since = ts + h
+                self._force = 0.0
+                continue
             if not self._away and self._hold < 0 and self._gap_mm() <= reach:
                 (_, _, vz), _ = p.getBaseVelocity(self._can, physicsClientId=cid)
                 w = -vz * 1000.0  # mm/s, positive down (slipping out with gravity)
@@ -315,10 +433,13 @@ class BulletGripper(BulletClientBackend):
         return 1000.0 * (z - self._z0), 1000.0 * vz
 
     def _dropped(self) -> bool:
-        if self._away:
-            return True
+        return self._away or self._off_pads()
+
+    def _off_pads(self) -> bool:
+        """The can has left the pads: its top below them (slid out) or its bottom above them."""
         (_, _, z), _ = p.getBasePositionAndOrientation(self._can, physicsClientId=self._cid)
-        return z + CAN_HEIGHT_M / 2.0 < BASE_HEIGHT_M - self._pad_half_len  # can top below the pads
+        half = CAN_HEIGHT_M / 2.0
+        return z + half < BASE_HEIGHT_M - self._pad_half_len or z - half > BASE_HEIGHT_M + self._pad_half_len
 
     # -- sensors -------------------------------------------------------------------------------
     def _refill(self) -> None:
@@ -356,13 +477,16 @@ class BulletGripper(BulletClientBackend):
         if q > 0:
             gap = round(gap / q) * q
         gap = min(max(gap, 0.0), gap_max)
+        # The analytic _sample's button: pressed while crushing or if the wall yielded since the last sample.
+        crushing = self._force > self.config.physics.crush_force_mN or self._deform > self._deform_sampled
+        self._deform_sampled = self._deform
         values = np.array(
             (
                 slip,
                 force,
                 gap,
                 1.0 if self._force > 0.0 else 0.0,
-                0.0,
+                1.0 if crushing else 0.0,
                 1.0 if self._dropped() else 0.0,
             )
         )

@@ -1,9 +1,11 @@
 """Tests for sim_backends.bullet.gripper: the backend contract, the analytic gripper's spec, grip
-and drop, determinism, and lockstep through the whole loop. A leak fixture fails a test that leaves
+and drop, the scripted experimenter (pulls, mass changes, putting a dropped can back), the crush
+overlay, determinism, and lockstep through the whole loop. A leak fixture fails a test that leaves
 a pybullet client connected."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 
 import numpy as np
@@ -14,7 +16,7 @@ from hil.backend import Command, create_backend
 from hil.clock import VirtualClock
 from hil.config import config_from_dict
 from hil.config_bullet import BulletGripperConfig
-from hil.config_gripper import GripperSimConfig
+from hil.config_gripper import DisturbanceConfig, GripperSimConfig
 from hil.errors import BackendError
 from sim_backends.bullet.gripper import BulletGripper
 from sim_backends.gripper import GripperSim
@@ -32,9 +34,13 @@ def no_leaked_clients() -> Iterator[None]:
     assert not leaked, f"test left pybullet clients connected: {leaked}"
 
 
-def make(seed: int = 0) -> tuple[BulletGripper, VirtualClock]:
+# No experimenter: no script, a dropped can stays dropped.
+QUIET = DisturbanceConfig(script="none", replace_after_s=math.inf)
+
+
+def make(seed: int = 0, disturbance: DisturbanceConfig = QUIET) -> tuple[BulletGripper, VirtualClock]:
     clock = VirtualClock()
-    rig = BulletGripper(BulletGripperConfig(), clock=clock, seed=seed)
+    rig = BulletGripper(BulletGripperConfig(disturbance=disturbance), clock=clock, seed=seed)
     rig.open()
     return rig, clock
 
@@ -109,12 +115,13 @@ def test_closing_grips_the_can_and_opening_drops_it() -> None:
 
 def test_same_seed_same_readings() -> None:
     def trace(seed: int) -> np.ndarray:
-        rig, clock = make(seed)
+        rig, clock = make(seed, DisturbanceConfig())
         try:
+            # The "paper" experimenter: its major pull at 3 s, minor pushes and mass changes.
             rig.write(volts(3.0))
-            a = run(rig, clock, 1.5)
+            a = run(rig, clock, 4.0)
             rig.write(volts(-1.5))
-            return np.array(a + run(rig, clock, 0.5))
+            return np.array(a + run(rig, clock, 1.0))
         finally:
             rig.close()
 
@@ -149,3 +156,123 @@ def test_lockstep_session_from_a_config_dict() -> None:
     assert summary["ticks"] == 300
     assert summary["fault"] is None
     assert not p.isConnected(physicsClientId=cid)
+
+
+def grip(rig: BulletGripper, clock: VirtualClock, u: float = 3.0, seconds: float = 2.0) -> None:
+    """Close at ``u`` until the grip carries the can (the experimenter lets go)."""
+    rig.write(volts(u))
+    run(rig, clock, seconds)
+    assert rig.truth["held_by_experimenter"] == 0.0 and rig.truth["dropped"] == 0.0
+
+
+def test_a_pull_the_grip_cannot_hold_drops_the_can_and_it_is_put_back() -> None:
+    # 3 V grips with ~1.5 N: the grip holds 2 mu F ~ 1.5 N; weight 0.29 N + a 4 N pull is far beyond
+    # (the pads' rate strengthening brakes the slide, but not enough to keep the can on the pads).
+    rig, clock = make(disturbance=DisturbanceConfig(script="none", pulses=((2.5, 4.0, 0.3),)))
+    try:
+        grip(rig, clock)
+        readings = run(rig, clock, 0.8)  # to 2.8 s: the pull starts at 2.5 s
+        slip, dropped = (np.array([r[i] for r in readings]) for i in (0, 5))
+        assert slip.max() > 5.0  # the roller saw the can slide out
+        assert dropped[-1] == 1.0 and rig.truth["dropped"] == 1.0
+        assert rig.truth["grip_force_mN"] == 0.0
+        # Past the 0.5 s delay, but still closing at 3 V: the can does not fit, so it stays away.
+        run(rig, clock, 1.0)
+        assert rig.truth["dropped"] == 1.0 and rig.truth["finger_gap_mm"] < 66.0
+        rig.write(volts(-1.5))  # open at 12 mm/s: once the gap fits the can (68 mm) it is put back, held
+        back = run(rig, clock, 4.0)
+        assert back[0][5] == 1.0 and back[-1][5] == 0.0
+        truth = rig.truth
+        assert truth["dropped"] == 0.0 and truth["held_by_experimenter"] == 1.0
+        assert abs(truth["can_height_mm"]) < 1.0  # back where the experimenter puts it
+        grip(rig, clock, seconds=3.0)  # and it can be gripped again
+    finally:
+        rig.close()
+
+
+def test_a_pull_the_grip_can_hold_does_not_drop_the_can() -> None:
+    rig, clock = make(disturbance=DisturbanceConfig(script="none", pulses=((2.5, 0.6, 0.3),)))
+    try:
+        grip(rig, clock)
+        forces: list[float] = []
+        for _ in range(round(1.0 / PERIOD_S)):
+            clock.advance(PERIOD_S)
+            reading = rig.read().values
+            forces.append(abs(rig.truth["disturbance_mN"]))
+            assert reading[5] == 0.0
+        assert max(forces) > 500.0  # the pull did act on the can
+        assert rig.truth["dropped"] == 0.0
+        assert abs(rig.truth["can_height_mm"]) < 2.0
+    finally:
+        rig.close()
+
+
+def test_scripted_mass_changes_show_in_truth_and_the_dynamics() -> None:
+    rig, clock = make(disturbance=DisturbanceConfig(script="none", mass_changes=((2.5, 35.0), (3.5, 10.0))))
+    try:
+        grip(rig, clock)
+        assert rig.truth["extra_mass_g"] == 0.0
+        run(rig, clock, 0.6)  # to 2.6 s
+        assert rig.truth["extra_mass_g"] == 35.0 and rig.truth["mass_g"] == 65.0
+        cid = rig.physics_client_id
+        assert p.getDynamicsInfo(rig._can, -1, physicsClientId=cid)[0] == pytest.approx(0.065)
+        run(rig, clock, 1.0)  # to 3.6 s
+        assert rig.truth["extra_mass_g"] == 10.0
+        assert p.getDynamicsInfo(rig._can, -1, physicsClientId=cid)[0] == pytest.approx(0.040)
+        assert rig.truth["dropped"] == 0.0
+    finally:
+        rig.close()
+
+
+def test_squeezing_at_full_voltage_presses_the_crush_button_and_deforms_the_can() -> None:
+    rig, clock = make()
+    try:
+        rig.write(volts(3.0))
+        calm = run(rig, clock, 2.0)
+        assert not any(r[4] for r in calm)  # 1.5 N is below the 2 N crush force
+        assert rig.truth["crush_deformation_mm"] == 0.0
+        rig.write(volts(5.0))  # stall force 2500 mN > crush force 2000 mN
+        hard = run(rig, clock, 1.5)
+        button = np.array([r[4] for r in hard])
+        assert button.any() and button[-1] == 1.0  # the force stays above the crush force
+        truth = rig.truth
+        # Hardening: the yield reaches the measured force at d = (F - 2000) / 200 mm.
+        assert 1.0 < truth["crush_deformation_mm"] <= (truth["grip_force_mN"] - 2000.0) / 200.0 + 1e-9
+        assert truth["can_width_mm"] == pytest.approx(66.0 - truth["crush_deformation_mm"])
+        before = truth["crush_deformation_mm"]
+        rig.write(volts(-1.5))  # release: the deformation stays, the button is released
+        after = run(rig, clock, 0.5)
+        assert after[-1][4] == 0.0
+        assert rig.truth["crush_deformation_mm"] == before
+    finally:
+        rig.close()
+
+
+def test_the_crush_button_reads_one_when_the_wall_yielded_since_the_last_sample() -> None:
+    # The force falls back below the crush force within one sample: only the deformation shows it.
+    rig, clock = make()
+    try:
+        grip(rig, clock)
+        rig._deform = 0.0
+        rig._force = 1500.0
+        rig._deform_sampled = 0.0
+        clock.advance(PERIOD_S)
+        assert rig.read().values[4] == 0.0
+        rig._deform += 0.1  # what the yield step does when the force exceeded the yield force
+        assert rig._sample().values[4] == 1.0
+        assert rig._sample().values[4] == 0.0  # no growth since the previous sample
+    finally:
+        rig.close()
+
+
+def test_same_seed_same_script_and_a_pinned_script_survives_a_new_seed() -> None:
+    def truths(seed: int, script_seed: int | None) -> list[tuple[float, float]]:
+        rig, _clock = make(seed, DisturbanceConfig(seed=script_seed))
+        try:
+            return rig.experimenter.events(30.0)[0]
+        finally:
+            rig.close()
+
+    assert truths(1, None) == truths(1, None)
+    assert truths(1, None) != truths(2, None)
+    assert truths(1, 7) == truths(2, 7)

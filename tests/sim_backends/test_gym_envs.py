@@ -192,6 +192,20 @@ def test_bullet_backend_runs_from_its_config_or_is_a_clear_error(closing: Callab
     assert terminated and reward == -1.0 and info["cause"] == "left_end"
 
 
+def test_bullet_gripper_passes_check_env(closing: Callable[..., Any]) -> None:
+    pytest.importorskip("pybullet")
+    env = closing(gymnasium.make(GRIPPER_ID, backend="bullet"))
+    assert env.unwrapped.config.backend.kind == "bullet"
+    assert env.unwrapped.config.backend.model == "gripper"
+    check_env(env.unwrapped)
+    check_env(closing(gymnasium.make(GRIPPER_ID, backend="bullet", observation="raw")).unwrapped)
+    obs, info = env.reset(seed=3)
+    for _ in range(150):  # ~2.5 s closing at 3 V: the grip carries the can
+        obs, _, terminated, _, info = env.step(volts(3.0))
+        assert not terminated
+    assert obs[1] > 1000.0 and info["truth"]["held_by_experimenter"] == 0.0
+
+
 def test_step_before_reset_and_render_modes() -> None:
     env = HilRigEnv()
     try:
