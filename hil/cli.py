@@ -8,6 +8,7 @@
     hil rules CHECKPOINT [--threshold C]
     hil experiment beam-learning --seeds N [--filter kalman|differencing] [--learner KIND]
                    --summary PATH --plots DIR [--config PATH] [--jobs N]
+    hil experiment faults [--rows A,B] [--quick] [--json PATH] | --soak S [--every S]
     hil experiment peg-learning [--seed N] [--trials 800] [--summary PATH] [--plots DIR]
     hil experiment snake-headlift [--seed N] [--episodes 500] [--summary PATH] [--plots DIR]
     hil experiment beam-crosscheck [--seed N] [--summary PATH] [--plots DIR]
@@ -236,12 +237,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     wr.add_argument("--n", type=_positive_int, default=2000, help="round trips per transport")
     wr.add_argument("--summary", type=Path, metavar="PATH")
-    from hil.experiments import beam_crosscheck, peg_learning, snake_headlift
+    from hil.experiments import beam_crosscheck, faults, peg_learning, snake_headlift
 
     bc = exp_sub.add_parser(
         "beam-crosscheck", help="the analytic and the pybullet beam under the same commands: how far apart"
     )
     beam_crosscheck.add_arguments(bc)
+    fm = exp_sub.add_parser(
+        "faults", help="the fault matrix (every row: safe commands, checkpoints intact), or --soak"
+    )
+    faults.add_arguments(fm)
     pl = exp_sub.add_parser(
         "peg-learning", help="seed 000 Fig. 7: SRV back-propagation on the pybullet peg-in-hole"
     )
@@ -325,6 +330,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.experiments import snake_headlift
 
             return snake_headlift.run(args)
+        if args.command == "experiment" and args.experiment == "faults":
+            from hil.experiments import faults
+
+            return faults.run(args)
         if args.command == "experiment" and args.experiment == "peg-learning":
             from hil.experiments import peg_learning
 

@@ -121,6 +121,10 @@ class SafetySupervisor:
     # -- the check -------------------------------------------------------------------------------
     def check(self, request_V: float, state: State) -> Decision:
         """The command that may be written for ``request_V`` given ``state``."""
+        # Count missing/implausible readings on every tick, whatever else trips first: a NaN action
+        # or an e-stop tick inside a dropout must not delay the implausible trip by a tick.
+        implausible = self._implausible(state)
+        self._bad_ticks = self._bad_ticks + 1 if implausible else 0
         if self._estop_reason is not None:
             return self._safe("estop")
         if not math.isfinite(request_V):
@@ -130,12 +134,8 @@ class SafetySupervisor:
             return self._safe("rig")
         if not reading.frame_age_s <= self.config.stale_after_s:  # NaN age: unknown, so stale
             return self._safe("stale")
-        if self._implausible(state):
-            self._bad_ticks += 1
-            if self._bad_ticks >= self.config.implausible_trip_ticks:
-                return self._safe("implausible")
-        else:
-            self._bad_ticks = 0
+        if implausible and self._bad_ticks >= self.config.implausible_trip_ticks:
+            return self._safe("implausible")
         x = state.x
         if not self._finite_state(x):
             return self._safe("nonfinite_state")

@@ -275,8 +275,10 @@ class Session:
             info = self.checkpoints.save(self.payload(), created_s=self.clock.now())
         except CheckpointError as exc:
             self.event("checkpoint_failed", reason=reason, error=str(exc))
-            if self.options.progress is not None:
-                print(f"\nhil: warning: checkpoint not written: {exc}", file=self.options.progress)
+            # Also under --quiet (systemd's unit): a daemon that cannot save must say so in its log.
+            stream = self.options.progress if self.options.progress is not None else self.options.announce
+            if stream is not None:
+                print(f"\nhil: warning: checkpoint not written: {exc}", file=stream, flush=True)
             return
         self.checkpoint_info["last"] = str(info.path)
         self.checkpoint_info["written"] += 1

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -146,6 +147,9 @@ class Firmware:
         self._voltage = 0.0
         self._stuck = [f for f in faults if f.kind == "stuck"]
         self._stuck_values: dict[int, float] = {}
+        self.command_tap: Callable[[float, bool, float], bool | None] | None = None
+        """Called with every valid command frame (voltage V, enable, now s) before it is applied:
+        the fault matrix's rig-side audit. Returning False drops the frame as if lost on the wire."""
 
     # -- life cycle ------------------------------------------------------------------------------
     def start(self, now: float) -> None:
@@ -173,6 +177,9 @@ class Firmware:
     # -- commands --------------------------------------------------------------------------------
     def on_command(self, voltage: float, enable: bool, now: float) -> None:
         """A valid command frame arrived at ``now``: apply it (the watchdog restarts)."""
+        tap = self.command_tap
+        if tap is not None and tap(voltage, enable, now) is False:
+            return
         with self._lock:
             self.stats.commands_valid += 1
             if enable:
