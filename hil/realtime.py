@@ -14,8 +14,8 @@ Why each piece (measured on this project's VM, see docs/BENCHMARKS.md):
   have started, so those stay SCHED_OTHER and cannot starve the loop. Threads the loop's thread
   starts later (the drivers' reader threads, opened with the backend) inherit the policy, which is
   what a sensor reader wants.
-* **mlockall** removes page faults from the loop (a first touch of a page costs microseconds; a
-  page swapped out costs milliseconds).
+* **mlockall** keeps the daemon's memory resident: a page swapped out or evicted costs the tick
+  milliseconds. On-fault (MCL_ONFAULT), so that zenoh's idle thread stacks are not populated.
 * **The GIL switch interval**: a thread waiting for the GIL waits up to ``sys.getswitchinterval()``
   (5 ms by default) before it asks the holder to let go. The loop's thread waking at its deadline
   while the telemetry thread encodes a batch would wait that long; the interval is lowered to
@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import errno as errno_module
 import gc
 import os
 import sys
@@ -49,6 +50,7 @@ if TYPE_CHECKING:
 
 MCL_CURRENT = 1  # <sys/mman.h>
 MCL_FUTURE = 2
+MCL_ONFAULT = 4  # Linux >= 4.4: lock pages as they are touched, not the whole mapping at once
 GC_FORCE_FACTOR = 50  # collect even without slack once generation 0 holds this many thresholds
 
 
@@ -99,15 +101,24 @@ class RealtimeReport:
 
 
 def _mlockall() -> str | None:
-    """Lock current and future pages; returns the error text, or None on success."""
+    """Lock current and future pages; returns the error text, or None on success.
+
+    With MCL_ONFAULT where the kernel has it: plain MCL_CURRENT | MCL_FUTURE populates every mapping
+    in full, and zenoh's runtime threads' 8 MiB stacks alone took the daemon from 119 MB to 424 MB
+    resident (measured, gripper-sim). On-fault locking keeps what is touched resident (no major
+    faults, nothing swapped out) at the cost of one minor fault per page on its first touch, which
+    start-up has done for everything the loop uses.
+    """
     libc_name = ctypes.util.find_library("c")
     if libc_name is None:
         return "no C library found"
     libc = ctypes.CDLL(libc_name, use_errno=True)
-    if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
-        errno = ctypes.get_errno()
-        return f"{os.strerror(errno)} (errno {errno}; needs CAP_IPC_LOCK or a larger RLIMIT_MEMLOCK)"
-    return None
+    if libc.mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT) == 0:
+        return None
+    if ctypes.get_errno() == errno_module.EINVAL and libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+        return None  # a kernel without MCL_ONFAULT
+    err = ctypes.get_errno()
+    return f"{os.strerror(err)} (errno {err}; needs CAP_IPC_LOCK or a larger RLIMIT_MEMLOCK)"
 
 
 def apply_realtime(config: RealtimeConfig) -> RealtimeReport:

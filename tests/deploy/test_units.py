@@ -36,6 +36,7 @@ import subprocess
 import sys
 import time
 import tomllib
+import urllib.error
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
@@ -537,8 +538,18 @@ def test_daemon_and_router_run_in_their_units_seccomp_sandboxes(
             api_line = stderr.wait_for("API on http://", 30.0)
             assert api_line, f"the daemon did not start its HTTP API: {stderr.text}"
             url = api_line.split(" on ", 1)[1].strip().rstrip("/")
-            with urllib.request.urlopen(f"{url}/health", timeout=10) as response:  # aiohttp, sandboxed
-                assert response.status == 200
+            # 503 until the first good read makes the rig active (start-up may still be freezing the
+            # heap for the GC when the API is already up): poll, bounded.
+            deadline = time.monotonic() + 15.0
+            while True:
+                try:
+                    with urllib.request.urlopen(f"{url}/health", timeout=10) as response:  # sandboxed
+                        assert response.status == 200
+                        break
+                except urllib.error.HTTPError as exc:
+                    if exc.code != 503 or time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.05)
         monitor = subprocess.run(
             [*monitor_cmd, "--json", "--duration", "3", "deploy-beam"],
             capture_output=True,
