@@ -40,6 +40,10 @@ log = logging.getLogger(__name__)
 RX_POLL_S = 0.05
 """``bus.recv`` timeout of the receiver thread, s: how long stopping it (close, reopen) may wait."""
 SEND_TIMEOUT_S = 0.005
+# Consecutive refused sends after which the link counts as down and the bus is reopened. A SocketCAN
+# controller in bus-off refuses every send (ENETDOWN) while recv may just time out, so a receiver
+# error alone would never notice it; one refused send (a momentarily full tx queue) is not trouble.
+SEND_FAILURES_LINK_DOWN = 3
 """Longest a ``write`` waits for room in the interface's transmit buffer, s (a tenth of the beam's
 50 ms tick); a full buffer (no ACK on the bus, bus-off) drops the frame instead of stalling the loop."""
 NOTIFIER_STOP_TIMEOUT_S = 2.0
@@ -210,6 +214,7 @@ class CanBackend(Backend):
         self._reopen_attempts = 0
         self._bus_errors = 0
         self._link_errors = 0
+        self._send_failures = 0  # consecutive refused sends (SEND_FAILURES_LINK_DOWN)
         self._recorder_errors = 0
         self._rx_internal_errors = 0
 
@@ -310,6 +315,7 @@ class CanBackend(Backend):
         listener = _RxListener(self, self._generation)
         # Link state first: an error the new receiver reports at once must not be overwritten.
         self._bus, self._listener, self._link_up = bus, listener, True
+        self._send_failures = 0
         try:
             self._notifier = can.Notifier(bus, [listener], timeout=RX_POLL_S)
         except Exception:
@@ -583,7 +589,19 @@ class CanBackend(Backend):
             self._tx_dropped += 1
             self._tx_errors += 1
             self._last_error = f"send: {type(exc).__name__}: {exc}"
+            self._send_failures += 1
+            if self._send_failures >= SEND_FAILURES_LINK_DOWN and self._link_up:
+                self._link_up = False
+                self._link_errors += 1
+                log.warning(
+                    "CAN %s: %d sends refused in a row (%s), reopening",
+                    self.config.channel,
+                    self._send_failures,
+                    self._last_error,
+                )
+                self._trouble.set()
             return
+        self._send_failures = 0
         self._frames_tx += 1
         if self._recorder is not None:
             sent = copy.copy(msg)

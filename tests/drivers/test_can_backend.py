@@ -613,6 +613,48 @@ def test_recv_error_reports_link_down_and_reopens_with_backoff(
     assert rig_command(rig, rig_codec)["motor_voltage"] == pytest.approx(-4.0)
 
 
+class BusOffVirtualBus(VirtualBus):
+    """A real virtual bus whose controller is bus-off while ``off`` is set: every send is refused as
+    SocketCAN refuses it (ENETDOWN), while recv keeps working (it just sees no traffic)."""
+
+    def __init__(self, channel: str, off: threading.Event, **kwargs: Any) -> None:
+        super().__init__(channel, **kwargs)
+        self._off = off
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self._off.is_set():
+            raise can.CanOperationError("Failed to transmit: [Errno 100] Network is down")
+        super().send(msg, timeout)
+
+
+def test_refused_sends_report_link_down_and_reopen(
+    make: Callable[..., CanBackend], rig: can.BusABC, rig_codec: CanFrameCodec
+) -> None:
+    from drivers.can.backend import SEND_FAILURES_LINK_DOWN
+
+    off = threading.Event()
+    opens: list[BusOffVirtualBus] = []
+
+    def factory(*, interface: str, channel: str, **kwargs: Any) -> can.BusABC:
+        opens.append(BusOffVirtualBus(channel, off, **kwargs))
+        return opens[-1]
+
+    b = make(clock=MonotonicClock(), bus_factory=factory, reopen_backoff_s=[0.002, 0.01])
+    b.open()
+    off.set()
+    for _ in range(SEND_FAILURES_LINK_DOWN - 1):  # a refused send or two is not yet a dead link
+        b.write(Command(np.array([1.0])))
+    assert b.stats()["link"] == "up" and b.stats()["tx_errors"] == SEND_FAILURES_LINK_DOWN - 1
+    b.write(Command(np.array([1.0])))
+    wait_until(lambda: "link_down" in b.read().faults or b.stats()["reopen_attempts"] > 0, what="link_down")
+    assert b.stats()["link_errors"] == 1
+    off.clear()  # the controller restarted
+    wait_until(lambda: b.stats()["reconnects"] == 1 and "link_down" not in b.read().faults, what="reconnect")
+    b.write(Command(np.array([-2.0])))
+    assert rig_command(rig, rig_codec)["motor_voltage"] == pytest.approx(-2.0)
+    assert len(opens) == 2 and b.stats()["tx_errors"] == SEND_FAILURES_LINK_DOWN
+
+
 def test_close_while_reopening_stops_everything(make: Callable[..., CanBackend]) -> None:
     adapter = FlakyAdapter()
     b = make(bus_factory=adapter, reopen_backoff_s=[0.002, 0.005])
