@@ -9,6 +9,7 @@
     hil experiment beam-learning --seeds N [--filter kalman|differencing] [--learner KIND]
                    --summary PATH --plots DIR [--config PATH] [--jobs N]
     hil experiment faults [--rows A,B] [--quick] [--json PATH] | --soak S [--every S]
+    hil experiment ppo-beam [--seed N] [--max-steps N] [--json PATH]   (the optional 'ppo' extra)
     hil experiment peg-learning [--seed N] [--trials 800] [--summary PATH] [--plots DIR]
     hil experiment snake-headlift [--seed N] [--episodes 500] [--summary PATH] [--plots DIR]
     hil experiment beam-crosscheck [--seed N] [--summary PATH] [--plots DIR]
@@ -237,7 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     wr.add_argument("--n", type=_positive_int, default=2000, help="round trips per transport")
     wr.add_argument("--summary", type=Path, metavar="PATH")
-    from hil.experiments import beam_crosscheck, faults, peg_learning, snake_headlift
+    from hil.experiments import beam_crosscheck, faults, peg_learning, ppo_beam, snake_headlift
 
     bc = exp_sub.add_parser(
         "beam-crosscheck", help="the analytic and the pybullet beam under the same commands: how far apart"
@@ -247,6 +248,10 @@ def build_parser() -> argparse.ArgumentParser:
         "faults", help="the fault matrix (every row: safe commands, checkpoints intact), or --soak"
     )
     faults.add_arguments(fm)
+    pb = exp_sub.add_parser(
+        "ppo-beam", help="stable-baselines3 PPO on the simulated beam (optional 'ppo' extra), for comparison"
+    )
+    ppo_beam.add_arguments(pb)
     pl = exp_sub.add_parser(
         "peg-learning", help="seed 000 Fig. 7: SRV back-propagation on the pybullet peg-in-hole"
     )
@@ -334,6 +339,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.experiments import faults
 
             return faults.run(args)
+        if args.command == "experiment" and args.experiment == "ppo-beam":
+            from hil.experiments import ppo_beam
+
+            return ppo_beam.run(args)
         if args.command == "experiment" and args.experiment == "peg-learning":
             from hil.experiments import peg_learning
 
