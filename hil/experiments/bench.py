@@ -380,9 +380,102 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
     return result
 
 
+def _cell(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:,.1f}" if abs(v) < 1000 else f"{v:,.0f}"
+    if isinstance(v, int):
+        return f"{v:,}"
+    return str(v)
+
+
+def _hist(h: dict[str, Any]) -> str:
+    """A histogram summary's p50, p99 and max as three table cells."""
+    return f"{_cell(h['p50'])} | {_cell(h['p99'])} | {_cell(h['max'])}"
+
+
+def format_markdown(result: dict[str, Any]) -> str:
+    """The benchmark's tables as Markdown (what docs/BENCHMARKS.md shows)."""
+    m = result["machine"]
+    lines = [
+        f"Measured {m['date']} on {m['cpus']} CPUs ({m['cpu_model']}), Linux {m['kernel']}, Python "
+        f"{m['python']}; load average at start {', '.join(f'{x:.2f}' for x in m['load_average_at_start'])}; "
+        f"{_cell(result['duration_s'])} s per real-time run.",
+        "",
+        "| loop | variant | ticks | lateness p50 us | p99 us | max us | overruns | naive p99 / p99 |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for key, row in result.get("loops", {}).items():
+        naive99 = row["naive"]["lateness_us"]["p99"]
+        for v in VARIANTS:
+            r = row[v]
+            lat = r["lateness_us"]
+            ratio = "" if v == "naive" else f"{_ratio(naive99, lat['p99'])}x"
+            lines.append(
+                f"| {key} ({Path(r['rig']).stem}, {r['learner']}) | {v} | {_cell(r['ticks'])} | "
+                f"{_hist(lat)} | {r['overruns']} | {ratio} |"
+            )
+    if result.get("compute"):
+        lines += ["", "| rig | stage | p50 us | p99 us | max us |", "|---|---|---:|---:|---:|"]
+        for rig, c in result["compute"].items():
+            for stage, h in c["stages_us"].items():
+                lines.append(f"| {Path(rig).stem} | {stage} | {_hist(h)} |")
+            t = c["total_us"]
+            lines.append(
+                f"| {Path(rig).stem} | **tick** | {_cell(t['p50'])} | {_cell(t['p99'])} | {_cell(t['max'])} |"
+            )
+    lock = result.get("lockstep")
+    if lock:
+        lines += [
+            "",
+            "| simulated rig (lockstep, learning) | ticks | ticks/s | compute p99 us |",
+            "|---|---:|---:|---:|",
+        ]
+        for label, r in lock.items():
+            if label == "worlds_steps_per_s":
+                continue
+            lines.append(
+                f"| {label} | {_cell(r.get('ticks'))} | {_cell(r.get('ticks_per_s'))} | "
+                f"{_cell(r.get('compute_p99_us'))} |"
+            )
+        for label, rate in lock.get("worlds_steps_per_s", {}).items():
+            lines.append(f"| {label} | | {_cell(rate)} steps/s | |")
+    z = result.get("zenoh")
+    if z:
+        put = z["put"]
+        lines += [
+            "",
+            "| Zenoh | p50 us | p99 us | max us |",
+            "|---|---:|---:|---:|",
+            f"| put to a subscriber in another session ({put.get('received', '?')}/{put['n']} received) | "
+            f"{_cell(put['p50_us'])} | {_cell(put['p99_us'])} | {_cell(put['max_us'])} |",
+        ]
+        for key, h in z["publish_stage_in_loop_us"].items():
+            if h:
+                lines.append(f"| publish stage in the {key} loop | {_hist(h)} |")
+    wire = result.get("wire")
+    if wire:
+        lines += [
+            "",
+            "| transport (round trip) | n | lost | p50 us | p99 us | max us |",
+            "|---|---:|---:|---:|---:|---:|",
+        ]
+        for w in wire:
+            if "skipped" in w:
+                lines.append(f"| {w['transport']} | skipped: {w['skipped']} | | | | |")
+            else:
+                lines.append(
+                    f"| {w['transport']} | {_cell(w['n'])} | {w['lost']} | {_cell(w['p50_us'])} | "
+                    f"{_cell(w['p99_us'])} | {_cell(w['max_us'])} |"
+                )
+    return "\n".join(lines) + "\n"
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """``hil bench``'s own options (the ``wire-roundtrip`` sub-command keeps its own)."""
     parser.add_argument("--json", type=Path, metavar="PATH", help="write every number here")
+    parser.add_argument("--markdown", type=Path, metavar="PATH", help="write the tables (Markdown) here")
     parser.add_argument(
         "--duration", type=float, default=60.0, help="seconds of each real-time loop run (default 60)"
     )
@@ -418,6 +511,9 @@ def run(args: argparse.Namespace) -> int:
         return 1
     if args.json is not None:
         write_json_atomic(args.json, result)
+    if args.markdown is not None:
+        args.markdown.parent.mkdir(parents=True, exist_ok=True)
+        args.markdown.write_text(format_markdown(result))
     for key, row in result["loops"].items():
         naive, hil, fifo = (row[v]["lateness_us"] for v in VARIANTS)
         print(
