@@ -115,7 +115,11 @@ class Telemetry:
             "open_attempts": 0,
             "commands_accepted": 0,
             "commands_refused": 0,
+            # Stats periods (1 s) in which the session was open but reached no router or peer: a put
+            # to nobody neither raises nor drops, so this is how a lost router shows.
+            "seconds_unreached": 0,
         }
+        self.remote_nodes: int | None = None  # routers + peers the session reaches (None: unknown)
         self.last_error = ""
         self.session: Any = None
         self._started = time.monotonic()
@@ -178,7 +182,12 @@ class Telemetry:
                 t.join(timeout=5.0)
 
     def stats(self) -> dict[str, Any]:
-        return {**self.counters, "connected": self.session is not None, "last_error": self.last_error}
+        return {
+            **self.counters,
+            "connected": self.session is not None,
+            "remote_nodes": self.remote_nodes,
+            "last_error": self.last_error,
+        }
 
     # -- the telemetry thread --------------------------------------------------------------------
     def _zenoh_config(self) -> Any:
@@ -314,7 +323,11 @@ class Telemetry:
             self.counters["errors"] += 1
             self.last_error = f"stats: {exc}"
             return
+        self.remote_nodes = self._count_remote_nodes()
+        if self.remote_nodes == 0:
+            self.counters["seconds_unreached"] += 1
         payload["telemetry"] = {k: self.counters[k] for k in ("queued", "published", "dropped")}
+        payload["telemetry"]["remote_nodes"] = self.remote_nodes
         # The loop's timing over the last second, from the ticks drained since the last stats.
         window, self._window = self._window, []
         loop = payload.setdefault("loop", {})
@@ -323,6 +336,18 @@ class Telemetry:
             loop[name] = _percentiles(values)
         self.last_stats = payload
         self._put("stats", payload)
+
+    def _count_remote_nodes(self) -> int | None:
+        """Routers and peers the open session is connected to, or None without a session."""
+        session = self.session
+        if session is None:
+            return None
+        try:
+            info = session.info
+            return len(list(info.routers_zid())) + len(list(info.peers_zid()))
+        except Exception as exc:  # a session closing under us: unknown this second
+            self.last_error = f"info: {exc}"
+            return None
 
     def _shutdown_session(self) -> None:
         session, self.session = self.session, None

@@ -210,3 +210,18 @@ def test_no_router_never_blocks_the_loop(tmp_path: Path) -> None:
     stats = telemetry.stats()
     assert stats["connected"] is False and stats["open_attempts"] >= 1 and stats["published"] == 0
     assert stats["dropped"] >= 20 and stats["last_error"].startswith("open")
+
+
+def test_a_lost_subscriber_side_shows_as_unreached_seconds(tmp_path: Path, port: int) -> None:
+    """A put to nobody neither raises nor drops: the 1 Hz stats count the peers reached instead."""
+    with Daemon(tmp_path, port, duration_s=30.0, token=None) as d:
+        other = client_session(port)
+        try:
+            wait_for(lambda: d.telemetry.remote_nodes == 1, 10.0, "the daemon to see the other peer")
+            assert d.telemetry.counters["seconds_unreached"] == 0
+        finally:
+            other.close()
+        wait_for(lambda: d.telemetry.counters["seconds_unreached"] >= 1, 10.0, "an unreached second")
+        stats = d.telemetry.stats()
+        assert stats["remote_nodes"] == 0 and stats["errors"] == 0
+        assert d.telemetry.last_stats["telemetry"]["remote_nodes"] == 0
