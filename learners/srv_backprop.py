@@ -48,6 +48,13 @@ Choices the paper leaves open (documented deviations):
   keeps e_SRV an unbiased REINFORCE estimate. Without bounds (default) z is emitted as drawn.
 * ``sigma_scale``/``sigma_min``: sigma_k = max(sigma_min, sigma_scale s(r_hat_k)); 1 and 0 are the
   paper.
+* ``mean_bound`` (option, default None = the paper's linear mean mu_k = theta_k . h^L of eq. 1):
+  mu_k = b tanh(theta_k . h^L / b). The paper's outputs are position commands of a bounded
+  workspace but eq. (1) leaves mu unbounded; with an action clip a linear mean can leave the clip
+  range, where the emitted command saturates, exploration no longer reaches the plant and the mean
+  random-walks (measured on the peg, var/peg/log.md). With the bound, e_SRV_k is multiplied by
+  d mu_k / d p_k = 1 - (mu_k / b)^2 before eqs. (14) and (16), i.e. the chain rule through the
+  tanh (the same REINFORCE estimate for the tanh-parameterised mean).
 """
 
 from __future__ import annotations
@@ -92,6 +99,10 @@ class SRVBackpropNetwork(Learner):
         action_high: upper bound(s) of the emitted command; None = unbounded.
         bias: append a constant-1 input to every layer (see module docstring).
         init_scale: hidden weights start uniform in [-init_scale, init_scale]; 0 draws nothing.
+        mean_bound: None (paper) or b > 0: SRV means mu = b tanh(theta . h / b) (module docstring).
+
+    Raises:
+        ValueError: for layer sizes < 1, action_low > action_high, or mean_bound <= 0.
 
     Arrays (``parameters()``): ``hidden_<l>`` of shape (hidden[l], n_in_l + bias) where n_in_l is
     n_inputs or hidden[l-1]; ``theta`` and ``phi`` of shape (k, n_last + bias), n_last =
@@ -119,6 +130,7 @@ class SRVBackpropNetwork(Learner):
         action_high: float | Sequence[float] | None = None,
         bias: bool = True,
         init_scale: float = 0.5,
+        mean_bound: float | None = None,
     ) -> None:
         if n_inputs < 1 or n_outputs < 1 or any(int(h) < 1 for h in hidden):
             raise ValueError(f"layer sizes must be >= 1, got {n_inputs}, {tuple(hidden)}, {n_outputs}")
@@ -134,6 +146,9 @@ class SRVBackpropNetwork(Learner):
         self.sigma_min = float(sigma_min)
         self.bias = bool(bias)
         self.init_scale = float(init_scale)
+        if mean_bound is not None and not mean_bound > 0.0:
+            raise ValueError(f"mean_bound must be > 0, got {mean_bound}")
+        self.mean_bound = None if mean_bound is None else float(mean_bound)
         self.action_low = _bounds(action_low, self.n_outputs, -np.inf)
         self.action_high = _bounds(action_high, self.n_outputs, np.inf)
         if np.any(self.action_low > self.action_high):
@@ -182,6 +197,8 @@ class SRVBackpropNetwork(Learner):
         top = self._with_bias(h)
         inputs.append(top)
         mu = self.theta @ top  # eq. (10) / (1): the SRV units' means
+        if self.mean_bound is not None:
+            mu = self.mean_bound * np.tanh(mu / self.mean_bound)  # bounded-mean option
         r_hat = self.phi @ top  # eq. (1): each unit's predicted evaluation
         return inputs, outputs, mu, r_hat
 
@@ -214,6 +231,9 @@ class SRVBackpropNetwork(Learner):
             ]
         )
         e_srv = err * perturbation  # e_SRV_k, used in place of delta (eq. 2 / text after it)
+        if self.mean_bound is not None:
+            # mu = b tanh(p / b): d mu / d p = 1 - (mu / b)^2 scales the error at the linear sum p.
+            e_srv = e_srv * (1.0 - (mu / self.mean_bound) ** 2)
         # Back-propagate e_SRV with the weights of step n (eq. 14), last hidden layer first.
         grads: list[np.ndarray] = [np.empty(0)] * len(self.hidden_weights)
         d = e_srv
@@ -256,6 +276,7 @@ class SRVBackpropNetwork(Learner):
             "action_low": tuple(self.action_low.tolist()),
             "action_high": tuple(self.action_high.tolist()),
             "init_scale": self.init_scale,
+            "mean_bound": self.mean_bound,
         }
 
     def stats(self) -> dict[str, float]:

@@ -209,3 +209,49 @@ def test_learns_a_one_dimensional_mapping_from_evaluations() -> None:
         net.learn(max(0.0, 1.0 - abs(a - target(x[0]))), x, True)
     assert error() < 0.06
     assert net.stats()["sigma_mean"] < 0.2  # the search narrowed as r_hat rose (eq. 1)
+
+
+def test_bounded_means_follow_tanh_and_its_chain_rule() -> None:
+    """mean_bound b: mu = b tanh(p / b); one step moves theta by alpha e_SRV (1 - (mu/b)^2) h and the
+    hidden weights by the finite-difference gradient of e_SRV . mu (the option's documented rule)."""
+    weights = np.random.default_rng(11)
+    net = SRVBackpropNetwork(
+        3,
+        np.random.default_rng(SEED),
+        hidden=(4,),
+        n_outputs=2,
+        init_scale=0.0,
+        alpha_hidden=0.5,
+        alpha_output=0.3,
+        mean_bound=0.5,
+    )
+    net.hidden_weights[0][:] = weights.uniform(-1.0, 1.0, net.hidden_weights[0].shape)
+    net.theta[:] = weights.uniform(-3.0, 3.0, net.theta.shape)  # |p| well beyond the bound
+    net.phi[:] = 0.1
+    x = np.array([0.3, -0.8, 0.5])
+    inputs, _, mu, r_hat = net.forward(x)
+    p = net.theta @ inputs[-1]
+    np.testing.assert_allclose(mu, 0.5 * np.tanh(p / 0.5), rtol=1e-12)
+    assert np.all(np.abs(mu) < 0.5)
+    # the linear (paper) mean of the same weights is not bounded
+    assert np.max(np.abs(p)) > 0.5
+    eps = np.array(_normals(SEED, 2))
+    e = (0.6 - r_hat) * eps * (1.0 - (mu / 0.5) ** 2)
+    h = 1e-6
+    w = net.hidden_weights[0]
+    g = np.zeros_like(w)
+    for idx in np.ndindex(w.shape):
+        keep = w[idx]
+        w[idx] = keep + h
+        up = ((0.6 - r_hat) * eps) @ net.forward(x)[2]
+        w[idx] = keep - h
+        down = ((0.6 - r_hat) * eps) @ net.forward(x)[2]
+        w[idx] = keep
+        g[idx] = (up - down) / (2 * h)
+    theta0, w0 = net.theta.copy(), w.copy()
+    net.act(x)
+    net.learn(0.6, x, False)
+    np.testing.assert_allclose(net.theta - theta0, 0.3 * np.outer(e, inputs[-1]), rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(net.hidden_weights[0] - w0, 0.5 * g, rtol=1e-5, atol=1e-10)
+    with pytest.raises(ValueError):
+        SRVBackpropNetwork(3, np.random.default_rng(0), mean_bound=0.0)

@@ -123,3 +123,47 @@ def test_short_learning_run_writes_summary(tmp_path: Path) -> None:
     assert summary["trials"] == 6
     assert len(summary["per_trial"]["steps"]) == 6
     assert (tmp_path / "peg_learning.png").exists()
+
+
+def test_variant_command_mapping() -> None:
+    """paper: every output a relative step (zero holds still); nominal-path: x, y, tilts absolute
+    deviations from the hole axis, z a relative step on top of the nominal descent."""
+    from hil.experiments.peg_learning import STEP_LIMIT, VARIANTS, command_from_output
+
+    current = np.array([4.0, -3.0, 2.0, 5.0, -6.0])
+    zero, one = np.zeros(5), np.array([1.0, -1.0, -1.0, 0.5, -0.5])
+    paper, nominal = VARIANTS["paper"], VARIANTS["nominal-path"]
+    np.testing.assert_allclose(command_from_output(paper, zero, current), current)
+    np.testing.assert_allclose(command_from_output(paper, one, current), current + one * STEP_LIMIT)
+    np.testing.assert_allclose(command_from_output(nominal, zero, current), [0.0, 0.0, 1.75, 0.0, 0.0])
+    np.testing.assert_allclose(command_from_output(nominal, one, current), [1.0, -1.0, 0.75, 0.5, -0.5])
+    # The nominal path is the hole axis as sensed: it misses the true axis by the backlash offset.
+    bias = np.array([0.3, -0.2])
+    np.testing.assert_allclose(command_from_output(nominal, zero, current, bias), [-0.3, 0.2, 1.75, 0.0, 0.0])
+    np.testing.assert_allclose(command_from_output(paper, zero, current, bias), current)  # relative
+
+
+def test_summary_acceptance_needs_faster_insertions() -> None:
+    from hil.experiments.peg_learning import summarize
+
+    n = 800
+    good = {"final_evaluation": [0.97] * n, "success": [1.0] * n, "steps": [40.0] * 100 + [25.0] * 700}
+    assert summarize(good, 0, 1.0)["met"]
+    slow = {**good, "steps": [25.0] * 100 + [40.0] * 700}  # eval and success fine, but slower
+    s = summarize(slow, 0, 1.0)
+    assert not s["insertion_time_improved"] and not s["met"]
+    weak = {**good, "final_evaluation": [0.94] * n}
+    assert not summarize(weak, 0, 1.0)["met"]
+
+
+def test_nominal_path_keeps_successful_insertions_near_the_axis() -> None:
+    """The first 10 trials of seed 0: the nominal-path interface ends its insertions with the lateral
+    command within 1 mm of the axis (final evaluation >= 0.95 on average), whereas the paper's
+    relative commands have drifted sideways by then (mean < 0.9 on the same seed)."""
+    from hil.experiments.peg_learning import run_trials
+
+    nominal = run_trials(0, 10, progress=False, variant="nominal-path")
+    paper = run_trials(0, 10, progress=False, variant="paper")
+    assert sum(nominal["success"]) == 10
+    assert np.mean(nominal["final_evaluation"]) >= 0.95
+    assert np.mean(paper["final_evaluation"]) < 0.9
