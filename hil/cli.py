@@ -32,6 +32,7 @@ import contextlib
 import dataclasses
 import json
 import os
+import resource
 import signal
 import sys
 import tempfile
@@ -470,6 +471,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     realtime, collector = None, None
+    faults_before = resource.getrusage(resource.RUSAGE_SELF).ru_majflt
     if not args.lockstep:
         # Here, on the loop's thread, after the telemetry and HTTP threads exist: they stay SCHED_OTHER.
         realtime = apply_realtime(config.realtime)
@@ -497,6 +499,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             **realtime.to_dict(),
             "spin_us": round(clock.spin_s * 1e6, 3),  # type: ignore[attr-defined]
             "gc": collector.stats() if collector is not None else None,
+            # Pages read back from disk during the run (evicted code or data): each one is a stall
+            # of milliseconds; mlockall keeps them resident.
+            "major_page_faults": resource.getrusage(resource.RUSAGE_SELF).ru_majflt - faults_before,
         }
     if telemetry is not None:
         summary["telemetry"] = telemetry.stats()
