@@ -45,6 +45,8 @@ from typing import Any
 
 import numpy as np
 
+from hil.tomlwrite import toml_value
+
 ROOT = Path(__file__).resolve().parents[2]
 LOOP_RIGS = {17: "deploy/gripper-sim.toml", 50: "deploy/beam-sim.toml"}
 LOCKSTEP_RIGS = {
@@ -62,18 +64,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"no TOML for {v!r}")
 
 
 def variant_config(
@@ -95,7 +85,7 @@ def variant_config(
     for name, keys in sections.items():
         if re.search(rf"(?m)^\[{re.escape(name)}\]", text):
             raise ValueError(f"{base}: already has a [{name}] section")
-        text += f"\n[{name}]\n" + "".join(f"{k} = {_toml_value(v)}\n" for k, v in keys.items())
+        text += f"\n[{name}]\n" + "".join(f"{k} = {toml_value(v)}\n" for k, v in keys.items())
     out.write_text(text)
     return out
 

@@ -67,6 +67,7 @@ from hil.clock import Clock, MonotonicClock, VirtualClock
 from hil.config import GripperSafetyConfig, HilConfig, config_from_dict
 from hil.errors import CheckpointError, CorruptCheckpointError
 from hil.safety import HALTING_FAULTS, SafetySupervisor
+from hil.tomlwrite import dump_toml
 
 ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"
@@ -107,50 +108,6 @@ def merged(table: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
         else:
             out[key] = value
     return out
-
-
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "nan"
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value)  # a JSON string is a TOML basic string for the text we write
-    if isinstance(value, list | tuple):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    raise TypeError(f"cannot write {type(value).__name__} as TOML")
-
-
-def dump_toml(table: dict[str, Any], prefix: str = "") -> str:
-    """``table`` as TOML text (tables, arrays of tables, scalars and lists: what rig configs use).
-
-    Raises:
-        TypeError: for a value TOML cannot hold here.
-    """
-    lines: list[str] = []
-    plain = {k: v for k, v in table.items() if not isinstance(v, dict) and not _is_table_array(v)}
-    if prefix and (plain or not table):
-        lines.append(f"[{prefix}]")
-    lines += [f"{k} = {_toml_value(v)}" for k, v in plain.items()]
-    for key, value in table.items():
-        name = f"{prefix}.{key}" if prefix else key
-        if isinstance(value, dict):
-            lines.append(dump_toml(value, name))
-        elif _is_table_array(value):
-            for item in value:
-                lines.append(f"[[{name}]]")
-                lines += [f"{k} = {_toml_value(v)}" for k, v in item.items()]
-    return "\n".join(lines) + "\n"
-
-
-def _is_table_array(value: Any) -> bool:
-    return isinstance(value, list) and bool(value) and all(isinstance(v, dict) for v in value)
 
 
 def build_config(table: dict[str, Any], source: str) -> HilConfig:
