@@ -66,6 +66,7 @@ from hil.checkpoint import CheckpointStore, read_checkpoint
 from hil.clock import Clock, MonotonicClock, VirtualClock
 from hil.config import GripperSafetyConfig, HilConfig, config_from_dict
 from hil.errors import CheckpointError, CorruptCheckpointError
+from hil.jsonsafe import jsonable
 from hil.safety import HALTING_FAULTS, SafetySupervisor
 from hil.tomlwrite import dump_toml
 
@@ -485,21 +486,8 @@ def row_result(
         "lost_checkpoints": lost,
         "recovered": recovered,
         "passed": bool(passed),
-        "detail": _jsonable(detail),
+        "detail": jsonable(detail),
     }
-
-
-def _jsonable(value: Any) -> Any:
-    """``value`` with numpy scalars and non-finite floats made JSON-safe (inf/nan -> None)."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple | set):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _fresh_dir(path: Path) -> Path:
@@ -1056,7 +1044,7 @@ def audited_daemon(argv: list[str]) -> int:
             if reason:
                 value = float(np.asarray(command.values, dtype=float)[0])
                 record = {"t": t, "value": value, "enable": command.enable, "reason": reason}
-                sink.write("unsafe " + json.dumps(_jsonable(record)) + "\n")
+                sink.write("unsafe " + json.dumps(jsonable(record)) + "\n")
             sink.write(f"count {self.commands} {self.unsafe}\n")
 
     def factory(config: Any, *, clock: Clock, seed: int = 0, **kw: Any) -> Backend:
@@ -1648,7 +1636,7 @@ def run_soak(
         and len(cycles) == n_cycles
         and all(c["recovered"] for c in cycles)
     )
-    return _jsonable(report)
+    return jsonable(report)
 
 
 def _schedule_soak_fault(
@@ -1727,7 +1715,7 @@ def run(args: argparse.Namespace) -> int:
 def _write_json(path: Path, data: Any) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(_jsonable(data), indent=2) + "\n")
+    tmp.write_text(json.dumps(jsonable(data), indent=2) + "\n")
     os.replace(tmp, path)
 
 
