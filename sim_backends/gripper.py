@@ -42,6 +42,7 @@ import numpy as np
 from hil.backend import BackendSpec, ChannelSpec, Command, Fault, Reading, SimulatedBackend
 from hil.errors import BackendError
 from sim_backends.faults import FaultInjector
+from sim_backends.gripper_sensors import GripperSensorModel
 
 if TYPE_CHECKING:
     from hil.clock import Clock
@@ -55,7 +56,6 @@ SLIP, FORCE, GAP, CONTACT, CRUSH, DROPPED = range(6)
 HELD, GRIPPED, AWAY = range(3)
 
 # Random numbers are drawn in blocks: one numpy call per few thousand ticks instead of three per tick.
-_BLOCK = 4096
 # The "paper" experimenter is drawn this many seconds ahead at a time.
 _CHUNK_S = 30.0
 # Minor displacements keep this far (s) from a major one, so that the major one stands alone.
@@ -202,7 +202,7 @@ class Experimenter:
         return masses, pulses
 
 
-class GripperSim(SimulatedBackend):
+class GripperSim(GripperSensorModel, SimulatedBackend):
     """The two-finger gripper and its can as an analytic model behind the backend contract.
 
     Args:
@@ -476,58 +476,22 @@ class GripperSim(SimulatedBackend):
         self._te = te1
         self._t += dt_s
 
-    # -- sensors -------------------------------------------------------------------------------
-    def _refill(self) -> None:
-        self._normals = self._rng.standard_normal((_BLOCK, 3)).tolist()
-        self._draw = 0
+    # -- sensors (sim_backends.gripper_sensors) -------------------------------------------------
+    def _true_gap_mm(self) -> float:
+        return self._gap
 
-    def _sample(self) -> Reading:
-        noise = self.config.noise
-        if self._draw >= _BLOCK:
-            self._refill()
-        n_slip, n_force, n_gap = self._normals[self._draw]
-        self._draw += 1
-        interval = self._t - self._sample_t
-        if interval > 0.0:
-            # The encoder counts the roller's travel since the previous sample.
-            slip = abs(self._roller) / interval
-            if self._roller != 0.0:
-                slip = abs(slip + noise.slip_sigma_mm_s * n_slip)
-            q = noise.slip_quantum_mm_s
-            if q > 0:
-                slip = round(slip / q) * q
-            slip = min(slip, noise.slip_max_mm_s)
-            self._slip_reading = slip
-            self._roller = 0.0
-            self._sample_t = self._t
-        else:
-            slip = self._slip_reading
+    def _gap_limit_mm(self) -> float:
+        return self._gap_max
+
+    def _crush_force_mN(self) -> float:
+        return self._fc
+
+    def _can_dropped(self) -> bool:
+        return self._can == AWAY
+
+    def _force_offset_mN(self) -> float:
         cfg = self.config
-        force = self._force + noise.force_sigma_mN * n_force
-        if self._te >= cfg.force_offset_from_s:
-            force += cfg.force_offset_mN
-        q = noise.force_quantum_mN
-        if q > 0:
-            force = round(force / q) * q
-        force = min(max(force, 0.0), noise.force_max_mN)
-        gap = self._gap + noise.gap_sigma_mm * n_gap
-        q = noise.gap_quantum_mm
-        if q > 0:
-            gap = round(gap / q) * q
-        gap = min(max(gap, 0.0), self._gap_max)
-        crushing = self._force > self._fc or self._deform > self._deform_sampled
-        self._deform_sampled = self._deform
-        values = np.array(
-            (
-                slip,
-                force,
-                gap,
-                1.0 if self._force > 0.0 else 0.0,
-                1.0 if crushing else 0.0,
-                1.0 if self._can == AWAY else 0.0,
-            )
-        )
-        return self._injector.reading(self._t, values)
+        return cfg.force_offset_mN if self._te >= cfg.force_offset_from_s else 0.0
 
 
 __all__ = ["SENSOR_NAMES", "Experimenter", "GripperSim"]

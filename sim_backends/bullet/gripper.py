@@ -61,11 +61,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pybullet as p
 
-from hil.backend import BackendSpec, ChannelSpec, Command, Fault, Reading
+from hil.backend import BackendSpec, ChannelSpec, Command, Fault
 from hil.errors import BackendError
 from sim_backends.bullet.client import BulletClientBackend
 from sim_backends.faults import FaultInjector
 from sim_backends.gripper import Experimenter
+from sim_backends.gripper_sensors import GripperSensorModel
 
 if TYPE_CHECKING:
     from hil.clock import Clock
@@ -86,11 +87,10 @@ HOLD_FORCE_N = 100.0  # the experimenter's hand
 ASIDE_M = (0.5, 0.0, CAN_HEIGHT_M / 2.0 + 0.001)  # where a can that is away stands: on the floor, aside
 SLIP_DEADBAND_MM_S = 0.05  # a resting can's solver jitter does not turn the roller
 
-_BLOCK = 4096
 _STEP_EPS = 1e-6
 
 
-class BulletGripper(BulletClientBackend):
+class BulletGripper(GripperSensorModel, BulletClientBackend):
     """The two-finger gripper and its can in pybullet behind the backend contract.
 
     Args:
@@ -441,56 +441,18 @@ class BulletGripper(BulletClientBackend):
         half = CAN_HEIGHT_M / 2.0
         return z + half < BASE_HEIGHT_M - self._pad_half_len or z - half > BASE_HEIGHT_M + self._pad_half_len
 
-    # -- sensors -------------------------------------------------------------------------------
-    def _refill(self) -> None:
-        self._normals = self._rng.standard_normal((_BLOCK, 3)).tolist()
-        self._draw = 0
+    # -- sensors (sim_backends.gripper_sensors, the analytic gripper's model) --------------------
+    def _true_gap_mm(self) -> float:
+        return self._gap_mm()
 
-    def _sample(self) -> Reading:
-        noise = self.config.noise
-        if self._draw >= _BLOCK:
-            self._refill()
-        n_slip, n_force, n_gap = self._normals[self._draw]
-        self._draw += 1
-        interval = self._t - self._sample_t
-        if interval > 0.0:
-            slip = abs(self._roller) / interval
-            if self._roller != 0.0:
-                slip = abs(slip + noise.slip_sigma_mm_s * n_slip)
-            q = noise.slip_quantum_mm_s
-            if q > 0:
-                slip = round(slip / q) * q
-            slip = min(slip, noise.slip_max_mm_s)
-            self._slip_reading = slip
-            self._roller = 0.0
-            self._sample_t = self._t
-        else:
-            slip = self._slip_reading
-        force = self._force + noise.force_sigma_mN * n_force
-        q = noise.force_quantum_mN
-        if q > 0:
-            force = round(force / q) * q
-        force = min(max(force, 0.0), noise.force_max_mN)
-        gap_max = self.config.physics.gap_max_mm
-        gap = self._gap_mm() + noise.gap_sigma_mm * n_gap
-        q = noise.gap_quantum_mm
-        if q > 0:
-            gap = round(gap / q) * q
-        gap = min(max(gap, 0.0), gap_max)
-        # The analytic _sample's button: pressed while crushing or if the wall yielded since the last sample.
-        crushing = self._force > self.config.physics.crush_force_mN or self._deform > self._deform_sampled
-        self._deform_sampled = self._deform
-        values = np.array(
-            (
-                slip,
-                force,
-                gap,
-                1.0 if self._force > 0.0 else 0.0,
-                1.0 if crushing else 0.0,
-                1.0 if self._dropped() else 0.0,
-            )
-        )
-        return self._injector.reading(self._t, values)
+    def _gap_limit_mm(self) -> float:
+        return self.config.physics.gap_max_mm
+
+    def _crush_force_mN(self) -> float:
+        return self.config.physics.crush_force_mN
+
+    def _can_dropped(self) -> bool:
+        return self._dropped()
 
 
 __all__ = ["SENSOR_NAMES", "BulletGripper"]
