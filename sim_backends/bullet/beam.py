@@ -65,8 +65,6 @@ ROLLING_MASS_FACTOR = 7.0 / 5.0  # force at the centre of a rolling solid sphere
 SENSOR_NAMES = ("ball_position_m", "beam_angle_rad", "left_contact", "right_contact")
 POSITION, ANGLE, LEFT, RIGHT = range(4)
 
-_STEP_EPS = 1e-6  # in steps: clock times a rounding error short of a step boundary still reach it
-
 
 class BulletBeam(BeamSensorModel, BulletClientBackend):
     """The ball-on-beam rig in pybullet behind the backend contract.
@@ -257,16 +255,9 @@ class BulletBeam(BeamSensorModel, BulletClientBackend):
         Raises:
             BackendError: once closed.
         """
-        if dt_s <= 0:
+        n = self._steps_due(dt_s)
+        if n == 0:
             return
-        if self._cid < 0:
-            raise BackendError("bullet beam: advance() after close()")
-        self._t += dt_s
-        target = math.floor((self._t - self._t0) / self._h + _STEP_EPS)
-        n = target - self._steps
-        if n <= 0:
-            return
-        self._steps = target
         cid, beam, ball = self._cid, self._beam, self._ball
         h = self._h
         ph = self.config.physics

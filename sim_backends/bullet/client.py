@@ -7,6 +7,7 @@ and ``_sample``.
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 import pybullet as p
@@ -16,6 +17,8 @@ from hil.errors import BackendError
 
 if TYPE_CHECKING:
     from hil.clock import Clock
+
+STEP_EPS = 1e-6  # in steps: clock times a rounding error short of a step boundary still reach it
 
 
 class BulletClientBackend(SimulatedBackend):
@@ -28,6 +31,7 @@ class BulletClientBackend(SimulatedBackend):
     _opened: bool = False
     _u: float = 0.0
     _t: float = 0.0
+    _h: float  # the pybullet step, s (set by the subclass)
 
     def open(self) -> None:
         """Start using the rig at the clock's current time (reconnects after ``close``).
@@ -85,6 +89,27 @@ class BulletClientBackend(SimulatedBackend):
         self._t = self._clock.now()
         self._t0 = self._t  # the time of pybullet step 0
         self._steps = 0
+
+    def _steps_due(self, dt_s: float) -> int:
+        """Move the backend's time on by ``dt_s`` (s); the whole pybullet steps now due (0: none).
+
+        Physics runs in whole steps of ``_h`` counted from ``_t0``, so any split of the same time
+        into reads and writes gives the same trajectory.
+
+        Raises:
+            BackendError: once closed.
+        """
+        if dt_s <= 0:
+            return 0
+        if self._cid < 0:
+            raise BackendError(f"{self.label}: advance() after close()")
+        self._t += dt_s
+        target = math.floor((self._t - self._t0) / self._h + STEP_EPS)
+        n = target - self._steps
+        if n <= 0:
+            return 0
+        self._steps = target
+        return n
 
     def _sync(self) -> None:
         dt = self._clock.now() - self._t

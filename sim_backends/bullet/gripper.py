@@ -87,8 +87,6 @@ HOLD_FORCE_N = 100.0  # the experimenter's hand
 ASIDE_M = (0.5, 0.0, CAN_HEIGHT_M / 2.0 + 0.001)  # where a can that is away stands: on the floor, aside
 SLIP_DEADBAND_MM_S = 0.05  # a resting can's solver jitter does not turn the roller
 
-_STEP_EPS = 1e-6
-
 
 class BulletGripper(GripperSensorModel, BulletClientBackend):
     """The two-finger gripper and its can in pybullet behind the backend contract.
@@ -328,16 +326,9 @@ class BulletGripper(GripperSensorModel, BulletClientBackend):
         Raises:
             BackendError: once closed.
         """
-        if dt_s <= 0:
+        n = self._steps_due(dt_s)
+        if n == 0:
             return
-        if self._cid < 0:
-            raise BackendError("bullet gripper: advance() after close()")
-        self._t += dt_s
-        target = math.floor((self._t - self._t0) / self._h + _STEP_EPS)
-        n = target - self._steps
-        if n <= 0:
-            return
-        self._steps = target
         cid, fingers = self._cid, self._fingers
         ph = self.config.physics
         dist = self.config.disturbance
