@@ -14,11 +14,14 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import select
 import tty
 from pathlib import Path
 
 import can
+
+_HEX = re.compile(r"[0-9A-Fa-f]+", re.ASCII)
 
 _OK = b"\r"
 _ERROR = b"\a"
@@ -139,16 +142,26 @@ class SlcanPtyDevice:
 
     @staticmethod
     def _parse_frame(text: str) -> can.Message | None:
+        """``tiiildd..`` / ``Tiiiiiiiildd..`` (slcan, Lawicel) as a frame, or None if malformed.
+
+        The id must be exactly 3 (8) hex digits within 0x7FF (0x1FFFFFFF) and the dlc one digit 0-8:
+        ``int(x, 16)`` alone would also take ``1_f``, `` 1f`` or ``+1f`` and standard ids up to 0xFFF.
+        """
         extended = text[0] == "T"
         id_len = 8 if extended else 3
-        try:
-            arbitration_id = int(text[1 : 1 + id_len], 16)
-            dlc = int(text[1 + id_len])
-            data = bytes.fromhex(text[2 + id_len : 2 + id_len + 2 * dlc])
-        except (ValueError, IndexError):
+        id_text = text[1 : 1 + id_len]
+        dlc_text = text[1 + id_len : 2 + id_len]
+        if len(id_text) != id_len or not _HEX.fullmatch(id_text) or len(dlc_text) != 1:
             return None
-        if dlc > 8 or len(data) != dlc:
+        if dlc_text not in "012345678":
             return None
+        arbitration_id, dlc = int(id_text, 16), int(dlc_text)
+        if arbitration_id > (0x1FFFFFFF if extended else 0x7FF):
+            return None
+        data_text = text[2 + id_len : 2 + id_len + 2 * dlc]
+        if len(data_text) != 2 * dlc or not _HEX.fullmatch(data_text or "0"):
+            return None
+        data = bytes.fromhex(data_text)
         return can.Message(arbitration_id=arbitration_id, is_extended_id=extended, data=data)
 
     def close(self) -> None:

@@ -381,3 +381,31 @@ def test_slcan_frame_line_round_trips(ident: int, extended: bool, data: bytes) -
     msg = SlcanPtyDevice._parse_frame(line)
     assert msg is not None
     assert (msg.arbitration_id, msg.is_extended_id, bytes(msg.data)) == (ident, extended, data)
+
+
+@pytest.mark.parametrize(
+    ("line", "expected"),
+    [
+        ("t1232AABB", (0x123, False, "aabb")),
+        ("T1FFFFFFF0", (0x1FFFFFFF, True, "")),
+        ("t7FF80000000000000000", (0x7FF, False, "00" * 8)),
+        ("tFFF0", None),  # a standard id above 0x7FF
+        ("T200000000", None),  # an extended id above 29 bits
+        ("t1_f0", None),  # int("1_f", 16) would take it
+        ("t 1f0", None),
+        ("t+1f0", None),
+        ("t12390", None),  # dlc 9
+        ("t1232AAB", None),  # short data
+        ("t1232ZZ11", None),
+        ("t1\u00b230", None),  # a non-ASCII digit
+    ],
+)
+def test_slcan_frame_lines_are_parsed_strictly(line: str, expected: tuple[int, bool, str] | None) -> None:
+    from sim_backends.emulator.slcan_device import SlcanPtyDevice
+
+    msg = SlcanPtyDevice._parse_frame(line)
+    if expected is None:
+        assert msg is None
+    else:
+        assert msg is not None
+        assert (msg.arbitration_id, msg.is_extended_id, bytes(msg.data).hex()) == expected
