@@ -967,9 +967,12 @@ def row_loop_stall(workdir: Path, *, quick: bool) -> dict[str, Any]:
     most_in_period = int(max((np.searchsorted(walls, w + period, "left") - i for i, w in enumerate(walls)),
                              default=0))  # fmt: skip
     overruns = int(summary["loop"]["overruns"])
+    # A stall in the run's last tick has no next slot to miss: the loop ends there without counting
+    # an overrun (hil.loop: the final tick returns before the overrun check).
+    last_tick_stalled = backend.reads % backend.stall_every == 0
     observed = (
         backend.stalls > 0
-        and overruns >= backend.stalls
+        and overruns >= backend.stalls - last_tick_stalled
         and stale == 0
         and skipped == overruns
         and bool(np.all(np.diff(slots) >= 1))
@@ -989,6 +992,7 @@ def row_loop_stall(workdir: Path, *, quick: bool) -> dict[str, Any]:
             "duration_s": duration,
             "ticks": summary["ticks"],
             "stalls": backend.stalls,
+            "last_tick_stalled": last_tick_stalled,
             "overruns": overruns,
             "overrun_ticks": summary["loop"]["overrun_ticks"],
             "slots_skipped": skipped,

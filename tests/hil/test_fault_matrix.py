@@ -84,7 +84,7 @@ def test_30ms_stalls_are_counted_and_never_make_a_burst(tmp_path: Path) -> None:
     r = faults.row_loop_stall(tmp_path, quick=True)
     _assert_clean(r)
     d = r["detail"]
-    assert d["stalls"] > 5 and d["overruns"] >= d["stalls"]
+    assert d["stalls"] > 5 and d["overruns"] >= d["stalls"] - d["last_tick_stalled"]
     assert d["slots_skipped"] == d["overruns"]  # what the loop counted is what it skipped
     assert d["stale_slot_ticks"] == 0  # no tick ran a slot already begun: no catch-up burst
     assert d["min_tick_start_gap_ms"] > 0.0 and d["max_commands_in_one_period"] >= 1
