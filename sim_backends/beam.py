@@ -23,9 +23,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hil.backend import BackendSpec, ChannelSpec, Command, Fault, Reading, SimulatedBackend
+from hil.backend import Command, Fault, Reading, SimulatedBackend
 from hil.errors import BackendError
-from sim_backends.beam_sensors import BeamSensorModel
+from sim_backends.beam_sensors import BeamSensorModel, beam_spec
 from sim_backends.faults import FaultInjector
 
 if TYPE_CHECKING:
@@ -58,15 +58,7 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
         self._bumper = math.radians(p.bumper_deg)
         self._damping = p.ball_damping_per_s
         self._umax = p.voltage_max_V
-        self.spec = BackendSpec(
-            sensors=(
-                ChannelSpec("ball_position_m", "m", -p.strip_half_length_m, p.strip_half_length_m),
-                ChannelSpec("beam_angle_rad", "rad", -self._bumper - 0.05, self._bumper + 0.05),
-                ChannelSpec("left_contact", "1", 0.0, 1.0),
-                ChannelSpec("right_contact", "1", 0.0, 1.0),
-            ),
-            actuators=(ChannelSpec("motor_voltage_V", "V", -p.voltage_max_V, p.voltage_max_V, 0.0),),
-        )
+        self.spec = beam_spec(p, self._bumper)
         self._opened = False
         self._injector = FaultInjector(self.spec, np.random.default_rng(seed))
         self.reset(seed)

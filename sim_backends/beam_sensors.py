@@ -12,10 +12,23 @@ from typing import Any
 
 import numpy as np
 
-from hil.backend import Reading
+from hil.backend import BackendSpec, ChannelSpec, Reading
 
 BLOCK = 4096
 POSITION = 0  # index of the ball position in the spec's sensors
+
+
+def beam_spec(physics: Any, bumper_rad: float) -> BackendSpec:
+    """The beam's channels (both backends): ball position m, beam angle rad, two end switches; voltage V."""
+    return BackendSpec(
+        sensors=(
+            ChannelSpec("ball_position_m", "m", -physics.strip_half_length_m, physics.strip_half_length_m),
+            ChannelSpec("beam_angle_rad", "rad", -bumper_rad - 0.05, bumper_rad + 0.05),
+            ChannelSpec("left_contact", "1", 0.0, 1.0),
+            ChannelSpec("right_contact", "1", 0.0, 1.0),
+        ),
+        actuators=(ChannelSpec("motor_voltage_V", "V", -physics.voltage_max_V, physics.voltage_max_V, 0.0),),
+    )
 
 
 class BeamSensorModel:

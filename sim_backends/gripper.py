@@ -39,10 +39,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hil.backend import BackendSpec, ChannelSpec, Command, Fault, Reading, SimulatedBackend
+from hil.backend import Command, Fault, Reading, SimulatedBackend
 from hil.errors import BackendError
 from sim_backends.faults import FaultInjector
-from sim_backends.gripper_sensors import GripperSensorModel
+from sim_backends.gripper_sensors import GripperSensorModel, gripper_spec
 
 if TYPE_CHECKING:
     from hil.clock import Clock
@@ -224,17 +224,7 @@ class GripperSim(GripperSensorModel, SimulatedBackend):
         self._hard = p.crush_hardening_mN_per_mm
         self._gap_max = p.gap_max_mm
         self._umin, self._umax = p.voltage_min_V, p.voltage_max_V
-        self.spec = BackendSpec(
-            sensors=(
-                ChannelSpec("slip_mm_s", "mm/s", 0.0, n.slip_max_mm_s),
-                ChannelSpec("force_mN", "mN", 0.0, n.force_max_mN),
-                ChannelSpec("finger_gap_mm", "mm", 0.0, p.gap_max_mm),
-                ChannelSpec("contact", "1", 0.0, 1.0),
-                ChannelSpec("crush_button", "1", 0.0, 1.0),
-                ChannelSpec("dropped", "1", 0.0, 1.0),
-            ),
-            actuators=(ChannelSpec("motor_voltage_V", "V", p.voltage_min_V, p.voltage_max_V, 0.0),),
-        )
+        self.spec = gripper_spec(p, n)
         self._opened = False
         self._seed = seed
         self._rng = np.random.default_rng(seed)

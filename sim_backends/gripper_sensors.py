@@ -15,9 +15,24 @@ from typing import Any
 
 import numpy as np
 
-from hil.backend import Reading
+from hil.backend import BackendSpec, ChannelSpec, Reading
 
 BLOCK = 4096
+
+
+def gripper_spec(physics: Any, noise: Any) -> BackendSpec:
+    """The gripper's channels (both backends): slip mm/s, force mN, gap mm, three flags; voltage V."""
+    return BackendSpec(
+        sensors=(
+            ChannelSpec("slip_mm_s", "mm/s", 0.0, noise.slip_max_mm_s),
+            ChannelSpec("force_mN", "mN", 0.0, noise.force_max_mN),
+            ChannelSpec("finger_gap_mm", "mm", 0.0, physics.gap_max_mm),
+            ChannelSpec("contact", "1", 0.0, 1.0),
+            ChannelSpec("crush_button", "1", 0.0, 1.0),
+            ChannelSpec("dropped", "1", 0.0, 1.0),
+        ),
+        actuators=(ChannelSpec("motor_voltage_V", "V", physics.voltage_min_V, physics.voltage_max_V, 0.0),),
+    )
 
 
 class GripperSensorModel:

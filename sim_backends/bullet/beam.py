@@ -39,9 +39,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pybullet as p
 
-from hil.backend import BackendSpec, ChannelSpec, Command, Fault
+from hil.backend import Command, Fault
 from hil.errors import BackendError
-from sim_backends.beam_sensors import BeamSensorModel
+from sim_backends.beam_sensors import BeamSensorModel, beam_spec
 from sim_backends.bullet.client import BulletClientBackend
 from sim_backends.faults import FaultInjector
 
@@ -91,15 +91,7 @@ class BulletBeam(BeamSensorModel, BulletClientBackend):
         self._bumper = math.radians(ph.bumper_deg)
         self._umax = ph.voltage_max_V
         self._h = config.timestep_s
-        self.spec = BackendSpec(
-            sensors=(
-                ChannelSpec("ball_position_m", "m", -ph.strip_half_length_m, ph.strip_half_length_m),
-                ChannelSpec("beam_angle_rad", "rad", -self._bumper - 0.05, self._bumper + 0.05),
-                ChannelSpec("left_contact", "1", 0.0, 1.0),
-                ChannelSpec("right_contact", "1", 0.0, 1.0),
-            ),
-            actuators=(ChannelSpec("motor_voltage_V", "V", -ph.voltage_max_V, ph.voltage_max_V, 0.0),),
-        )
+        self.spec = beam_spec(ph, self._bumper)
         self._opened = False
         self._cid = -1
         self._rng = np.random.default_rng(seed)

@@ -61,12 +61,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pybullet as p
 
-from hil.backend import BackendSpec, ChannelSpec, Command, Fault
+from hil.backend import Command, Fault
 from hil.errors import BackendError
 from sim_backends.bullet.client import BulletClientBackend
 from sim_backends.faults import FaultInjector
 from sim_backends.gripper import Experimenter
-from sim_backends.gripper_sensors import GripperSensorModel
+from sim_backends.gripper_sensors import GripperSensorModel, gripper_spec
 
 if TYPE_CHECKING:
     from hil.clock import Clock
@@ -110,17 +110,7 @@ class BulletGripper(GripperSensorModel, BulletClientBackend):
         self._h = config.timestep_s
         self._stall_inv = 0.0 if math.isinf(ph.stall_force_mN_per_V) else 1.0 / ph.stall_force_mN_per_V
         self._umin, self._umax = ph.voltage_min_V, ph.voltage_max_V
-        self.spec = BackendSpec(
-            sensors=(
-                ChannelSpec("slip_mm_s", "mm/s", 0.0, n.slip_max_mm_s),
-                ChannelSpec("force_mN", "mN", 0.0, n.force_max_mN),
-                ChannelSpec("finger_gap_mm", "mm", 0.0, ph.gap_max_mm),
-                ChannelSpec("contact", "1", 0.0, 1.0),
-                ChannelSpec("crush_button", "1", 0.0, 1.0),
-                ChannelSpec("dropped", "1", 0.0, 1.0),
-            ),
-            actuators=(ChannelSpec("motor_voltage_V", "V", ph.voltage_min_V, ph.voltage_max_V, 0.0),),
-        )
+        self.spec = gripper_spec(ph, n)
         self._opened = False
         self._cid = -1
         self._seed = seed
