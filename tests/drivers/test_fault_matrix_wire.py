@@ -13,21 +13,10 @@ import json
 from pathlib import Path
 from typing import Any
 
+from hil.experiments.faults import RESULT_KEYS
 from hil.experiments.faults_wire import WIRE_ROWS
 
-CONTRACT = {
-    "row",
-    "fault",
-    "expected",
-    "commands",
-    "unsafe_commands",
-    "checkpoints",
-    "corrupt_checkpoints",
-    "lost_checkpoints",
-    "recovered",
-    "passed",
-    "detail",
-}
+CONTRACT = set(RESULT_KEYS)
 
 
 def run_row(name: str, tmp_path: Path) -> dict[str, Any]:
