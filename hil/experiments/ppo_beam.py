@@ -301,7 +301,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Stand-alone entry point until the CLI wires the sub-command."""
+    """Stand-alone entry point (``python -m``); ``hil experiment`` calls :func:`run` directly."""
     parser = argparse.ArgumentParser(prog="ppo-beam", description=__doc__)
     add_arguments(parser)
     return run(parser.parse_args(argv))
