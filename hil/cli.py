@@ -6,8 +6,9 @@
                    [--link PATH] [--fault KIND[:k=v,...]] [--duration S] [--summary PATH] [--echo]
     hil teach CONFIG --out DIR [--seed N] [--trials N]
     hil rules CHECKPOINT [--threshold C]
-    hil experiment beam-learning --seeds N [--filter kalman|differencing] [--learner KIND]
-                   --summary PATH --plots DIR [--config PATH] [--jobs N]
+    hil experiment beam-learning --seeds N [--first-seed S] [--filter kalman|differencing] [--learner KIND]
+                   [--baseline open-loop|untrained|search-only|lqr] --summary PATH --plots DIR
+                   [--config PATH] [--jobs N]
     hil experiment faults [--rows A,B] [--quick] [--json PATH] | --soak S [--every S]
     hil experiment ppo-beam [--seed N] [--max-steps N] [--json PATH]   (the optional 'ppo' extra)
     hil experiment peg-learning [--seed N] [--trials 800] [--summary PATH] [--plots DIR]
@@ -161,11 +162,20 @@ def build_parser() -> argparse.ArgumentParser:
     exp = sub.add_parser("experiment", help="reproduce a paper's experiment")
     exp_sub = exp.add_subparsers(dest="experiment", required=True)
     bl = exp_sub.add_parser("beam-learning", help="seed 000 Figs. 12 and 13 over several seeds, in lockstep")
-    bl.add_argument("--seeds", type=_positive_int, default=10, help="number of seeds, 0..N-1 (default 10)")
-    bl.add_argument("--first-seed", type=int, default=0, help="first seed (default 0)")
+    bl.add_argument("--seeds", type=_positive_int, default=10, help="number of seeds, S..S+N-1 (default 10)")
+    bl.add_argument(
+        "--first-seed", type=int, default=0, help="first seed (default 0; 0-9 tune, 10-19 are held out)"
+    )
     bl.add_argument("--config", type=Path, default=Path("deploy/beam-sim.toml"), help="rig config")
     bl.add_argument("--filter", choices=("kalman", "differencing"), help="override the config's estimator")
     bl.add_argument("--learner", choices=("srv-boxes", "ase-ace"), help="override the config's learner")
+    bl.add_argument(
+        "--baseline",
+        choices=("open-loop", "untrained", "search-only", "lqr"),
+        help="a controller that does not learn, in the same world: 0 V, the learner with rates 0, "
+        "with only the critic learning (its search without the actor's learning), or LQR on the "
+        "filter's model",
+    )
     bl.add_argument("--stop-when-balanced", type=_positive_int, default=12000, metavar="N")
     bl.add_argument("--max-failures", type=_positive_int, default=3000, metavar="N")
     bl.add_argument("--summary", type=Path, required=True, metavar="PATH", help="summary JSON")

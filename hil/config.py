@@ -16,6 +16,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
+from hil.errors import ConfigError
 from hil.tomlconf import build, choices, field_range, load_toml
 
 # -- the beam rig (DESIGN.md "The rigs", seed 000 Fig. 9) ------------------------------------------
@@ -104,12 +105,31 @@ BeamSimConfig = SimBackendConfig
 
 @dataclass(frozen=True)
 class KalmanConfig:
-    """``[filter]``: the estimator. ``kind = "differencing"`` selects seed 000's finite differences."""
+    """``[filter]``: the estimator. ``kind = "differencing"`` selects seed 000's finite differences.
+
+    Everything here is the estimator's *belief* about the rig: the plant model, the sensor noise and
+    the geometry it assumes. A real rig's motor constant, time constant and noise are only known
+    approximately, so the filter never reads a simulated rig's ``[backend.physics]`` or
+    ``[backend.noise]`` (the simulated truth, which a rig on a wire does not have); the defaults are
+    the nominal rig's values.
+    """
 
     kind: Literal["kalman", "differencing"] = "kalman"
+    model_motor_gain_rad_s_per_V: float = field(default=0.2, metadata=field_range(1e-4, 1000.0))
+    """Motor gain K of the assumed model th'' = (K u - th') / tau: steady-state beam rate per volt,
+    rad/s per V (the nominal rig: 2 rad/s at 10 V)."""
+    model_tau_s: float = field(default=0.1, metadata=field_range(0.001, 10.0))
+    """Motor time constant tau of the assumed model, s."""
+    model_g_m_s2: float = field(default=9.81, metadata=field_range(0.0, 100.0))
+    """Gravity in the assumed ball model x'' = -(5/7) g th, m/s^2."""
+    model_bumper_deg: float = field(default=20.0, metadata=field_range(1.0, 60.0))
+    """Where the assumed beam bumpers are, deg: an estimate beyond them is projected back."""
+    model_end_m: float = field(default=0.19, metadata=field_range(0.01, 1.0))
+    """Where the ball is when an end-contact switch closes, m (the estimate is put there)."""
     position_sigma_m: float = field(default=0.002, metadata=field_range(1e-6, 1.0))
     """Measurement noise assumed for the ball position (R)."""
     angle_sigma_rad: float = field(default=math.radians(0.2), metadata=field_range(1e-7, 1.0))
+    """Measurement noise assumed for the beam angle (R), rad."""
     ball_accel_sigma_m_s2: float = field(default=0.3, metadata=field_range(1e-6, 100.0))
     """Process noise: unmodelled ball acceleration (nonlinearity, roughness, bumps)."""
     beam_accel_sigma_rad_s2: float = field(default=3.0, metadata=field_range(1e-6, 1000.0))
@@ -245,8 +265,9 @@ class SRVBoxesConfig:
     kind: Literal["srv-boxes"] = "srv-boxes"
     boxes: BoxesConfig = field(default_factory=BoxesConfig)
     alpha: float = field(default=1.0, metadata=field_range(0.0, 1e6))
-    """Actor learning rate; the seed gives none. 1.0 needed the fewest failures over seeds 0-9
-    (median 114, against 148 at 0.5 and 298 at 0.2, measured with the default rig)."""
+    """Actor learning rate; the seed gives none. Chosen on the tuning seeds 0-9 only (seeds 10-19
+    are held out): 1.0 needed the fewest failures on the nominal rig (median 114, against 148 at
+    0.5 and 298 at 0.2), and again on the mismatched rig (146.5, against 184 and 364.5)."""
     beta: float = field(default=0.5, metadata=field_range(0.0, 1e6))
     gamma: float = field(default=0.95, metadata=field_range(0.0, 1.0, lo_open=True, hi_open=True))
     lambda_actor: float = field(default=0.9, metadata=field_range(0.0, 1.0, hi_open=True))
@@ -351,6 +372,9 @@ class SafetyConfig:
     """Commands are clamped to +-voltage_limit_V."""
     slew_V_per_s: float = field(default=400.0, metadata=field_range(0.0, 1e6, lo_open=True))
     """Largest change of the command per second (400 V/s = 20 V per 50 ms tick)."""
+    bumper_deg: float = field(default=20.0, metadata=field_range(1.0, 60.0))
+    """Where the rig's beam bumpers are, deg, as measured on the rig (the supervisor's own
+    knowledge: it never reads a simulated rig's ``[backend.physics]``)."""
     bumper_margin_deg: float = field(default=0.5, metadata=field_range(0.0, 10.0))
     """Within this of a bumper, no command may push the beam further into it."""
     stale_after_s: float = field(default=0.15, metadata=field_range(0.0, 60.0, lo_open=True))
@@ -362,6 +386,15 @@ class SafetyConfig:
     implausible_trip_ticks: int = field(default=3, metadata=field_range(1, 10000))
     """Consecutive ticks of missing or implausible data before the supervisor trips (a single
     dropped sample is bridged by the filter)."""
+
+    def validate(self) -> None:
+        if not self.bumper_margin_deg < self.bumper_deg:
+            raise ValueError(
+                (
+                    "bumper_margin_deg",
+                    f"must be less than bumper_deg ({self.bumper_deg}), got {self.bumper_margin_deg}",
+                )
+            )
 
 
 @dataclass(frozen=True)
@@ -568,6 +601,27 @@ def _with_rig_defaults(table: dict[str, Any]) -> dict[str, Any]:
     return merged
 
 
+def _refuse_moved_keys(table: dict[str, Any], file: str | Path) -> None:
+    """Refuse keys that used to exist, saying where their values live now.
+
+    A rig on a wire once carried its model in ``[backend.physics]``; the estimator's belief is now
+    ``[filter]`` and the supervisor's geometry ``[safety]``, so that no component can mistake a
+    simulator's truth for knowledge of a real rig.
+
+    Raises:
+        ConfigError: naming the file and ``backend.physics``.
+    """
+    backend = table.get("backend")
+    if isinstance(backend, dict) and backend.get("kind") in ("can", "serial") and "physics" in backend:
+        raise ConfigError(
+            file,
+            "backend.physics",
+            "a rig on a wire has no simulated physics: the model the estimator assumes is "
+            "[filter] model_* (and position_sigma_m, angle_sigma_rad), the bumpers the supervisor "
+            "guards are [safety] bumper_deg",
+        )
+
+
 def load_config(path: str | Path) -> HilConfig:
     """Load and validate a rig config file.
 
@@ -576,6 +630,7 @@ def load_config(path: str | Path) -> HilConfig:
             unknown key, wrong type or out-of-range value.
     """
     table = load_toml(Path(path))
+    _refuse_moved_keys(table, path)
     config = build(HilConfig, _with_rig_defaults(table), file=path)
     backend = config.backend
     if isinstance(backend, CanBackendConfig) and not Path(backend.dbc).is_absolute():
@@ -586,7 +641,12 @@ def load_config(path: str | Path) -> HilConfig:
 
 
 def config_from_dict(table: dict[str, Any], *, source: str = "<dict>") -> HilConfig:
-    """Build a config from an already-parsed table (tests, experiments)."""
+    """Build a config from an already-parsed table (tests, experiments).
+
+    Raises:
+        ConfigError: as :func:`load_config`, naming ``source`` as the file.
+    """
+    _refuse_moved_keys(table, source)
     return build(HilConfig, _with_rig_defaults(table), file=source)
 
 

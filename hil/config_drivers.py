@@ -129,8 +129,6 @@ class CanBackendConfig:
     supervisor acts on ``frame_age_s`` with its own threshold."""
     reopen_backoff_s: tuple[float, float] = field(default=(0.1, 5.0), metadata=field_range(0.001, 3600.0))
     """After a bus error the bus is reopened after the first delay, doubling up to the second, s."""
-    physics: BeamPhysics = field(default_factory=lambda: BeamPhysics())
-    """The rig's model (geometry, motor): what the beam's Kalman filter and safety supervisor use."""
 
     def validate(self) -> None:
         lo, hi = self.reopen_backoff_s
@@ -174,8 +172,6 @@ class SerialBackendConfig:
                 ("reconnect_backoff_s", f"must be (first, longest) with first <= longest, got {lo}, {hi}")
             )
 
-
-from hil.config import BeamPhysics  # noqa: E402  (hil.config imports this module at its end)
 
 __all__ = [
     "CanActuatorSignal",

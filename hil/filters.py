@@ -5,7 +5,9 @@ The beam's ball position (pressure strip, sigma 2 mm, 1 % outliers up to +-30 mm
 4-vector [ball position m, ball velocity m/s, beam angle rad, beam rate rad/s]:
 
 * :class:`BeamKalmanFilter` - a filterpy ``KalmanFilter`` on the beam's linearised model with the
-  held motor voltage as control input, and innovation gating that rejects the outliers;
+  held motor voltage as control input, and innovation gating that rejects the outliers. The model,
+  noise and geometry are the filter's own (``[filter]``, nominal values by default), never the
+  simulated rig's physics: a real rig's motor and noise are only known approximately;
 * :class:`DifferencingFilter` - seed 000's own estimator: "Both velocities are calculated by
   evaluating the differences of the positions at successive increments of time."
 """
@@ -23,7 +25,7 @@ from filterpy.kalman import KalmanFilter
 
 if TYPE_CHECKING:
     from hil.backend import Reading
-    from hil.config import BeamPhysics, KalmanConfig
+    from hil.config import KalmanConfig
 
 STATE_NAMES = ("ball_position_m", "ball_velocity_m_s", "beam_angle_rad", "beam_rate_rad_s")
 
@@ -100,23 +102,29 @@ def _inverse_2x2(s: np.ndarray) -> np.ndarray:
     return np.array([[d / det, -b / det], [-c / det, a / det]])
 
 
-def beam_model(physics: BeamPhysics, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+def beam_model(
+    motor_gain_rad_s_per_V: float, tau_s: float, g_m_s2: float, dt_s: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Exact discretisation (zero-order hold) of the beam linearised about the level beam.
 
-    Continuous model (DESIGN.md, sin th ~ th, the small x th'^2 term dropped):
+    Continuous model (sin th ~ th, the small x th'^2 term dropped):
     x' = v, v' = -(5/7) g th, th' = w, w' = (K u - w) / tau.
+
+    Args:
+        motor_gain_rad_s_per_V: K, the steady-state beam rate per volt, rad/s per V.
+        tau_s: the motor time constant tau, s (> 0).
+        g_m_s2: gravity, m/s^2.
+        dt_s: the period the held voltage lasts, s.
 
     Returns:
         (F, B): 4x4 state transition and 4x1 input matrix for voltage u in V over ``dt_s`` seconds.
     """
-    k = physics.rate_at_full_rad_s / physics.voltage_max_V
-    tau = physics.tau_s
     a = np.zeros((5, 5))
     a[0, 1] = 1.0
-    a[1, 2] = -(5.0 / 7.0) * physics.g_m_s2
+    a[1, 2] = -(5.0 / 7.0) * g_m_s2
     a[2, 3] = 1.0
-    a[3, 3] = -1.0 / tau
-    a[3, 4] = k / tau
+    a[3, 3] = -1.0 / tau_s
+    a[3, 4] = motor_gain_rad_s_per_V / tau_s
     phi = _expm(a * dt_s)
     return phi[:4, :4].copy(), phi[:4, 4:5].copy()
 
@@ -170,17 +178,18 @@ class BeamKalmanFilter(Filter):
     on, and the ball cannot move into an end it touches.
 
     Args:
-        config: noise and gating parameters.
-        physics: the rig's physical parameters (model and bumper positions).
+        config: the assumed model (motor gain, time constant, g, bumpers, end stops), the assumed
+            noise and the gating parameters.
         period_s: the loop period, s.
     """
 
-    def __init__(self, config: KalmanConfig, physics: BeamPhysics, period_s: float) -> None:
+    def __init__(self, config: KalmanConfig, period_s: float) -> None:
         self.config = config
-        self.physics = physics
         self.period_s = period_s
         kf = LeanKalmanFilter(dim_x=4, dim_z=2, dim_u=1)
-        kf.F, kf.B = beam_model(physics, period_s)
+        kf.F, kf.B = beam_model(
+            config.model_motor_gain_rad_s_per_V, config.model_tau_s, config.model_g_m_s2, period_s
+        )
         kf.H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
         kf.R = np.diag([config.position_sigma_m**2, config.angle_sigma_rad**2])
         q = np.zeros((4, 4))
@@ -196,8 +205,8 @@ class BeamKalmanFilter(Filter):
         self._gate2 = config.gate_sigma**2
         self._r0 = config.position_sigma_m**2
         self._r1 = config.angle_sigma_rad**2
-        self._bumper = math.radians(physics.bumper_deg)
-        self._end = physics.end_m
+        self._bumper = math.radians(config.model_bumper_deg)
+        self._end = config.model_end_m
         self.reset()
 
     def reset(self) -> None:

@@ -243,7 +243,8 @@ def build_rig(
     if isinstance(config.filter, RawFilterConfig):
         filt = RawFilter(2)
     elif config.filter.kind == "kalman":
-        filt = BeamKalmanFilter(config.filter, config.backend.physics, period)  # type: ignore[union-attr,arg-type]
+        # The filter's model is its own ([filter]): it never reads the simulated truth.
+        filt = BeamKalmanFilter(config.filter, period)
     else:
         filt = DifferencingFilter(period)
     if isinstance(config.task, GripperTaskConfig):
@@ -253,7 +254,7 @@ def build_rig(
     if isinstance(config.safety, GripperSafetyConfig):
         safety = GripperSafetySupervisor(config.safety, period)
     else:
-        safety = SafetySupervisor(config.safety, config.backend.physics, period)  # type: ignore[arg-type]
+        safety = SafetySupervisor(config.safety, period)
     learner = build_learner(config.learner, np.random.default_rng(learner_seed))
     if hasattr(learner, "deterministic"):
         learner.deterministic = lockstep

@@ -29,7 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from hil.config import BeamPhysics, GripperSafetyConfig, SafetyConfig
+from hil.config import GripperSafetyConfig, SafetyConfig
 from hil.filters import State
 
 TRIP_KINDS = (
@@ -78,18 +78,18 @@ class SafetySupervisor:
     """Limits for the beam rig.
 
     Args:
-        config: the limits.
-        physics: the rig's geometry (bumper angle, strip length).
+        config: the limits and the rig geometry they refer to (``bumper_deg``): what the rig's
+            integrator measured, never a simulator's physics.
         period_s: loop period, s (the slew limit per tick is ``slew_V_per_s * period_s``).
     """
 
-    def __init__(self, config: SafetyConfig, physics: BeamPhysics, period_s: float) -> None:
+    def __init__(self, config: SafetyConfig, period_s: float) -> None:
         self.config = config
         self.period_s = period_s
         self._lo = -config.voltage_limit_V
         self._hi = config.voltage_limit_V
         self._max_step = config.slew_V_per_s * period_s
-        self._bumper = math.radians(physics.bumper_deg - config.bumper_margin_deg)
+        self._bumper = math.radians(config.bumper_deg - config.bumper_margin_deg)
         self._angle_ok = math.radians(config.angle_plausible_deg)
         self._position_ok = config.position_plausible_m
         self._last = 0.0

@@ -52,7 +52,7 @@ def integrate_rk4(a: np.ndarray, dt: float, steps: int) -> np.ndarray:
 
 
 def test_beam_model_matches_fine_euler_integration_over_one_period() -> None:
-    f, b = beam_model(PHYSICS, PERIOD_S)
+    f, b = beam_model(K, TAU, G, PERIOD_S)
     a = continuous_matrix(PHYSICS)
     n = 200_000
     euler = np.linalg.matrix_power(np.eye(5) + a * (PERIOD_S / n), n)  # n Euler steps of the ODE
@@ -62,7 +62,7 @@ def test_beam_model_matches_fine_euler_integration_over_one_period() -> None:
 
 @pytest.mark.parametrize("dt", [0.005, 0.05, 0.5, 2.0, 10.0])
 def test_beam_model_matches_rk4_and_expm(dt: float) -> None:
-    f, b = beam_model(PHYSICS, dt)
+    f, b = beam_model(K, TAU, G, dt)
     assert f.shape == (4, 4)
     assert b.shape == (4, 1)
     a = continuous_matrix(PHYSICS)
@@ -76,7 +76,7 @@ def test_beam_model_matches_rk4_and_expm(dt: float) -> None:
 
 def test_beam_model_closed_form_entries() -> None:
     dt = PERIOD_S
-    f, b = beam_model(PHYSICS, dt)
+    f, b = beam_model(K, TAU, G, dt)
     e = math.exp(-dt / TAU)
     assert f[0, 1] == pytest.approx(dt, abs=1e-12)
     assert f[2, 3] == pytest.approx(TAU * (1 - e), abs=1e-12)
@@ -90,7 +90,7 @@ def test_beam_model_closed_form_entries() -> None:
 
 @pytest.mark.parametrize("dt", [0.0, 1e-12, 1e-9, 1e-6])
 def test_beam_model_tends_to_identity_for_small_dt(dt: float) -> None:
-    f, b = beam_model(PHYSICS, dt)
+    f, b = beam_model(K, TAU, G, dt)
     assert f == pytest.approx(np.eye(4), abs=20 * dt + 1e-15)
     assert b == pytest.approx(np.zeros((4, 1)), abs=20 * dt + 1e-15)
     if dt == 0.0:
@@ -142,7 +142,7 @@ def run_sine(seed: int) -> Run:
     clock = VirtualClock()
     sim = BeamSim(sine_config(), clock=clock, seed=seed)
     sim.open()
-    kalman = BeamKalmanFilter(KalmanConfig(), sim.config.physics, PERIOD_S)
+    kalman = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
     diff = DifferencingFilter(PERIOD_S)
     u = profile_V(0.5 * PERIOD_S)  # sampled mid-period: the hold then tracks the smooth profile
     sim.write(Command(np.array([u])))
@@ -254,7 +254,7 @@ STEP_AT_S = 2.025  # between ticks, so that the first faulty reading is the one 
 def test_persistent_step_is_accepted_after_gate_max_rejects(seed: int) -> None:
     config = KalmanConfig()
     sim, clock = still_sim(seed, Fault("offset", "ball_position_m", start_s=STEP_AT_S, magnitude=0.05))
-    kf = BeamKalmanFilter(config, sim.config.physics, PERIOD_S)
+    kf = BeamKalmanFilter(config, PERIOD_S)
     before, after = [], []
     for _ in range(120):
         clock.advance(PERIOD_S)
@@ -279,7 +279,7 @@ def test_nan_readings_are_skipped() -> None:
         Fault("dropout", "ball_position_m", start_s=1.025, duration_s=0.5),
         Fault("dropout", "beam_angle_rad", start_s=1.225, duration_s=0.5),
     )
-    kf = BeamKalmanFilter(KalmanConfig(), sim.config.physics, PERIOD_S)
+    kf = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
     states = []
     for _ in range(60):
         clock.advance(PERIOD_S)
@@ -299,7 +299,7 @@ def test_nan_readings_are_skipped() -> None:
 
 
 def test_nan_first_reading_initialises_finite() -> None:
-    kf = BeamKalmanFilter(KalmanConfig(), PHYSICS, PERIOD_S)
+    kf = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
     s = kf.update(Reading(0.0, np.array([math.nan, math.nan, 0.0, 0.0])), 0.0)
     assert np.all(np.isfinite(s.x))
     s = kf.update(Reading(0.05, np.array([0.01, 0.0, 0.0, 0.0])), 0.0)
@@ -317,11 +317,11 @@ def _readings(seed: int, ticks: int, *faults: Fault) -> list[Reading]:
 
 def test_state_dict_round_trip_reproduces_next_estimate() -> None:
     readings = _readings(5, 80)
-    a = BeamKalmanFilter(KalmanConfig(), PHYSICS, PERIOD_S)
+    a = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
     for r in readings[:50]:
         a.update(r, 0.1)
     saved = a.state_dict()
-    b = BeamKalmanFilter(KalmanConfig(), PHYSICS, PERIOD_S)
+    b = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
     b.load_state_dict(saved)
     assert b.rejected_total == a.rejected_total
     for r in readings[50:]:
@@ -330,18 +330,18 @@ def test_state_dict_round_trip_reproduces_next_estimate() -> None:
         assert np.array_equal(sa.variance, sb.variance)
         assert sa.rejected == sb.rejected
     # The saved arrays are copies: the filter moving on does not change the checkpoint.
-    c = BeamKalmanFilter(KalmanConfig(), PHYSICS, PERIOD_S)
+    c = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
     c.load_state_dict(saved)
     assert np.array_equal(c.kf.x, saved["x"])
 
 
 def test_state_dict_round_trip_during_gated_rejections() -> None:
     readings = _readings(5, 80, Fault("offset", "ball_position_m", start_s=2.025, magnitude=0.05))
-    a = BeamKalmanFilter(KalmanConfig(), PHYSICS, PERIOD_S)
+    a = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
     for r in readings[:42]:  # two ticks into the step: two consecutive rejections so far
         a.update(r, 0.0)
     assert a._consecutive[0] == 2
-    b = BeamKalmanFilter(KalmanConfig(), PHYSICS, PERIOD_S)
+    b = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
     b.load_state_dict(a.state_dict())
     for r in readings[42:]:
         sa, sb = a.update(r, 0.0), b.update(r, 0.0)
@@ -349,7 +349,7 @@ def test_state_dict_round_trip_during_gated_rejections() -> None:
 
 
 def test_load_state_dict_refuses_other_kind() -> None:
-    kf = BeamKalmanFilter(KalmanConfig(), PHYSICS, PERIOD_S)
+    kf = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
     with pytest.raises(ValueError, match="differencing"):
         kf.load_state_dict(DifferencingFilter(PERIOD_S).state_dict())
     with pytest.raises(ValueError, match="kalman"):
@@ -357,7 +357,7 @@ def test_load_state_dict_refuses_other_kind() -> None:
 
 
 def test_reset_forgets_and_reinitialises_from_next_reading() -> None:
-    kf = BeamKalmanFilter(KalmanConfig(), PHYSICS, PERIOD_S)
+    kf = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
     for r in _readings(1, 30):
         kf.update(r, 0.0)
     kf.reset()
@@ -367,20 +367,20 @@ def test_reset_forgets_and_reinitialises_from_next_reading() -> None:
 
 
 def test_end_contact_projects_the_ball_onto_the_end() -> None:
-    kf = BeamKalmanFilter(KalmanConfig(), PHYSICS, PERIOD_S)
+    kf = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
     s = kf.update(Reading(0.0, np.array([0.185, 0.0, 0.0, 1.0])), 0.0)
-    assert s.x[0] == PHYSICS.end_m
+    assert s.x[0] == KalmanConfig().model_end_m
     assert s.x[1] <= 0.0
     s = kf.update(Reading(0.05, np.array([-0.185, 0.0, 1.0, 0.0])), 0.0)
-    assert s.x[0] == -PHYSICS.end_m
+    assert s.x[0] == -KalmanConfig().model_end_m
     assert s.x[1] >= 0.0
 
 
 def test_kalman_uses_the_held_command() -> None:
     # Same readings, different held voltage: the beam-rate estimate must follow the voltage.
     readings = [Reading(0.05 * k, np.array([0.0, 0.0, 0.0, 0.0])) for k in range(5)]
-    hi = BeamKalmanFilter(KalmanConfig(), PHYSICS, PERIOD_S)
-    lo = BeamKalmanFilter(KalmanConfig(), PHYSICS, PERIOD_S)
+    hi = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
+    lo = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
     for r in readings:
         s_hi, s_lo = hi.update(r, 5.0), lo.update(r, -5.0)
     assert s_hi.x[3] > 0.1
@@ -428,7 +428,7 @@ def test_differencing_state_dict_round_trip() -> None:
 
 def test_kalman_config_variants_change_the_filter() -> None:
     tight = dataclasses.replace(KalmanConfig(), gate_sigma=1.0, gate_max_rejects=0)
-    kf = BeamKalmanFilter(tight, PHYSICS, PERIOD_S)
+    kf = BeamKalmanFilter(tight, PERIOD_S)
     kf.update(Reading(0.0, np.array([0.0, 0.0, 0.0, 0.0])), 0.0)
     s = kf.update(Reading(0.05, np.array([0.05, 0.0, 0.0, 0.0])), 0.0)
     assert s.rejected == 0  # gate_max_rejects = 0 accepts everything at once
@@ -438,13 +438,13 @@ def test_lean_kalman_filter_equals_filterpy_step_for_step() -> None:
     """LeanKalmanFilter skips filterpy's bookkeeping, not its arithmetic: same x and P throughout."""
     from filterpy.kalman import KalmanFilter
 
-    from hil.config import BeamPhysics, KalmanConfig
+    from hil.config import KalmanConfig
     from hil.filters import LeanKalmanFilter, _inverse_2x2, beam_model
 
     rng = np.random.default_rng(3)
     filters = [LeanKalmanFilter(dim_x=4, dim_z=2, dim_u=1), KalmanFilter(dim_x=4, dim_z=2, dim_u=1)]
-    F, B = beam_model(BeamPhysics(), 0.05)
     cfg = KalmanConfig()
+    F, B = beam_model(cfg.model_motor_gain_rad_s_per_V, cfg.model_tau_s, cfg.model_g_m_s2, 0.05)
     q = np.diag(rng.uniform(1e-6, 1e-4, 4))
     for kf in filters:
         kf.F, kf.B = F, B

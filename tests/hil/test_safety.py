@@ -14,12 +14,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hil.backend import Reading
-from hil.config import BeamPhysics, SafetyConfig
+from hil.config import SafetyConfig
 from hil.filters import State
 from hil.safety import SAFE, TRIP_KINDS, Decision, SafetySupervisor
 
 PERIOD_S = 0.05
-PHYSICS = BeamPhysics()
+BUMPER_DEG = SafetyConfig().bumper_deg
 SAFE_KINDS = {"estop", "nonfinite_action", "stale", "implausible", "nonfinite_state"}
 
 
@@ -51,7 +51,7 @@ GOOD = make_state()
 
 
 def supervisor(**overrides: Any) -> SafetySupervisor:
-    return SafetySupervisor(dataclasses.replace(SafetyConfig(), **overrides), PHYSICS, PERIOD_S)
+    return SafetySupervisor(dataclasses.replace(SafetyConfig(), **overrides), PERIOD_S)
 
 
 # ---------------------------------------------------------------------- strategies
@@ -131,7 +131,7 @@ def run_ops(
 @given(data=st.data(), config=configs)
 def test_decisions_stay_inside_the_envelope(data: st.DataObject, config: SafetyConfig) -> None:
     sequence = data.draw(ops(config.voltage_limit_V))
-    sup = SafetySupervisor(config, PHYSICS, PERIOD_S)
+    sup = SafetySupervisor(config, PERIOD_S)
     max_step = config.slew_V_per_s * PERIOD_S
     expected_trips: Counter[str] = Counter()
     estopped = False
@@ -189,8 +189,8 @@ def test_no_command_pushes_into_a_bumper_the_beam_rests_on(
     # The default slew (20 V per tick) exceeds 2 x the limit, so slewing can never re-introduce a push
     # that the bumper rule removed (for tighter slew limits see the xfail below).
     config = dataclasses.replace(SafetyConfig(), bumper_margin_deg=margin, voltage_limit_V=limit)
-    sup = SafetySupervisor(config, PHYSICS, PERIOD_S)
-    edge = math.radians(PHYSICS.bumper_deg - margin)
+    sup = SafetySupervisor(config, PERIOD_S)
+    edge = math.radians(BUMPER_DEG - margin)
     for request, state, d, _ in run_ops(sup, data.draw(ops(limit))):
         angle = state.x[2]
         if angle >= edge:
@@ -342,7 +342,7 @@ def test_clamp_and_slew() -> None:
 
 def test_bumper_blocks_only_the_push_into_it() -> None:
     sup = supervisor()
-    edge = math.radians(PHYSICS.bumper_deg - SafetyConfig().bumper_margin_deg)
+    edge = math.radians(BUMPER_DEG - SafetyConfig().bumper_margin_deg)
     assert sup.check(3.0, make_state(angle=edge)) == Decision(0.0, True, ("bumper",))
     assert sup.check(-3.0, make_state(angle=edge)) == Decision(-3.0, True)  # pulling away is fine
     assert sup.check(-3.0, make_state(angle=-edge)) == Decision(0.0, True, ("bumper",))

@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, initialize, invariant, rule
 
 from hil.backend import Reading
-from hil.config import BeamPhysics, GripperSafetyConfig, SafetyConfig
+from hil.config import GripperSafetyConfig, SafetyConfig
 from hil.filters import State
 from hil.safety import HALTING_FAULTS, TRIP_KINDS, Decision, GripperSafetySupervisor, SafetySupervisor
 
@@ -86,6 +86,7 @@ beam_configs = st.builds(
     SafetyConfig,
     voltage_limit_V=st.one_of(st.floats(0.0, 1000.0), st.sampled_from([0.0, 10.0, 1000.0])),
     slew_V_per_s=st.one_of(st.floats(1e-6, 1e6), st.sampled_from([5e-324, 400.0, 1e6])),
+    bumper_deg=st.floats(1.0, 60.0),
     bumper_margin_deg=st.floats(0.0, 10.0),
     stale_after_s=st.floats(1e-6, 60.0),
     angle_plausible_deg=st.floats(0.0, 180.0),
@@ -101,7 +102,6 @@ gripper_configs = st.builds(
     stale_after_s=st.floats(1e-6, 60.0),
     implausible_trip_ticks=st.integers(1, 4),
 )
-physics = st.builds(BeamPhysics, bumper_deg=st.floats(1.0, 60.0))
 periods = st.one_of(st.floats(1e-4, 10.0), st.sampled_from([0.05, 0.017]))
 
 # ---------------------------------------------------------------------- reference model
@@ -238,15 +238,15 @@ def _state(x: list[float], values: list[float], age: float, fault_names: frozens
 class BeamSupervisorMachine(SupervisorModel):
     """The beam supervisor: +-voltage_limit_V, slew, bumpers, plausibility of position and angle."""
 
-    @initialize(config=beam_configs, phys=physics, period_s=periods)
-    def setup(self, config: SafetyConfig, phys: BeamPhysics, period_s: float) -> None:
+    @initialize(config=beam_configs, period_s=periods)
+    def setup(self, config: SafetyConfig, period_s: float) -> None:
         self.config = config
-        self.sup = SafetySupervisor(config, phys, period_s)
+        self.sup = SafetySupervisor(config, period_s)
         self.lo, self.hi = -config.voltage_limit_V, config.voltage_limit_V
         self.max_step = config.slew_V_per_s * period_s
         self.stale_after_s = config.stale_after_s
         self.trip_ticks = config.implausible_trip_ticks
-        self.bumper_rad = math.radians(phys.bumper_deg - config.bumper_margin_deg)
+        self.bumper_rad = math.radians(config.bumper_deg - config.bumper_margin_deg)
         self.angle_ok = math.radians(config.angle_plausible_deg)
         b = self.bumper_rad
         self.angles = st.one_of(near([b, -b, self.angle_ok, 0.1]), any_float)
@@ -356,7 +356,7 @@ def _run_ramp(sup: SafetySupervisor, request: float, n: int, state: State) -> li
 def test_a_huge_request_ramps_by_exactly_one_slew_step_per_tick() -> None:
     """From rest, any request beyond the limit climbs in equal slew steps and stops at the limit."""
     config = SafetyConfig(voltage_limit_V=10.0, slew_V_per_s=40.0)
-    sup = SafetySupervisor(config, BeamPhysics(), 0.05)
+    sup = SafetySupervisor(config, 0.05)
     good = _state([0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], 0.0, frozenset())
     ramp = _run_ramp(sup, 1e308, 7, good)
     assert ramp == [2.0, 4.0, 6.0, 8.0, 10.0, 10.0, 10.0]

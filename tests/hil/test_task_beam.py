@@ -148,7 +148,7 @@ def test_recovery_in_closed_loop_brings_ball_back_gently(end: float, cause: str)
     clock = VirtualClock()
     sim = BeamSim(config, clock=clock, seed=0)
     sim.open()
-    kf = BeamKalmanFilter(KalmanConfig(), physics, PERIOD_S)
+    kf = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
     task = BeamBalanceTask(CONFIG)
     bumper = math.radians(physics.bumper_deg)
 
