@@ -11,7 +11,8 @@
                    [--config PATH] [--jobs N]
     hil experiment faults [--rows A,B] [--quick] [--json PATH] | --soak S [--every S]
     hil experiment ppo-beam [--seed N] [--max-steps N] [--json PATH]   (the optional 'ppo' extra)
-    hil experiment peg-learning [--seed N] [--trials 800] [--summary PATH] [--plots DIR]
+    hil experiment peg-learning [--seeds N] [--first-seed S] [--trials 800] [--controllers A,B]
+                   [--variant NAME] [--baselines-window-only] [--jobs N] [--summary PATH] [--plots DIR]
     hil experiment snake-headlift [--seed N] [--episodes 500] [--summary PATH] [--plots DIR]
     hil experiment beam-crosscheck [--seed N] [--summary PATH] [--plots DIR]
     hil experiment gripper-sensor-failure [--seed N] [--tests N] --summary PATH [--plots DIR]
@@ -264,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ppo_beam.add_arguments(pb)
     pl = exp_sub.add_parser(
-        "peg-learning", help="seed 000 Fig. 7: SRV back-propagation on the pybullet peg-in-hole"
+        "peg-learning", help="seed 000 Fig. 7: the SRV network on the pybullet peg-in-hole, beside baselines"
     )
     peg_learning.add_arguments(pl)
     sh = exp_sub.add_parser(

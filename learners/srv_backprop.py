@@ -52,7 +52,7 @@ Choices the paper leaves open (documented deviations):
   mu_k = b tanh(theta_k . h^L / b). The paper's outputs are position commands of a bounded
   workspace but eq. (1) leaves mu unbounded; with an action clip a linear mean can leave the clip
   range, where the emitted command saturates, exploration no longer reaches the plant and the mean
-  random-walks (measured on the peg, var/peg/log.md). With the bound, e_SRV_k is multiplied by
+  random-walks (measured on an earlier peg world). With the bound, e_SRV_k is multiplied by
   d mu_k / d p_k = 1 - (mu_k / b)^2 before eqs. (14) and (16), i.e. the chain rule through the
   tanh (the same REINFORCE estimate for the tanh-parameterised mean).
 """

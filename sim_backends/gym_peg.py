@@ -1,10 +1,12 @@
 """Gymnasium environment ``hil/PegInHole-v0`` over :class:`~sim_backends.bullet.peg.PegWorld`.
 
-Action: 5 position-command deltas in [-1, 1], scaled by ``STEP_LIMIT`` (mm, mm, mm, deg, deg per step)
-and added to the current commanded tip frame. Observation: the 11 sensed inputs (X, Y, Z mm; theta1,
-theta2 deg; Fx, Fy, Fz N; Mx, My, Mz N m). Reward: the paper's evaluation in [0, 1]
-(:func:`hil.tasks.peg.evaluation`). ``terminated`` at success (25 mm depth); the 100-step limit is the
-registered ``TimeLimit`` (``max_episode_steps``), house style.
+Action: the 5-DOF position command (x, y, z, theta1, theta2) in the robot's frame as seed 000's
+network outputs it, normalised to [-1, 1] (:func:`hil.tasks.peg.command_from_action`: x, y +-4 mm,
+z from 30 mm deep to 6 mm above the surface, tilts +-5 deg about the nominal hole). Observation: the
+11 sensed inputs (X, Y, Z mm; theta1, theta2 deg; Fx, Fy, Fz N; Mx, My, Mz N m). Reward: the
+paper's evaluation in [0, 1] (:func:`hil.tasks.peg.evaluation`). ``terminated`` at success (the true
+tip 25 mm deep inside the bore); the 100-step limit is the registered ``TimeLimit``
+(``max_episode_steps``), house style.
 """
 
 from __future__ import annotations
@@ -15,10 +17,9 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from hil.tasks.peg import TRIAL_STEPS, evaluation, succeeded
+from hil.tasks.peg import TRIAL_STEPS, command_from_action, evaluation
 
 PEG_ID = "hil/PegInHole-v0"
-STEP_LIMIT = np.array([0.5, 0.5, 1.0, 0.5, 0.5])  # mm, mm, mm, deg, deg per step at |action| = 1
 
 
 class PegInHoleEnv(gymnasium.Env[np.ndarray, np.ndarray]):
@@ -37,7 +38,7 @@ class PegInHoleEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         if self._world is None:
             self._world = PegWorld(seed=seed)
         elif seed is not None:
-            self._world.rng = np.random.default_rng(seed)
+            self._world.seed(seed)
         return self._world
 
     def reset(
@@ -51,10 +52,9 @@ class PegInHoleEnv(gymnasium.Env[np.ndarray, np.ndarray]):
     def step(self, action: np.ndarray) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
         if self._world is None:
             raise RuntimeError("call reset() before step()")
-        a = np.clip(np.asarray(action, dtype=float).reshape(5), -1.0, 1.0)
-        sensed = self._world.step(self._world.command + a * STEP_LIMIT)
+        sensed = self._world.step(command_from_action(action))
         reward = evaluation(sensed[0:3], sensed[5:8])
-        terminated = succeeded(self._world.depth_mm())
+        terminated = self._world.inserted()
         return sensed.astype(np.float32), reward, terminated, False, self._world.info()
 
     def close(self) -> None:

@@ -1,249 +1,244 @@
-"""``hil experiment peg-learning``: seed 000's peg-in-hole learning curve (Fig. 7) in the pybullet world.
+"""``hil experiment peg-learning``: seed 000's peg-in-hole learning curve (Fig. 7) beside baselines.
 
-An :class:`~learners.srv_backprop.SRVBackpropNetwork` (11 inputs, two hidden layers of 30 sigmoid
-units, 5 SRV outputs) learns on-line, one update per step, across ``--trials`` trials of at most 100
-steps in :class:`~sim_backends.bullet.peg.PegWorld`; the reinforcement is the paper's evaluation
-(:func:`hil.tasks.peg.evaluation`). Per trial: final evaluation, success, insertion time (steps).
+For each seed, every selected controller (:mod:`hil.experiments.peg_controllers`: the learner, the
+open-loop push, the PD servo to the nominal hole, the untrained network) runs ``--trials`` trials
+of at most 100 steps in :class:`~sim_backends.bullet.peg.PegWorld`. The world of a seed draws the
+same trials (start pose, backlash offset) for every controller, so their numbers compare trial for
+trial. The reinforcement is the paper's evaluation (:func:`hil.tasks.peg.evaluation`) after every
+step; success is the true tip 25 mm deep inside the bore.
 
-Network interface (choices the paper leaves open): inputs are the 11 sensed values divided by
-``INPUT_SCALE`` (mm/5, deg/5, N/5, N m/0.5) so the sigmoids are not saturated; the 5 SRV outputs are
-clipped to [-1, 1] and mapped to the 5-DOF position command by the selected :class:`Variant`
-(``--variant``):
+Per trial: final evaluation, success, insertion time (steps, 100 for a failed trial), the largest
+sensed force component and the deepest peg-hole interpenetration. Per controller and seed, over
+trials 400-800 (the paper's plateau; the last half for shorter runs): mean final evaluation and
+success rate; insertion time of the first 100 successful trials and of the last 100 trials.
 
-* ``paper`` (the faithful network): linear SRV means, sigma = s(r_hat) (eqs. 1-3), all three
-  learning rates 0.05; every output is a step *relative to the current commanded frame*
-  (``STEP_LIMIT``: x, y 0.5 mm, z 1 mm, tilts 0.5 deg per step at |output| = 1), so a zero output
-  holds the peg still.
-* ``nominal-path`` (default, the best measured): the paper's "force-guided insertion strategies that
-  cause the manipulator to deviate from its nominal motion path depending on the sensed contact
-  forces" read literally. The nominal path is the hole axis *as the robot senses it* (it misses the
-  true axis by the trial's positional uncertainty, the backlash offset ``PegWorld.bias_mm``),
-  approached from above: the lateral
-  outputs (x, y, theta1, theta2) are *absolute* deviations from it (output 1 = 1 mm, 1 deg), z is a
-  relative step of 1 mm per unit output on top of a nominal descent of 0.25 mm per step. The SRV
-  means are bounded (mu = tanh(theta . h), ``mean_bound`` 1: eq. 1 leaves the mean unbounded, the
-  paper's outputs are position commands of a bounded workspace), sigma = 0.35 s(r_hat) with a floor
-  of 0.1 (``sigma_min``). Why each part (var/peg/log.md has every run, seed 0 unless noted):
-  relative lateral commands integrate the search noise and park x, y at the 10 mm workspace clamp
-  (final evaluation capped ~0.82); with linear means (no bound) the means leave the clip [-1, 1]
-  and stop exploring (0.600 / 0 %); without the sigma floor the search signal vanishes as r_hat
-  nears 1 (0.828 / 47 %), with the paper's full sigma = s(r_hat) the search is too wide
-  (0.873 / 64 %); tilts of +-3 deg pressed the peg on the walls (F_max 6-10 kgf during insertions),
-  the force penalty then drove the z mean upward until the peg stopped descending (seed 1:
-  0.923 / 87 %); without the nominal descent seeds 2 and 3 fail (88, 92 %).
+Seeds: ``--seeds N --first-seed S`` runs seeds S .. S+N-1. Seeds 0-9 are the tuning seeds (every
+hyper-parameter and interface choice was made on them), 10-19 the held-out ones that report.
+Progress goes to stderr; ``--summary`` writes everything as JSON, ``--plots`` Fig. 7 per seed with
+the baselines drawn in.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import statistics
 import sys
 import time
-from dataclasses import dataclass
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-INPUT_SCALE = np.array([5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 0.5, 0.5, 0.5])
-STEP_LIMIT = np.array([0.5, 0.5, 1.0, 0.5, 0.5])  # mm, mm, mm, deg, deg per step at |output| = 1
+from hil.experiments.peg_controllers import CONTROLLERS, DEFAULT_VARIANT, VARIANTS, Variant, make_controller
+
 SMOOTH = 25  # Fig. 7: "a moving-average window of 25 consecutive values"
-
-
-LEARNING_RATE = 0.05
-"""Learning rate of the hidden layers, the SRV outputs and the r_hat weights (the paper gives none).
-
-Measured over trials 400-800 (mean final evaluation / success; var/peg/log.md has every run):
-
-* ``paper`` variant at 0.05: seed 0 -> 0.746 / 22.5 %, seed 1 -> 0.812 / 99.8 %, seed 2 ->
-  0.760 / 57.5 % (the evaluation is capped by lateral commands drifting to the 10 mm clamp); seed 0
-  at 0.01 -> 2.5 %, 0.005 -> 8 %; 0.02 with sigma scale 0.5 -> 0.816 / 98.5 % (seeds 1-3: 8, 23, 2 %).
-* ``nominal-path`` variant at 0.05 (nominal path in the sensed frame): seeds 0-7 -> 0.962 / 100 %,
-  0.963 / 100 %, 0.964 / 100 %, 0.900 / 74.5 %, 0.952 / 94.5 %, 0.966 / 100 %, 0.965 / 100 %,
-  0.837 / 59 %; insertion time (first 100 successful -> last 100 trials) 33.7 -> 25.3,
-  30.8 -> 24.6, 31.8 -> 25.4, 32.6 -> 24.7, 36.7 -> 44.1, 28.5 -> 24.7, 33.3 -> 24.2,
-  31.4 -> 99.8 steps: the acceptance holds on seeds 0, 1, 2, 5 and 6, not on 3, 4 and 7 (the z
-  mean turns upward after force-penalised surface contacts and the peg retreats). (A first
-  version put the nominal path on the *true* hole axis, which removes the positional uncertainty
-  and succeeded from trial 1; seeds 0-7 then gave 6 of 8.) Lower rates were worse in the earlier
-  +-3 deg-tilt form of it: 0.035 -> 2.2, 100, 10.7 % on seeds 0-2; 0.02 (nominal descent
-  0.5 mm/step) -> 1.3 %.
-"""
-SIGMA_SCALE = 1.0
-"""Exploration sigma = SIGMA_SCALE * s(r_hat); 1.0 is the paper's SRV unit (``paper`` variant)."""
-
-
-@dataclass(frozen=True)
-class Variant:
-    """Learner settings and action interface of one experiment variant (see the module docstring).
-
-    Attributes:
-        learning_rate: alpha_hidden = alpha_output = beta.
-        sigma_scale, sigma_min: sigma = max(sigma_min, sigma_scale s(r_hat)), in output units.
-        mean_bound: SRV means bounded to +-mean_bound by tanh; None = linear (eq. 1).
-        absolute: per output (x, y, z, theta1, theta2), True = absolute deviation from the nominal
-            path (hole axis, zero tilt), False = step relative to the current commanded frame.
-        scale: per output, mm or deg per unit output (absolute: deviation; relative: step).
-        z_nominal_mm: nominal descent per step added to the relative z command (mm).
-    """
-
-    learning_rate: float
-    sigma_scale: float
-    sigma_min: float
-    mean_bound: float | None
-    absolute: tuple[bool, bool, bool, bool, bool]
-    scale: tuple[float, float, float, float, float]
-    z_nominal_mm: float
-
-
-VARIANTS: dict[str, Variant] = {
-    "paper": Variant(
-        learning_rate=LEARNING_RATE,
-        sigma_scale=SIGMA_SCALE,
-        sigma_min=0.0,
-        mean_bound=None,
-        absolute=(False, False, False, False, False),
-        scale=(0.5, 0.5, 1.0, 0.5, 0.5),  # = STEP_LIMIT
-        z_nominal_mm=0.0,
-    ),
-    "nominal-path": Variant(
-        learning_rate=0.05,
-        sigma_scale=0.35,
-        sigma_min=0.1,
-        mean_bound=1.0,
-        absolute=(True, True, False, True, True),
-        scale=(1.0, 1.0, 1.0, 1.0, 1.0),
-        z_nominal_mm=0.25,
-    ),
-}
-DEFAULT_VARIANT = "nominal-path"
-"""Best measured (module docstring, var/peg/log.md); ``--variant paper`` is the faithful network."""
-
-
-def command_from_output(
-    variant: Variant, output: np.ndarray, current: np.ndarray, bias_mm: np.ndarray | None = None
-) -> np.ndarray:
-    """The 5-DOF position command (mm, deg) for the network's clipped outputs.
-
-    Args:
-        variant: the action interface.
-        output: the emitted SRV outputs, shape (5,), in [-1, 1].
-        current: the current commanded frame (x, y, z mm, theta1, theta2 deg).
-        bias_mm: the trial's lateral offset between where the robot senses itself and where it is
-            (:attr:`PegWorld.bias_mm`, sensed = commanded + bias). The nominal path is the hole axis
-            *as the robot knows it*, i.e. in its sensed frame: an absolute lateral deviation d puts
-            the peg at d - bias, so the nominal path itself misses the hole by the positional
-            uncertainty, as on the paper's robot. None: no offset (tests of the mapping only).
-
-    Returns:
-        absolute outputs: output * scale (deviation from the nominal axis, minus the bias in x, y);
-        relative outputs: current + output * scale, z also minus the nominal descent. The world
-        clamps the result.
-    """
-    scale = np.asarray(variant.scale, dtype=float)
-    nominal_step = np.array([0.0, 0.0, -variant.z_nominal_mm, 0.0, 0.0])
-    relative = np.asarray(current, dtype=float) + nominal_step + output * scale
-    absolute = output * scale
-    if bias_mm is not None:
-        absolute = absolute - np.array([bias_mm[0], bias_mm[1], 0.0, 0.0, 0.0])
-    return np.where(np.asarray(variant.absolute), absolute, relative)
+WINDOW_START = 400  # Fig. 7: "levels off close to 1 after about 400 trials"
+TARGET_EVALUATION = 0.95
+TARGET_SUCCESS = 0.95
+BASELINE_SUCCESS_MAX = 0.2  # a baseline that succeeds more often means the world is too easy
+PROGRESS_EVERY = 100  # trials between progress lines
 
 
 def run_trials(
     seed: int,
     trials: int,
-    progress: bool = True,
+    controller: str = "learner",
     *,
     variant: Variant | str = DEFAULT_VARIANT,
+    progress: bool = True,
+    first_trial: int = 0,
 ) -> dict[str, list[float]]:
-    """Run ``trials`` learning trials; returns per-trial final evaluation, success (0/1) and steps.
+    """Run trials ``first_trial`` .. ``trials - 1`` of one controller on seed ``seed``'s trials.
+
+    ``first_trial`` > 0 draws the earlier trials from the seed's trial stream without running
+    them (for controllers that do not learn, whose earlier trials change nothing).
+
+    Returns:
+        per-trial lists: ``final_evaluation``, ``success`` (0/1), ``steps``, ``peak_force_n`` (largest
+        sensed |Fx|, |Fy| or |Fz|), ``max_penetration_mm`` (paper mm), ``max_position_uncertainty_mm``
+        (largest lateral distance between the sensed and the true tip), ``lateral_offset_mm`` and
+        ``depth_mm`` of the true tip at the end.
 
     Raises:
-        KeyError: for an unknown variant name.
+        KeyError: for an unknown controller or variant name.
     """
     from hil.tasks.peg import PegTask
-    from learners.srv_backprop import SRVBackpropNetwork
-    from sim_backends.bullet.peg import N_COMMAND, N_SENSED, PegWorld
+    from sim_backends.bullet.peg import PegWorld
 
     v = VARIANTS[variant] if isinstance(variant, str) else variant
-    rng = np.random.default_rng(seed)
-    net = SRVBackpropNetwork(
-        N_SENSED,
-        rng,
-        hidden=(30, 30),
-        n_outputs=N_COMMAND,
-        action_low=-1.0,
-        action_high=1.0,
-        alpha_hidden=v.learning_rate,
-        alpha_output=v.learning_rate,
-        beta=v.learning_rate,
-        sigma_scale=v.sigma_scale,
-        sigma_min=v.sigma_min,
-        mean_bound=v.mean_bound,
-    )
+    ctl = make_controller(controller, v, seed)
     task = PegTask()
-    out: dict[str, list[float]] = {"final_evaluation": [], "success": [], "steps": []}
+    keys = ("final_evaluation", "success", "steps", "peak_force_n", "max_penetration_mm")
+    extra = ("max_position_uncertainty_mm", "lateral_offset_mm", "depth_mm")
+    out: dict[str, list[float]] = {k: [] for k in (*keys, *extra)}
     t0 = time.monotonic()
-    with PegWorld(seed=seed + 1) as world:
-        for trial in range(trials):
+    with PegWorld(seed=seed) as world:
+        for _ in range(first_trial):
+            world.draw_trial()
+        for trial in range(first_trial, trials):
             sensed = world.reset()
             task.reset()
-            x = sensed / INPUT_SCALE
+            ctl.start(sensed)
+            peak = uncertainty = 0.0
             while True:
-                action = net.act(x)
-                sensed = world.step(command_from_output(v, action, world.command, world.bias_mm))
-                ev = task.evaluate(sensed, world.depth_mm())
-                x = sensed / INPUT_SCALE
-                net.learn(ev.reinforcement, x, ev.success)
+                sensed = world.step(ctl.act(sensed))
+                ev = task.evaluate(sensed, world.inserted())
+                ctl.learn(ev.reinforcement, sensed, ev.done)
+                peak = max(peak, float(np.max(np.abs(sensed[5:8]))))
+                uncertainty = max(uncertainty, world.position_uncertainty_mm())
                 if ev.done:
                     break
-            net.end_episode()
-            out["final_evaluation"].append(ev.reinforcement)
-            out["success"].append(float(ev.success))
-            out["steps"].append(float(ev.steps))
-            if progress and (trial + 1) % 25 == 0:
-                ev25, ok25 = np.mean(out["final_evaluation"][-25:]), np.mean(out["success"][-25:])
+            for key, value in zip(
+                keys,
+                (ev.reinforcement, float(ev.success), float(ev.steps), peak, world.max_penetration_mm),
+                strict=True,
+            ):
+                out[key].append(value)
+            out["max_position_uncertainty_mm"].append(uncertainty)
+            out["lateral_offset_mm"].append(world.lateral_offset_mm())
+            out["depth_mm"].append(world.depth_mm())
+            if progress and (trial + 1) % PROGRESS_EVERY == 0:
+                recent = slice(-PROGRESS_EVERY, None)
+                stats = ", ".join(f"{k} {val:.2f}" for k, val in ctl.stats().items() if k != "updates")
                 print(
-                    f"peg-learning: trial {trial + 1}/{trials}, last 25: evaluation {ev25:.3f}, "
-                    f"success {ok25:.2f}, steps {np.mean(out['steps'][-25:]):.1f} "
+                    f"peg-learning: seed {seed} {ctl.name}: trial {trial + 1}/{trials}, last "
+                    f"{PROGRESS_EVERY}: evaluation {np.mean(out['final_evaluation'][recent]):.3f}, "
+                    f"success {np.mean(out['success'][recent]):.2f}, steps "
+                    f"{np.mean(out['steps'][recent]):.1f}{', ' + stats if stats else ''} "
                     f"({time.monotonic() - t0:.0f} s)",
                     file=sys.stderr,
+                    flush=True,
                 )
     return out
 
 
-def summarize(results: dict[str, list[float]], seed: int, wall_s: float) -> dict[str, Any]:
-    """Summary: means over trials 400-800 (1-based 401..800, or the last half if fewer), insertion times.
+def window_start(trials: int) -> int:
+    """First trial (0-based) of the reported window: 400, or half of a shorter run."""
+    return WINDOW_START if trials > WINDOW_START else trials // 2
 
-    ``met`` is issue 7's acceptance: mean final evaluation >= 0.95 and success >= 95 % over the
-    window, and the mean insertion time (steps, 100 for a failed trial) of the last 100 trials below
-    that of the first 100 successful ones (Fig. 7b: insertion time keeps falling).
+
+def summarize(results: dict[str, list[float]], learns: bool, first_trial: int = 0) -> dict[str, Any]:
+    """One controller's numbers on one seed: window means, insertion times, forces, penetration.
+
+    ``results`` holds trials ``first_trial`` onwards. ``met`` (learners only): mean final
+    evaluation >= 0.95 and success >= 95 % over the window, and insertion faster at the end than at
+    the start: the mean insertion time (steps, 100 for a failed trial) of the last 100 trials below
+    that of the first 100 successful ones (Fig. 7b).
     """
     ev = np.asarray(results["final_evaluation"])
     ok = np.asarray(results["success"]) > 0.5
     steps = np.asarray(results["steps"])
+    total = first_trial + ev.size
+    lo_trial = window_start(total)
+    lo = max(0, lo_trial - first_trial)
     n = ev.size
-    lo = 400 if n > 400 else n // 2
     successful = steps[ok]
     first = float(np.mean(successful[:100])) if successful.size else None
     last = float(np.mean(steps[-100:])) if n else None
     faster = bool(first is not None and last is not None and last < first)
-    window_ok = bool(n > lo and np.mean(ev[lo:]) >= 0.95 and np.mean(ok[lo:]) >= 0.95)
-    return {
-        "seed": seed,
-        "trials": n,
-        "wall_time_s": wall_s,
-        "window": [lo, n],
-        "mean_final_evaluation_window": float(np.mean(ev[lo:])) if n > lo else float("nan"),
-        "success_rate_window": float(np.mean(ok[lo:])) if n > lo else float("nan"),
+    window_ev = float(np.mean(ev[lo:])) if n > lo else float("nan")
+    window_ok = float(np.mean(ok[lo:])) if n > lo else float("nan")
+    out: dict[str, Any] = {
+        "trials": total,
+        "first_trial": first_trial,
+        "window": [lo_trial, total],
+        "mean_final_evaluation_window": window_ev,
+        "success_rate_window": window_ok,
         "success_rate_all": float(np.mean(ok)) if n else float("nan"),
         "mean_insertion_steps_first_100_successful": first,
         "mean_insertion_steps_last_100_trials": last,
         "insertion_time_improved": faster,
-        "target": {"mean_final_evaluation": 0.95, "success_rate": 0.95, "insertion_time_improved": True},
-        "met": window_ok and faster,
-        "per_trial": results,
+        "median_peak_force_n_window": float(np.median(results["peak_force_n"][lo:])) if n > lo else None,
+        "max_penetration_mm": float(np.max(results["max_penetration_mm"])) if n else None,
+        "median_max_position_uncertainty_mm": float(np.median(results["max_position_uncertainty_mm"]))
+        if n
+        else None,
     }
+    if learns:
+        out["met"] = bool(window_ev >= TARGET_EVALUATION and window_ok >= TARGET_SUCCESS and faster)
+    return out
+
+
+def _job(
+    seed: int, trials: int, controller: str, variant: Variant, progress: bool, window_only: bool
+) -> dict[str, Any]:
+    t0 = time.monotonic()
+    learns = controller == "learner"
+    first = window_start(trials) if window_only and not learns else 0
+    results = run_trials(seed, trials, controller, variant=variant, progress=progress, first_trial=first)
+    summary = summarize(results, learns=learns, first_trial=first)
+    summary["wall_time_s"] = time.monotonic() - t0
+    summary["per_trial"] = results
+    return summary
+
+
+def run_experiment(
+    seeds: list[int],
+    trials: int,
+    controllers: list[str],
+    variant: Variant,
+    jobs: int = 2,
+    progress: bool = True,
+    baselines_window_only: bool = False,
+) -> dict[str, Any]:
+    """Every (seed, controller) pair, ``jobs`` processes at a time; returns the summary dict.
+
+    ``baselines_window_only``: controllers that do not learn run only the window's trials (the
+    same trials as the learner's window; the earlier ones are drawn, not run).
+
+    Raises:
+        KeyError: for an unknown controller name (before anything runs).
+    """
+    for name in controllers:
+        if name not in CONTROLLERS:
+            raise KeyError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
+    per_seed: dict[int, dict[str, Any]] = {s: {} for s in seeds}
+    pairs = [(s, c) for s in seeds for c in controllers]
+    if jobs <= 1:
+        for s, c in pairs:
+            per_seed[s][c] = _job(s, trials, c, variant, progress, baselines_window_only)
+    else:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            futures = {
+                pool.submit(_job, s, trials, c, variant, progress, baselines_window_only): (s, c)
+                for s, c in pairs
+            }
+            for fut in as_completed(futures):
+                s, c = futures[fut]
+                per_seed[s][c] = fut.result()
+    return {
+        "seeds": seeds,
+        "trials": trials,
+        "controllers": controllers,
+        "per_seed": {str(s): {c: per_seed[s][c] for c in controllers} for s in seeds},
+        "aggregate": aggregate(per_seed, controllers),
+    }
+
+
+def aggregate(per_seed: dict[int, dict[str, Any]], controllers: list[str]) -> dict[str, Any]:
+    """Across seeds, per controller: window means per seed, their medians, seeds met, baseline check."""
+    out: dict[str, Any] = {}
+    for c in controllers:
+        rows = [per_seed[s][c] for s in sorted(per_seed)]
+        ev = [r["mean_final_evaluation_window"] for r in rows]
+        ok = [r["success_rate_window"] for r in rows]
+        entry: dict[str, Any] = {
+            "evaluation_window": ev,
+            "success_window": ok,
+            "median_evaluation_window": statistics.median(ev),
+            "median_success_window": statistics.median(ok),
+            "max_penetration_mm": max(r["max_penetration_mm"] for r in rows),
+        }
+        if c == "learner":
+            entry["seeds_met"] = [s for s in sorted(per_seed) if per_seed[s][c]["met"]]
+        else:
+            entry["success_all_trials"] = float(np.mean([r["success_rate_all"] for r in rows]))
+            entry["first_trial"] = rows[0]["first_trial"]
+            entry["too_easy"] = entry["success_all_trials"] > BASELINE_SUCCESS_MAX
+        out[c] = entry
+    return out
 
 
 def _smooth(values: np.ndarray) -> np.ndarray:
@@ -254,40 +249,96 @@ def _smooth(values: np.ndarray) -> np.ndarray:
     return (c[idx] - c[lo]) / (idx - lo)
 
 
-def plot(results: dict[str, list[float]], path: Path) -> None:
-    """Fig. 7: (a) smoothed final evaluation, (b) smoothed insertion time, per trial."""
+def plot(per_controller: dict[str, dict[str, Any]], path: Path, title: str) -> None:
+    """Fig. 7 for one seed: (a) smoothed final evaluation, (b) smoothed insertion time, every controller."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ev = np.asarray(results["final_evaluation"])
-    steps = np.asarray(results["steps"])
-    trial = np.arange(1, ev.size + 1)
     fig, (a, b) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
-    a.plot(trial, _smooth(ev))
+    for name, summary in per_controller.items():
+        ev = np.asarray(summary["per_trial"]["final_evaluation"])
+        steps = np.asarray(summary["per_trial"]["steps"])
+        trial = summary.get("first_trial", 0) + np.arange(1, ev.size + 1)
+        style = "-" if name == "learner" else "--"
+        a.plot(trial, _smooth(ev), style, label=name)
+        b.plot(trial, _smooth(steps), style, label=name)
     a.set_ylabel("final evaluation (25-trial mean)")
     a.set_ylim(0, 1.05)
-    b.plot(trial, _smooth(steps))
+    a.legend(loc="lower right", fontsize="small")
     b.set_ylabel("insertion time, steps (25-trial mean)")
+    b.set_ylim(0, 105)
     b.set_xlabel("trial")
-    fig.suptitle("peg-in-hole learning (seed 000 Fig. 7), pybullet")
+    fig.suptitle(title)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
+def plot_seeds(summaries: list[dict[str, Any]], path: Path) -> None:
+    """Fig. 7 over seeds: per run and controller, the mean across its seeds of the 25-trial averages
+    of the final evaluation, the success rate and the insertion time.
+
+    A learner is labelled with its variant; baselines that every run shares (same seeds, same
+    trials) are drawn once. Baselines run only over the window start there.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, m, b) = plt.subplots(3, 1, figsize=(7.5, 8.5), sharex=True)
+    drawn: set[tuple[str, tuple[int, ...]]] = set()
+    for summary in summaries:
+        seeds = tuple(summary["seeds"])
+        variant = summary.get("variant", {}).get("name", "?")
+        for c in summary["controllers"]:
+            label = f"{c} ({variant})" if c in ("learner", "untrained") else c
+            if (label, seeds) in drawn:
+                continue
+            drawn.add((label, seeds))
+            rows = [summary["per_seed"][str(s)][c] for s in seeds]
+            ev = np.mean([_smooth(np.asarray(r["per_trial"]["final_evaluation"])) for r in rows], axis=0)
+            steps = np.mean([_smooth(np.asarray(r["per_trial"]["steps"])) for r in rows], axis=0)
+            ok = np.mean([_smooth(np.asarray(r["per_trial"]["success"])) for r in rows], axis=0)
+            trial = rows[0]["first_trial"] + np.arange(1, ev.size + 1)
+            style = "-" if c == "learner" else "--"
+            a.plot(trial, ev, style, label=label)
+            m.plot(trial, ok, style, label=label)
+            b.plot(trial, steps, style, label=label)
+    a.set_ylabel("final evaluation")
+    a.set_ylim(0.5, 1.02)
+    a.legend(loc="lower right", fontsize="small")
+    m.set_ylabel("success rate")
+    m.set_ylim(0, 1.02)
+    b.set_ylabel("insertion time, steps")
+    b.set_ylim(0, 105)
+    b.set_xlabel("trial")
+    seeds_text = ", ".join(f"{s['seeds'][0]}-{s['seeds'][-1]}" for s in summaries[:1])
+    fig.suptitle(f"peg-in-hole, seed 000 Fig. 7: 25-trial means, averaged over seeds {seeds_text}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The experiment's options, for the CLI's ``experiment peg-learning`` sub-parser."""
-    parser.add_argument("--seed", type=int, default=0, help="seed of the network, starts and noise")
-    parser.add_argument("--trials", type=int, default=800, help="number of trials (paper: 800)")
-    parser.add_argument("--summary", type=Path, metavar="PATH", help="write the summary JSON here")
-    parser.add_argument("--plots", type=Path, metavar="DIR", help="write peg_learning.png here")
+    parser.add_argument("--seeds", type=int, default=1, help="number of seeds (default 1)")
+    parser.add_argument(
+        "--first-seed", "--seed", dest="first_seed", type=int, default=0, help="first seed (default 0)"
+    )
+    parser.add_argument("--trials", type=int, default=800, help="trials per seed and controller (paper: 800)")
+    parser.add_argument(
+        "--controllers",
+        default=",".join(CONTROLLERS),
+        help=f"comma-separated, from {', '.join(CONTROLLERS)} (default all)",
+    )
     parser.add_argument(
         "--variant",
         choices=sorted(VARIANTS),
         default=DEFAULT_VARIANT,
-        help=f"learner/action interface (default {DEFAULT_VARIANT}; 'paper' = the faithful network)",
+        help=f"the learner's interface (default {DEFAULT_VARIANT}: the paper's network and outputs)",
     )
     parser.add_argument(
         "--learning-rate", type=float, default=None, help="all three rates (default: the variant's)"
@@ -296,37 +347,98 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--sigma-scale",
         type=float,
         default=None,
-        help="exploration scale (default: the variant's; 1 = the paper's SRV unit)",
+        help="search width scale (default: the variant's; 1 = paper)",
     )
+    parser.add_argument(
+        "--baselines-window-only",
+        action="store_true",
+        help="controllers that do not learn run only the window's trials (400-800), the same trials",
+    )
+    parser.add_argument("--jobs", type=int, default=2, help="processes (default 2)")
+    parser.add_argument("--summary", type=Path, metavar="PATH", help="write the summary JSON here")
+    parser.add_argument("--plots", type=Path, metavar="DIR", help="write peg_learning_seed<N>.png here")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    parser.add_argument(
+        "--replot",
+        type=Path,
+        nargs="+",
+        metavar="SUMMARY",
+        help="run nothing: draw peg_learning_seeds.png into --plots from these summaries' per-trial data",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the experiment from parsed arguments; returns the process exit code (0)."""
+    """Run the experiment from parsed arguments; returns the process exit code (0, or 2 for bad options)."""
     from hil.cli import write_json_atomic
 
+    if args.replot:
+        import json
+
+        if args.plots is None:
+            print("peg-learning: --replot needs --plots DIR", file=sys.stderr)
+            return 2
+        try:
+            summaries = [json.loads(p.read_text()) for p in args.replot]
+            plot_seeds(summaries, args.plots / "peg_learning_seeds.png")
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            print(f"peg-learning: --replot: {exc}", file=sys.stderr)
+            return 2
+        return 0
+    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    bad = [c for c in controllers if c not in CONTROLLERS]
+    if bad or not controllers:
+        print(
+            f"peg-learning: --controllers: unknown {bad}; choose from {', '.join(CONTROLLERS)}",
+            file=sys.stderr,
+        )
+        return 2
+    if args.trials < 1 or args.seeds < 1 or args.jobs < 1:
+        print("peg-learning: --trials, --seeds and --jobs must be >= 1", file=sys.stderr)
+        return 2
     variant = VARIANTS[args.variant]
     if args.learning_rate is not None:
         variant = dataclasses.replace(variant, learning_rate=args.learning_rate)
     if args.sigma_scale is not None:
         variant = dataclasses.replace(variant, sigma_scale=args.sigma_scale)
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     t0 = time.monotonic()
-    results = run_trials(args.seed, args.trials, progress=not args.quiet, variant=variant)
-    summary = summarize(results, args.seed, time.monotonic() - t0)
+    summary = run_experiment(
+        seeds,
+        args.trials,
+        controllers,
+        variant,
+        jobs=args.jobs,
+        progress=not args.quiet,
+        baselines_window_only=args.baselines_window_only,
+    )
+    summary["wall_time_s"] = time.monotonic() - t0
     summary["variant"] = {"name": args.variant, **dataclasses.asdict(variant)}
+    from sim_backends.bullet.peg import PegWorldConfig
+
+    summary["world"] = dataclasses.asdict(PegWorldConfig())
     if args.summary is not None:
         write_json_atomic(args.summary, summary)
     if args.plots is not None:
-        plot(results, args.plots / "peg_learning.png")
-    print(
-        f"peg-learning: {summary['trials']} trials in {summary['wall_time_s']:.0f} s; trials "
-        f"{summary['window'][0]}-{summary['window'][1]}: "
-        f"evaluation {summary['mean_final_evaluation_window']:.3f}, "
-        f"success {summary['success_rate_window']:.3f}; insertion steps "
-        f"{summary['mean_insertion_steps_first_100_successful']} (first 100 successful) -> "
-        f"{summary['mean_insertion_steps_last_100_trials']} (last 100); target met: {summary['met']}",
-        file=sys.stderr,
-    )
+        for s in seeds:
+            plot(
+                summary["per_seed"][str(s)],
+                args.plots / f"peg_learning_seed{s}.png",
+                f"peg-in-hole (seed 000 Fig. 7), pybullet, seed {s}, learner {args.variant}",
+            )
+    for c in controllers:
+        agg = summary["aggregate"][c]
+        line = (
+            f"peg-learning: {c}: trials {window_start(args.trials)}-{args.trials}, "
+            f"median over {len(seeds)} seeds: evaluation {agg['median_evaluation_window']:.3f}, "
+            f"success {agg['median_success_window']:.3f}; max penetration {agg['max_penetration_mm']:.4f} mm"
+        )
+        if c == "learner":
+            line += f"; seeds met {agg['seeds_met']}"
+        else:
+            line += f"; success over all trials {agg['success_all_trials']:.3f}" + (
+                " (TOO EASY: > 20 %)" if agg["too_easy"] else ""
+            )
+        print(line, file=sys.stderr)
     return 0
 
 

@@ -11,7 +11,9 @@ where F_max denotes the largest magnitude force component." The position error i
 the sensed position of the peg and the nominal location of the hole", i.e. the sensed position minus
 the desired position "with the peg inserted in the hole". A trial "starts with the peg at a random
 position and orientation with respect to the hole and ends either when the peg is successfully
-inserted in the hole, or when 100 time steps have elapsed"; success is "inserted to a depth of 25 mm".
+inserted in the hole, or when 100 time steps have elapsed"; success is "inserted to a depth of 25 mm"
+into the hole, i.e. the true tip 25 mm below the surface *inside the bore* (a simulated peg that went
+through a wall is not inserted).
 
 Choices the paper leaves open (documented):
 
@@ -39,6 +41,28 @@ POSITION_GAIN_PER_MM = 0.01  # 1 - 0.01 ||position error||
 FORCE_GAIN_PER_KGF = 0.1  # - 0.1 F_max
 G_N_PER_KGF = 9.80665
 TARGET_MM = (0.0, 0.0, -SUCCESS_DEPTH_MM)  # desired sensed tip position: fully inserted
+
+COMMAND_CENTER = np.array([0.0, 0.0, -12.0, 0.0, 0.0])
+"""The position command (x, y, z mm, theta1, theta2 deg; robot frame) of a normalised action of 0."""
+COMMAND_SCALE = np.array([4.0, 4.0, 18.0, 5.0, 5.0])
+"""Command change per unit of normalised action: [-1, 1] spans x, y +-4 mm (the start disk plus
+the backlash offset, with margin), z from 30 mm deep to 6 mm above the surface, tilts +-5 deg.
+Fixed from the task's geometry before any learning run; the paper gives no units for its outputs."""
+
+
+def command_from_action(action: Sequence[float] | np.ndarray) -> np.ndarray:
+    """The absolute position command (mm, deg; robot frame) of a normalised action in [-1, 1]^5.
+
+    Seed 000: "The network's five outputs form the position command (x, y, z, theta1, theta2)"; an
+    action outside [-1, 1] is clipped first.
+
+    Raises:
+        ValueError: unless the action has five components.
+    """
+    a = np.asarray(action, dtype=float).ravel()
+    if a.size != 5:
+        raise ValueError(f"a peg action has 5 components, got {a.size}")
+    return COMMAND_CENTER + COMMAND_SCALE * np.clip(a, -1.0, 1.0)
 
 
 def evaluation(
@@ -71,9 +95,14 @@ def evaluation(
     return float(min(1.0, max(0.0, r)))
 
 
-def succeeded(depth_mm: float) -> bool:
-    """True when the peg's true tip is at least 25 mm below the hole's surface."""
-    return depth_mm >= SUCCESS_DEPTH_MM - 1e-9
+def succeeded(depth_mm: float, in_bore: bool) -> bool:
+    """The paper's success: the true tip at least 25 mm below the surface, with the peg in the bore.
+
+    Args:
+        depth_mm: the peg tip's true depth below the hole's surface (mm).
+        in_bore: the tip lies laterally within the bore (a peg that went through a wall does not).
+    """
+    return bool(in_bore) and depth_mm >= SUCCESS_DEPTH_MM - 1e-9
 
 
 @dataclass(frozen=True, slots=True)
@@ -100,14 +129,14 @@ class PegTask:
         """Start a new trial."""
         self.steps = 0
 
-    def evaluate(self, sensed: np.ndarray, true_depth_mm: float) -> PegEvaluation:
+    def evaluate(self, sensed: np.ndarray, inserted: bool) -> PegEvaluation:
         """Evaluate the state after one step.
 
         Args:
             sensed: the 11 sensed inputs (X, Y, Z mm; theta1, theta2 deg; Fx, Fy, Fz N; Mx, My, Mz N m).
-            true_depth_mm: the peg tip's true depth below the surface (mm), for success only: the
-                evaluation itself sees only sensed values, as in the paper.
+            inserted: the world's truth (:func:`succeeded` of the true tip), which ends the trial;
+                the evaluation itself sees only sensed values, as in the paper.
         """
         self.steps += 1
         r = evaluation(sensed[0:3], sensed[5:8])
-        return PegEvaluation(r, succeeded(true_depth_mm), self.steps)
+        return PegEvaluation(r, bool(inserted), self.steps)

@@ -1,33 +1,31 @@
-"""The pybullet peg-in-hole world, its task, the gymnasium env and a short learning run."""
+"""The pybullet peg-in-hole world: contact that stops the peg, success inside the bore, trials that
+only a controller with feedback can win, and the task and gymnasium env over it."""
 
 from __future__ import annotations
-
-import argparse
-import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 pytest.importorskip("pybullet")
 
-from hil.tasks.peg import TARGET_MM, evaluation
-from sim_backends.bullet.peg import CLEARANCE_MM, PegWorld
+from hil.tasks.peg import TARGET_MM, command_from_action, evaluation, succeeded
+from sim_backends.bullet.peg import CLEARANCE_MM, PegWorld, PegWorldConfig
+
+PENETRATION_BOUND_MM = 0.1 * CLEARANCE_MM  # at most 10 % of the clearance, at the paper's scale
 
 
-def _push_down(world: PegWorld, start: list[float], steps: int = 40) -> tuple[np.ndarray, float]:
-    """Command straight down 1 mm/step from ``start``; returns the last sensed and max uncertainty."""
-    world.reset(np.array(start, dtype=float), bias_mm=np.zeros(2))
+def _push(world: PegWorld, start: list[float], steps: int = 40, tilt_to_zero: bool = False) -> np.ndarray:
+    """Command ``start`` pushed down to the workspace floor (tilts straightened if asked), no bias."""
+    sensed = world.reset(np.array(start, dtype=float), bias_mm=np.zeros(2))
     cmd = np.array(start, dtype=float)
-    worst = 0.0
-    sensed = world.sense()
+    cmd[2] = -30.0
+    if tilt_to_zero:
+        cmd[3:] = 0.0
     for _ in range(steps):
-        cmd[2] = max(cmd[2] - 1.0, -27.0)
         sensed = world.step(cmd)
-        worst = max(worst, world.position_uncertainty_mm())
         if world.inserted():
             break
-    return sensed, worst
+    return sensed
 
 
 def test_world_builds_and_disconnects() -> None:
@@ -41,24 +39,127 @@ def test_world_builds_and_disconnects() -> None:
     assert not p.isConnected(physicsClientId=world.client)
 
 
-def test_aligned_insertion_succeeds() -> None:
+def test_aligned_peg_slides_in_freely() -> None:
     with PegWorld(seed=1) as world:
-        sensed, _ = _push_down(world, [0.0, 0.0, 2.0, 0.0, 0.0])
+        sensed = _push(world, [0.0, 0.0, 2.0, 0.0, 0.0])
         assert world.inserted()
-        assert np.max(np.abs(sensed[5:8])) < 2.0  # free sliding: small forces
+        assert world.lateral_offset_mm() <= CLEARANCE_MM * 1.1
+        assert np.max(np.abs(sensed[5:8])) < 1.0  # free sliding: small forces
+        assert world.max_penetration_mm < PENETRATION_BOUND_MM
 
 
-def test_misaligned_insertion_jams_with_forces() -> None:
+def test_offset_peg_lands_on_the_surface_and_the_arm_stalls() -> None:
+    """0.5 mm off the axis (3 x the clearance) with no chamfer: the peg stays on the surface, the
+    arm pushes with its force limit and its encoders report where it stalled, not the command."""
     with PegWorld(seed=2) as world:
-        # 2.5 mm off: the compliant peg is deflected into the bore; the encoders do not see it.
-        _, worst = _push_down(world, [2.5, 0.0, 2.0, 0.0, 0.0])
-        assert worst > 10 * CLEARANCE_MM  # sensed vs true: at least 10x the clearance in contact
-        # 4 mm off: the tip rests fully on the flat surface and jams.
-        sensed, _ = _push_down(world, [4.0, 0.0, 2.0, 0.0, 0.0])
+        sensed = _push(world, [0.5, 0.0, 2.0, 0.0, 0.0])
         assert not world.inserted()
-        assert world.depth_mm() < 1.0
-        assert sensed[7] > 20.0  # Fz: the wrist presses the peg onto the surface
-        assert evaluation(sensed[0:3], sensed[5:8]) < 0.5
+        assert world.depth_mm() < 0.1
+        limit = world.config.arm_force_limit_n
+        assert sensed[7] == pytest.approx(limit, abs=0.5)  # Fz: the wrist presses the peg down
+        assert sensed[2] == pytest.approx(-limit / world.config.k_axial_n_per_mm, abs=0.1)
+        assert evaluation(sensed[0:3], sensed[5:8]) < 0.7  # 25 mm short, and the force penalty
+
+
+def test_tilted_peg_wedges_by_geometry_and_goes_in_once_straightened() -> None:
+    """A peg tilted 10 deg, its tip 0.3 mm off the axis: pushed down at that tilt the leading corner
+    enters and the peg wedges between the bore wall and the rim (two-point contact) a few mm deep;
+    the same start with the tilt straightened during the push is inserted. No script: the
+    difference is the contact geometry alone."""
+    start = [0.0, 0.3, 2.0, 10.0, 0.0]
+    with PegWorld(seed=3) as world:
+        sensed = _push(world, start)
+        assert not world.inserted()
+        assert 0.5 < world.depth_mm() < 10.0  # in, but only partly
+        assert sensed[7] > 0.9 * world.config.arm_force_limit_n  # pushed as hard as the arm can
+        _push(world, start, steps=60, tilt_to_zero=True)
+        assert world.inserted()
+
+
+def test_penetration_stays_within_a_tenth_of_the_clearance_under_hard_pushes() -> None:
+    """Trials of deliberate hard pushes (to the arm's force limit, lateral and tilt wiggles, the
+    peg landing anywhere from the bore to the flat surface): no contact ever interpenetrates by
+    more than 10 % of the 0.175 mm clearance. (The experiment reports the same bound over all its
+    trials.)"""
+    rng = np.random.default_rng(11)
+    worst = 0.0
+    with PegWorld(seed=4) as world:
+        for _ in range(16):
+            start = np.array([*rng.uniform(-2.0, 2.0, 2), 1.0, *rng.uniform(-10.0, 10.0, 2)])
+            world.reset(start, bias_mm=np.zeros(2))
+            for _ in range(25):
+                cmd = start.copy()
+                cmd[2] = -30.0
+                cmd[:2] += rng.normal(0.0, 1.0, 2)
+                cmd[3:] = np.clip(start[3:] + rng.normal(0.0, 3.0, 2), -10.0, 10.0)
+                world.step(cmd)
+                if world.depth_mm() >= 25.0:
+                    break
+            worst = max(worst, world.max_penetration_mm)
+    assert 0.0 < worst <= PENETRATION_BOUND_MM
+
+
+def test_a_peg_through_a_wall_is_not_a_success() -> None:
+    assert succeeded(25.0, in_bore=True)
+    assert not succeeded(25.0, in_bore=False)
+    assert not succeeded(24.9, in_bore=True)
+    with PegWorld(seed=5) as world:
+        world.reset(np.array([0.0, 0.0, 2.0, 0.0, 0.0]), bias_mm=np.zeros(2))
+        import pybullet as p
+
+        # Teleport the peg into the wall beside the bore, 26 mm deep: deep enough, but not in the bore.
+        p.resetBasePositionAndOrientation(
+            world.peg, [0.05, 0.0, -0.11], [0, 0, 0, 1], physicsClientId=world.client
+        )
+        assert world.depth_mm() > 25.0
+        assert not world.in_bore() and not world.inserted()
+
+
+def test_sensed_position_misses_the_true_peg_by_the_backlash() -> None:
+    """The encoders report the arm plus the trial's offset: in free space the sensed and true tip
+    differ by exactly the offset, which is 10x the clearance or more on typical trials."""
+    with PegWorld(seed=6) as world:
+        offsets = []
+        for _ in range(20):
+            world.reset()
+            offsets.append(world.position_uncertainty_mm())
+            np.testing.assert_allclose(
+                world.position_uncertainty_mm(), np.linalg.norm(world.bias_mm), atol=1e-6
+            )
+        assert max(offsets) <= world.config.backlash_mm + 1e-9
+        assert np.median(offsets) > 5 * CLEARANCE_MM
+
+
+def test_trials_are_the_same_whoever_runs_them() -> None:
+    """The trial stream (start pose, offset) is separate from the noise: the n-th trial of a seed
+    is the same whatever was commanded before it."""
+    a, b = PegWorld(seed=7), PegWorld(seed=7)
+    try:
+        starts_a, starts_b = [], []
+        for _ in range(3):
+            a.reset()
+            starts_a.append((a.command.copy(), a.bias_mm.copy()))
+            a.step(np.array([0.0, 0.0, -30.0, 0.0, 0.0]))
+        for _ in range(3):
+            b.reset()
+            starts_b.append((b.command.copy(), b.bias_mm.copy()))
+            for _ in range(3):
+                b.step(np.array([1.0, -1.0, 5.0, 3.0, -3.0]))
+        for (ca, ba), (cb, bb) in zip(starts_a, starts_b, strict=True):
+            np.testing.assert_array_equal(ca, cb)
+            np.testing.assert_array_equal(ba, bb)
+    finally:
+        a.close()
+        b.close()
+
+
+def test_arm_moves_at_its_servo_speed() -> None:
+    config = PegWorldConfig()
+    with PegWorld(config, seed=8) as world:
+        world.reset(np.array([0.0, 0.0, 10.0, 0.0, 0.0]), bias_mm=np.zeros(2))
+        sensed = world.step(np.array([5.0, 0.0, 10.0, 0.0, 0.0]))
+        per_step = config.arm_speed_mm_s * config.period_s
+        assert sensed[0] == pytest.approx(per_step, abs=0.05)
 
 
 def test_evaluation_range_and_equation() -> None:
@@ -72,6 +173,14 @@ def test_evaluation_range_and_equation() -> None:
     for _ in range(100):
         r = evaluation(rng.normal(0, 50, 3), rng.normal(0, 10, 3))
         assert 0.0 <= r <= 1.0
+
+
+def test_action_maps_to_absolute_position_commands() -> None:
+    np.testing.assert_allclose(command_from_action(np.zeros(5)), [0.0, 0.0, -12.0, 0.0, 0.0])
+    np.testing.assert_allclose(command_from_action([1, -1, 1, -1, 1]), [4.0, -4.0, 6.0, -5.0, 5.0])
+    np.testing.assert_allclose(command_from_action([3, 0, -3, 0, 0]), [4.0, 0.0, -30.0, 0.0, 0.0])
+    with pytest.raises(ValueError):
+        command_from_action([0, 0, 0])
 
 
 def test_gym_env_check_env() -> None:
@@ -98,72 +207,3 @@ def test_gym_env_check_env() -> None:
         assert terminated or truncated
     finally:
         env.close()
-
-
-def test_short_learning_run_writes_summary(tmp_path: Path) -> None:
-    from hil.experiments import peg_learning
-
-    parser = argparse.ArgumentParser()
-    peg_learning.add_arguments(parser)
-    args = parser.parse_args(
-        [
-            "--seed",
-            "0",
-            "--trials",
-            "6",
-            "--summary",
-            str(tmp_path / "s.json"),
-            "--plots",
-            str(tmp_path),
-            "--quiet",
-        ]
-    )
-    assert peg_learning.run(args) == 0
-    summary = json.loads((tmp_path / "s.json").read_text())
-    assert summary["trials"] == 6
-    assert len(summary["per_trial"]["steps"]) == 6
-    assert (tmp_path / "peg_learning.png").exists()
-
-
-def test_variant_command_mapping() -> None:
-    """paper: every output a relative step (zero holds still); nominal-path: x, y, tilts absolute
-    deviations from the hole axis, z a relative step on top of the nominal descent."""
-    from hil.experiments.peg_learning import STEP_LIMIT, VARIANTS, command_from_output
-
-    current = np.array([4.0, -3.0, 2.0, 5.0, -6.0])
-    zero, one = np.zeros(5), np.array([1.0, -1.0, -1.0, 0.5, -0.5])
-    paper, nominal = VARIANTS["paper"], VARIANTS["nominal-path"]
-    np.testing.assert_allclose(command_from_output(paper, zero, current), current)
-    np.testing.assert_allclose(command_from_output(paper, one, current), current + one * STEP_LIMIT)
-    np.testing.assert_allclose(command_from_output(nominal, zero, current), [0.0, 0.0, 1.75, 0.0, 0.0])
-    np.testing.assert_allclose(command_from_output(nominal, one, current), [1.0, -1.0, 0.75, 0.5, -0.5])
-    # The nominal path is the hole axis as sensed: it misses the true axis by the backlash offset.
-    bias = np.array([0.3, -0.2])
-    np.testing.assert_allclose(command_from_output(nominal, zero, current, bias), [-0.3, 0.2, 1.75, 0.0, 0.0])
-    np.testing.assert_allclose(command_from_output(paper, zero, current, bias), current)  # relative
-
-
-def test_summary_acceptance_needs_faster_insertions() -> None:
-    from hil.experiments.peg_learning import summarize
-
-    n = 800
-    good = {"final_evaluation": [0.97] * n, "success": [1.0] * n, "steps": [40.0] * 100 + [25.0] * 700}
-    assert summarize(good, 0, 1.0)["met"]
-    slow = {**good, "steps": [25.0] * 100 + [40.0] * 700}  # eval and success fine, but slower
-    s = summarize(slow, 0, 1.0)
-    assert not s["insertion_time_improved"] and not s["met"]
-    weak = {**good, "final_evaluation": [0.94] * n}
-    assert not summarize(weak, 0, 1.0)["met"]
-
-
-def test_nominal_path_keeps_successful_insertions_near_the_axis() -> None:
-    """The first 10 trials of seed 0: the nominal-path interface ends its insertions with the lateral
-    command within 1 mm of the axis (final evaluation >= 0.95 on average), whereas the paper's
-    relative commands have drifted sideways by then (mean < 0.9 on the same seed)."""
-    from hil.experiments.peg_learning import run_trials
-
-    nominal = run_trials(0, 10, progress=False, variant="nominal-path")
-    paper = run_trials(0, 10, progress=False, variant="paper")
-    assert sum(nominal["success"]) == 10
-    assert np.mean(nominal["final_evaluation"]) >= 0.95
-    assert np.mean(paper["final_evaluation"]) < 0.9
