@@ -35,7 +35,10 @@ CACLA (sections 2.3.7 and 4.1.2, eq. 4.2), one output per action dimension plus 
 
 with Gaussian exploration a_t = A(s_t) + sigma_explore N(0, 1) (per dimension), optionally clipped to
 an action range; the actor moves towards the clipped a_t, the action actually performed. The thesis
-names alpha the actor's and beta the critic's learning rate (section 4.1.2) - kept here.
+names alpha the actor's and beta the critic's learning rate (section 4.1.2) - kept here. It writes
+them alpha_t and beta_t, rates that may change with time, without a schedule; ``alpha_decay``
+offers one for the actor, the same geometric decay to a floor as the exploration's sigma (default:
+constant).
 """
 
 from __future__ import annotations
@@ -166,7 +169,9 @@ class CACLA(Learner):
             action dimension), as in the thesis' Fig. 4.2 (one network, "nodes for each policy
             and the value function"). Its weights are the learned arrays.
         rng: source of the Gaussian exploration noise.
-        alpha: actor learning rate (thesis' alpha_t).
+        alpha: actor learning rate (thesis' alpha_t), at the start.
+        alpha_decay: alpha is multiplied by this after every update (1 = constant).
+        alpha_min: floor of the decayed alpha.
         beta: critic learning rate (thesis' beta_t).
         gamma: discount of eq. (4.2), 0 <= gamma <= 1.
         sigma: standard deviation of the Gaussian exploration, action units (0 = greedy).
@@ -192,6 +197,8 @@ class CACLA(Learner):
         sigma: float = 0.1,
         sigma_decay: float = 1.0,
         sigma_min: float = 0.0,
+        alpha_decay: float = 1.0,
+        alpha_min: float = 0.0,
         action_low: float | Sequence[float] | None = None,
         action_high: float | Sequence[float] | None = None,
     ) -> None:
@@ -203,10 +210,15 @@ class CACLA(Learner):
             raise ValueError(
                 f"bad exploration sigma={sigma}, sigma_decay={sigma_decay}, sigma_min={sigma_min}"
             )
+        if alpha_min < 0.0 or not 0.0 < alpha_decay <= 1.0:
+            raise ValueError(f"bad actor rate schedule alpha_decay={alpha_decay}, alpha_min={alpha_min}")
         self.network = network
         self.n_actions = network.n_outputs - 1
         self.rng = rng
+        self.alpha0 = float(alpha)
         self.alpha = float(alpha)
+        self.alpha_decay = float(alpha_decay)
+        self.alpha_min = float(alpha_min)
         self.beta = float(beta)
         self.gamma = float(gamma)
         self.sigma0 = float(sigma)
@@ -266,6 +278,8 @@ class CACLA(Learner):
         self.updates += 1
         if self.sigma_decay < 1.0:
             self.sigma = max(self.sigma_min, self.sigma * self.sigma_decay)
+        if self.alpha_decay < 1.0:
+            self.alpha = max(self.alpha_min, self.alpha * self.alpha_decay)
         if failure:
             self.end_episode()
 
@@ -278,7 +292,9 @@ class CACLA(Learner):
     def hyperparameters(self) -> dict[str, Any]:
         return {
             **self.network.hyperparameters(),
-            "alpha": self.alpha,
+            "alpha": self.alpha0,
+            "alpha_decay": self.alpha_decay,
+            "alpha_min": self.alpha_min,
             "beta": self.beta,
             "gamma": self.gamma,
             "sigma": self.sigma0,
@@ -292,14 +308,21 @@ class CACLA(Learner):
         return {
             "delta": self._last_delta,
             "sigma": self.sigma,
+            "alpha": self.alpha,
             "updates": float(self.updates),
             "actor_updates": float(self.actor_updates),
         }
 
     def _extra_state(self) -> dict[str, Any]:
-        return {"updates": self.updates, "actor_updates": self.actor_updates, "sigma": self.sigma}
+        return {
+            "updates": self.updates,
+            "actor_updates": self.actor_updates,
+            "sigma": self.sigma,
+            "alpha": self.alpha,
+        }
 
     def _load_extra_state(self, extra: dict[str, Any]) -> None:
         self.updates = int(extra.get("updates", 0))
         self.actor_updates = int(extra.get("actor_updates", 0))
         self.sigma = float(extra.get("sigma", self.sigma0))
+        self.alpha = float(extra.get("alpha", self.alpha0))

@@ -6,24 +6,38 @@
    reached*: the head moved less than ``STATIC_TOL_M`` over the last ``STATIC_WINDOW_S`` and the
    joints are within ``JOINT_TOL_RAD`` of the targets (not sagging under the 11.5 Nm limit). Then a
    coordinate-wise local refinement (steps 10, 5, 2.5 deg, each joint +-, accept improvements) from
-   the best ``REFINE_STARTS`` grid poses. The best pose tips the tail up as a counterweight (the
-   robot balances on its middle module); the maximum with the tail kept on the ground is searched
-   and reported too.
+   the best ``REFINE_STARTS`` grid poses. With the Table 2.1 module (sim_backends.bullet.snake) the
+   best pose bends the first joint down: the tail and the second module form a low arch, resting on
+   their tapered ends, and the front modules rise from it. Two restricted maxima are searched and
+   reported beside it: with the tail kept on the ground, and with upward bends only (every angle
+   >= 0, the learner's default action range; that pose tips the tail up as a counterweight). The
+   search is local: a policy may end an episode a little above it (e.g. a pose still moving at
+   the end of the episode, which the search does not count).
 2. **Learning**: CACLA (learners.cacla) over a Gaussian RBF network on the head's (x', z)
    (hil.tasks.snake), outputs V and one target angle per active pitch joint, Gaussian exploration
    with a decaying sigma; reward = height gained per step; ``--episodes`` episodes of fixed length.
    The head height at the end of every episode is recorded; every ``--eval-every`` episodes (and at
-   the end) one greedy episode (no exploration) measures what has been learned.
+   the end) one greedy episode (no exploration) measures what has been learned. After the last one
+   the final command is held ``HOLD_CHECK_S`` longer, to tell a statically held pose from one still
+   moving when the episode ends (the search counts only the former).
 
    Action range: by default the policy asks for pitch angles in [0, 75] deg (``--min-angle 0``), not
-   the full +-75 deg. With the full range (``--min-angle -75``) some seeds (seed 1) fall into a local
-   optimum early: bending down arches the body and lifts the head ~3 cm, and from that arched pose
-   every exploratory step towards an upward bend first loses height (28 deg/s moves a joint only
-   14 deg per 0.5 s step), so the TD error is never positive and CACLA never leaves it. The maximum
-   found by the search uses only upward bends, so the restriction does not exclude the optimum.
+   the full +-75 deg. On an earlier, smaller module (0.080 m square) the full range let some seeds
+   fall into a local optimum early: bending down arches the body and lifts the head a little, and
+   from that arched pose every exploratory step towards an upward bend first loses height (28 deg/s
+   moves a joint only 14 deg per 0.5 s step), so the TD error is never positive and CACLA never
+   leaves it. With the Table 2.1 module the highest static pose bends the first joint down, outside
+   the default range, so the ratio to the maximum is a little pessimistic for the default; the full
+   range (``--min-angle -75``) met the target on no more of the tuning seeds (5-9) than the default.
+3. **Baselines that do not learn**, in the same world and task, from the same start: holding the
+   body straight (a zero command), the untrained learner's greedy policy (its zero weights), a
+   fixed open-loop command of every active joint at the top of the action range (75 deg, the robot
+   curls up), and uniformly random actions over the action range (``--random-episodes`` episodes,
+   ``RANDOM_EPISODES`` by default; the mean and the best end height). Each is also reported as a
+   fraction of the maximum.
 
 The summary reports the maximum, the final greedy ("learned") height, their ratio against the 90 %
-acceptance target, and wall times. Progress goes to stderr.
+acceptance target, the baselines and wall times. Progress goes to stderr.
 """
 
 from __future__ import annotations
@@ -38,6 +52,8 @@ from typing import Any
 
 import numpy as np
 
+from sim_backends.bullet.snake import JOINT_LIMIT_RAD, MODULE_HEIGHT_M
+
 GRID_DEG = (-75.0, -37.5, 0.0, 37.5, 75.0)
 SETTLE_S = 4.0  # 75 deg at 28 deg/s takes 2.7 s
 STATIC_WINDOW_S = 0.5
@@ -46,8 +62,12 @@ JOINT_TOL_RAD = math.radians(3.0)
 REFINE_STEPS_DEG = (10.0, 5.0, 2.5)
 REFINE_STARTS = 3
 TARGET_FRACTION = 0.9
-TAIL_GROUND_M = 0.045  # tail centre below this: the tail module still lies on the ground (0.040 flat)
-JOINT_LIMIT = math.radians(75.0)  # sim_backends.bullet.snake.JOINT_LIMIT_RAD, without importing pybullet
+# Tail centre below this: the tail module still lies on the ground (its centre is MODULE_HEIGHT_M / 2
+# above it lying flat; 5 mm for the contact and a slight tilt).
+TAIL_GROUND_M = MODULE_HEIGHT_M / 2.0 + 0.005
+JOINT_LIMIT = JOINT_LIMIT_RAD
+RANDOM_EPISODES = 20  # episodes of the random-action baseline
+HOLD_CHECK_S = 2.0  # the learned final command held this much longer, s (>= STATIC_WINDOW_S)
 
 
 def hold_pose(snake: Any, pitch_rad: np.ndarray) -> tuple[float, bool, float]:
@@ -71,9 +91,16 @@ def hold_pose(snake: Any, pitch_rad: np.ndarray) -> tuple[float, bool, float]:
 
 
 def _refine(
-    snake: Any, starts: list[tuple[float, tuple[float, ...]]], admissible: Any
+    snake: Any,
+    starts: list[tuple[float, tuple[float, ...]]],
+    admissible: Any,
+    low_deg: float = -math.degrees(JOINT_LIMIT),
 ) -> tuple[float, tuple[float, ...], int]:
-    """Coordinate-wise hill climbing from each start; returns (height m, pose deg, poses evaluated)."""
+    """Coordinate-wise hill climbing from each start, angles kept in [``low_deg``, 75] deg.
+
+    Returns:
+        (height m, pose deg, poses evaluated).
+    """
     limit = math.degrees(JOINT_LIMIT)
     best_h, best_pose = starts[0]
     evaluated = 0
@@ -86,7 +113,7 @@ def _refine(
                 for j in range(len(pose)):
                     for sign in (1.0, -1.0):
                         cand = list(pose)
-                        cand[j] = min(max(cand[j] + sign * step, -limit), limit)
+                        cand[j] = min(max(cand[j] + sign * step, low_deg), limit)
                         if cand == pose:
                             continue
                         hc, ok, tail_z = hold_pose(snake, np.radians(cand))
@@ -101,9 +128,9 @@ def _refine(
 def search_maximum(snake: Any, log: Any = None) -> dict[str, Any]:
     """Coarse grid + local refinement over the four pitch joints (see the module docstring).
 
-    Two maxima: any statically reached pose (the reference for the learner, whose policy may tip the
-    tail up as a counterweight), and the poses that keep the tail module on the ground (its centre
-    below ``TAIL_GROUND_M``), reported for comparison.
+    Three maxima: any statically reached pose (the reference for the learner), the poses that keep
+    the tail module on the ground (its centre below ``TAIL_GROUND_M``), and the poses with upward
+    bends only (every angle >= 0, the learner's default action range), the last two for comparison.
     """
     from sim_backends.bullet.snake import N_JOINTS
 
@@ -126,11 +153,15 @@ def search_maximum(snake: Any, log: Any = None) -> dict[str, Any]:
     evaluated += n
     g_h, g_pose, n = _refine(snake, grounded, lambda z: z < TAIL_GROUND_M)
     evaluated += n
+    upward = [(h, pose) for h, pose in scored if min(pose) >= 0.0]
+    u_h, u_pose, n = _refine(snake, upward, lambda _z: True, low_deg=0.0)
+    evaluated += n
     _, _, tail_z = hold_pose(snake, np.radians(best_pose))
     if log:
         log(
             f"refined: best {best_h:.4f} m at {tuple(round(a, 1) for a in best_pose)} deg (tail centre at "
-            f"{tail_z:.3f} m); tail on the ground: {g_h:.4f} m at {tuple(round(a, 1) for a in g_pose)}"
+            f"{tail_z:.3f} m); tail on the ground: {g_h:.4f} m at {tuple(round(a, 1) for a in g_pose)}; "
+            f"upward bends only: {u_h:.4f} m at {tuple(round(a, 1) for a in u_pose)}"
         )
     return {
         "max_head_height_m": best_h,
@@ -140,6 +171,8 @@ def search_maximum(snake: Any, log: Any = None) -> dict[str, Any]:
         "grid_best_pose_deg": list(scored[0][1]),
         "max_tail_on_ground_m": g_h,
         "pose_tail_on_ground_deg": list(g_pose),
+        "max_upward_only_m": u_h,
+        "pose_upward_only_deg": list(u_pose),
         "poses_evaluated": evaluated,
         "wall_s": time.monotonic() - t0,
     }
@@ -157,6 +190,62 @@ def run_episode(task: Any, agent: Any, *, learn: bool) -> float:
     return task.head_height_m
 
 
+def run_open_loop(task: Any, action: Any) -> float:
+    """One episode of ``action(state)`` (rad, the active joints), no learning. Returns the end z, m."""
+    s = task.reset()
+    done = False
+    while not done:
+        s, _, done = task.step(action(s))
+    return task.head_height_m
+
+
+def baselines(
+    task: Any, agent: Any, *, seed: int, maximum: float | None, random_episodes: int = RANDOM_EPISODES
+) -> dict[str, Any]:
+    """Head heights at the end of an episode of the controllers that do not learn (module docstring).
+
+    Args:
+        task: the head-lift task (its action range bounds the fixed and random commands).
+        agent: the learner before any learning (its greedy policy is the untrained baseline).
+        seed: seeds the random actions (a stream separate from the learner's).
+        maximum: the searched maximum head height, m, or None; each baseline's fraction of it.
+        random_episodes: episodes of random actions (>= 1).
+
+    Returns:
+        {name: {"head_height_m": m, "fraction_of_max": float | None}, ...}; ``random`` also has
+        ``best_head_height_m`` and ``episodes``.
+
+    Raises:
+        ValueError: if ``random_episodes`` < 1.
+    """
+    if random_episodes < 1:
+        raise ValueError(f"random_episodes must be >= 1, got {random_episodes}")
+    t0 = time.monotonic()
+    low, high = task.action_low, task.action_high
+    straight = np.clip(np.zeros_like(low), low, high)
+    rng = np.random.default_rng((seed, 2))  # not the learner's stream: the learning run is unchanged
+    heights = {
+        "straight": run_open_loop(task, lambda _s: straight),
+        "untrained": run_episode(task, agent, learn=False),
+        "curl_max": run_open_loop(task, lambda _s: high),
+    }
+    random_h = [run_open_loop(task, lambda _s: rng.uniform(low, high)) for _ in range(random_episodes)]
+
+    def frac(h: float) -> float | None:
+        return None if maximum is None else h / maximum
+
+    out: dict[str, Any] = {k: {"head_height_m": h, "fraction_of_max": frac(h)} for k, h in heights.items()}
+    out["random"] = {
+        "head_height_m": float(np.mean(random_h)),
+        "fraction_of_max": frac(float(np.mean(random_h))),
+        "best_head_height_m": max(random_h),
+        "best_fraction_of_max": frac(max(random_h)),
+        "episodes": random_episodes,
+    }
+    out["wall_s"] = time.monotonic() - t0
+    return out
+
+
 def learn(
     snake: Any,
     *,
@@ -164,10 +253,20 @@ def learn(
     episodes: int,
     eval_every: int,
     config: Any,
-    hyper: dict[str, float],
+    hyper: dict[str, float | None],
+    maximum: float | None = None,
+    random_episodes: int = RANDOM_EPISODES,
     log: Any = None,
 ) -> dict[str, Any]:
-    """CACLA + RBF over ``episodes`` episodes; returns heights per episode and greedy evaluations."""
+    """CACLA + RBF over ``episodes`` episodes, after the baselines (:func:`baselines`, against
+    ``maximum`` m). Returns heights per episode, greedy evaluations and the baselines (``baselines``).
+
+    ``hyper``: alpha, beta, gamma, sigma, sigma_min, spacing, and optionally alpha_min (None or
+    absent: a constant actor rate).
+
+    Raises:
+        ValueError: for alpha_min <= 0, or a bad hyperparameter (from learners.cacla).
+    """
     from hil.tasks.snake import STATE_HIGH, STATE_LOW, HeadLiftTask
     from learners.cacla import CACLA, RBFNetwork
 
@@ -178,6 +277,13 @@ def learn(
     net = RBFNetwork(STATE_LOW, STATE_HIGH, hyper["spacing"], 1 + m, squared_distance=True, normalize=True)
     updates = episodes * config.steps
     decay = (hyper["sigma_min"] / hyper["sigma"]) ** (1.0 / max(1, updates)) if hyper["sigma"] > 0 else 1.0
+    # The actor's rate falls the same way, from alpha to alpha_min over the run (alpha_min None or
+    # >= alpha: constant).
+    alpha_min = hyper.get("alpha_min")
+    alpha_min = hyper["alpha"] if alpha_min is None else min(alpha_min, hyper["alpha"])
+    if alpha_min <= 0.0:
+        raise ValueError(f"alpha_min must be > 0, got {alpha_min}")
+    alpha_decay = (alpha_min / hyper["alpha"]) ** (1.0 / max(1, updates))
     agent = CACLA(
         net,
         np.random.default_rng(seed),
@@ -187,9 +293,23 @@ def learn(
         sigma=hyper["sigma"],
         sigma_decay=decay,
         sigma_min=hyper["sigma_min"],
+        alpha_decay=alpha_decay,
+        alpha_min=alpha_min,
         action_low=task.action_low,
         action_high=task.action_high,
     )
+    base = baselines(task, agent, seed=seed, maximum=maximum, random_episodes=random_episodes)
+    if log:
+        log(
+            "baselines (end head height): "
+            + ", ".join(
+                f"{k} {v['head_height_m']:.4f} m"
+                + ("" if v["fraction_of_max"] is None else f" ({100 * v['fraction_of_max']:.1f} %)")
+                for k, v in base.items()
+                if k != "wall_s"
+            )
+            + f"; random best {base['random']['best_head_height_m']:.4f} m"
+        )
     t0 = time.monotonic()
     heights: list[float] = []
     evals: list[tuple[int, float]] = []
@@ -204,6 +324,11 @@ def learn(
                 )
     greedy_pose = np.degrees(task.snake.joint_angles()[:4]).round(1).tolist()
     greedy_tail_m = float(task.snake.module_positions()[0, 2])
+    # Same targets, more time: does the final pose stay (as the search's poses must)?
+    task.snake.step(HOLD_CHECK_S - STATIC_WINDOW_S)
+    before = task.snake.head_height_m()
+    task.snake.step(STATIC_WINDOW_S)
+    held = task.snake.head_height_m()
     return {
         "episode_head_height_m": heights,
         "greedy_eval": [{"episode": e, "head_height_m": h} for e, h in evals],
@@ -211,8 +336,11 @@ def learn(
         "best_greedy_head_height_m": max(h for _, h in evals),
         "learned_final_pitch_deg": greedy_pose,
         "learned_final_tail_height_m": greedy_tail_m,
+        "learned_held_head_height_m": held,
+        "learned_held_static": bool(abs(held - before) < STATIC_TOL_M),
         "wall_s": time.monotonic() - t0,
         "hyperparameters": agent.hyperparameters(),
+        "baselines": base,
     }
 
 
@@ -252,12 +380,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--min-angle", type=float, default=0.0, metavar="DEG", help="lowest pitch target (-75 = full range)"
     )
     parser.add_argument("--eval-every", type=int, default=25, help="greedy evaluation every N episodes")
-    parser.add_argument("--alpha", type=float, default=1.0, help="actor learning rate")
+    parser.add_argument("--alpha", type=float, default=1.0, help="actor learning rate (at the start)")
+    parser.add_argument(
+        "--alpha-min", type=float, default=None, help="final actor learning rate (default: constant alpha)"
+    )
     parser.add_argument("--beta", type=float, default=0.2, help="critic learning rate")
     parser.add_argument("--gamma", type=float, default=0.95, help="discount")
     parser.add_argument("--sigma", type=float, default=0.4, help="initial exploration sigma, rad")
     parser.add_argument("--sigma-min", type=float, default=0.05, help="final exploration sigma, rad")
     parser.add_argument("--spacing", type=float, default=0.05, help="RBF centre spacing, m")
+    parser.add_argument(
+        "--random-episodes", type=int, default=RANDOM_EPISODES, help="episodes of the random baseline"
+    )
     parser.add_argument("--no-search", action="store_true", help="skip the maximum search")
     parser.add_argument("--summary", type=Path, metavar="PATH", help="write the summary JSON here")
     parser.add_argument("--plots", type=Path, metavar="DIR", help="write snake_headlift.png here")
@@ -281,6 +415,7 @@ def run(args: argparse.Namespace) -> int:
     )
     hyper = {
         "alpha": args.alpha,
+        "alpha_min": args.alpha_min,
         "beta": args.beta,
         "gamma": args.gamma,
         "sigma": args.sigma,
@@ -289,11 +424,12 @@ def run(args: argparse.Namespace) -> int:
     }
     with BulletSnake() as snake:
         search = None if args.no_search else search_maximum(snake, log)
+        maximum = None if search is None else search["max_head_height_m"]
         result = learn(
             snake, seed=args.seed, episodes=args.episodes, eval_every=args.eval_every, config=config,
-            hyper=hyper, log=log,
+            hyper=hyper, maximum=maximum, random_episodes=args.random_episodes, log=log,
         )  # fmt: skip
-    maximum = None if search is None else search["max_head_height_m"]
+    base = result.pop("baselines")  # reported once, at the top level of the summary
     learned = result["learned_head_height_m"]
     fraction = None if maximum is None else learned / maximum
     summary = {
@@ -308,6 +444,7 @@ def run(args: argparse.Namespace) -> int:
         "learned_fraction_of_max": fraction,
         "target_fraction": TARGET_FRACTION,
         "target_met": None if fraction is None else bool(fraction >= TARGET_FRACTION),
+        "baselines": base,
         "wall_s": time.monotonic() - t0,
     }  # fmt: skip
     if args.summary is not None:
@@ -319,7 +456,9 @@ def run(args: argparse.Namespace) -> int:
     frac = "n/a" if fraction is None else f"{100 * fraction:.1f} %"
     log(
         f"learned {learned:.4f} m vs maximum {maximum if maximum is None else round(maximum, 4)} m "
-        f"({frac}); learning {result['wall_s']:.0f} s, total {summary['wall_s']:.0f} s"
+        f"({frac}); held {HOLD_CHECK_S:.0f} s longer {result['learned_held_head_height_m']:.4f} m "
+        f"({'static' if result['learned_held_static'] else 'still moving'}); "
+        f"learning {result['wall_s']:.0f} s, total {summary['wall_s']:.0f} s"
     )
     return 0
 

@@ -36,7 +36,8 @@ class HeadLiftConfig:
 
     ``min_angle_rad`` is the lowest angle the policy may ask for (rad, >= -75 deg). The default is the
     full joint range; 0 restricts the policy to upward bends, which removes the local optimum of an
-    arched-down body (see hil.experiments.snake_headlift) at the price of prior knowledge.
+    arched-down body (see hil.experiments.snake_headlift) at the price of prior knowledge and of the
+    poses that bend a joint down (the highest statically held pose bends the first joint down).
     """
 
     steps: int = 8

@@ -181,3 +181,21 @@ def test_learns_a_continuous_bandit() -> None:
         a = agent.act(s)[0]
         agent.learn(1.0 - abs(a - target(s[0])), s, True)
     assert error() < 0.08
+
+
+def test_actor_rate_decays_to_its_floor_and_is_checkpointed() -> None:
+    net = RBFNetwork([0.0, 0.0], [1.0, 1.0], 0.25, 3)
+    agent = CACLA(net, np.random.default_rng(4), alpha=0.5, alpha_decay=0.9, alpha_min=0.2, sigma=0.3)
+    _run(agent, 5, 1)
+    assert agent.alpha == pytest.approx(0.5 * 0.9**5)
+    assert agent.stats()["alpha"] == agent.alpha
+    _run(agent, 20, 2)
+    assert agent.alpha == 0.2  # the floor
+    assert agent.hyperparameters()["alpha"] == 0.5  # the schedule's start, not the current rate
+    other = CACLA(RBFNetwork([0.0, 0.0], [1.0, 1.0], 0.25, 3), np.random.default_rng(8), alpha=0.5)
+    other.load_state_dict(agent.state_dict())
+    assert other.alpha == 0.2
+    assert _agent2(4).alpha_decay == 1.0  # constant by default
+    for bad in ({"alpha_decay": 0.0}, {"alpha_decay": 1.5}, {"alpha_min": -0.1}):
+        with pytest.raises(ValueError, match="actor rate"):
+            CACLA(RBFNetwork([0.0], [1.0], 0.5, 2), np.random.default_rng(0), **bad)
