@@ -14,8 +14,9 @@ success rate; insertion time of the first 100 successful trials and of the last 
 
 Seeds: ``--seeds N --first-seed S`` runs seeds S .. S+N-1. Seeds 0-9 are the tuning seeds (every
 hyper-parameter and interface choice was made on them), 10-19 the held-out ones that report.
-Progress goes to stderr; ``--summary`` writes everything as JSON, ``--plots`` Fig. 7 per seed with
-the baselines drawn in.
+Progress goes to stderr; ``--summary`` writes everything as JSON; ``--plots`` draws Fig. 7 (final
+evaluation, success rate and insertion time, 25-trial moving means) per seed and averaged over the
+seeds, with the baselines drawn in; ``--replot`` redraws the averaged figure from summaries.
 """
 
 from __future__ import annotations
@@ -249,34 +250,7 @@ def _smooth(values: np.ndarray) -> np.ndarray:
     return (c[idx] - c[lo]) / (idx - lo)
 
 
-def plot(per_controller: dict[str, dict[str, Any]], path: Path, title: str) -> None:
-    """Fig. 7 for one seed: (a) smoothed final evaluation, (b) smoothed insertion time, every controller."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (a, b) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
-    for name, summary in per_controller.items():
-        ev = np.asarray(summary["per_trial"]["final_evaluation"])
-        steps = np.asarray(summary["per_trial"]["steps"])
-        trial = summary.get("first_trial", 0) + np.arange(1, ev.size + 1)
-        style = "-" if name == "learner" else "--"
-        a.plot(trial, _smooth(ev), style, label=name)
-        b.plot(trial, _smooth(steps), style, label=name)
-    a.set_ylabel("final evaluation (25-trial mean)")
-    a.set_ylim(0, 1.05)
-    a.legend(loc="lower right", fontsize="small")
-    b.set_ylabel("insertion time, steps (25-trial mean)")
-    b.set_ylim(0, 105)
-    b.set_xlabel("trial")
-    fig.suptitle(title)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
-def plot_seeds(summaries: list[dict[str, Any]], path: Path) -> None:
+def plot_seeds(summaries: list[dict[str, Any]], path: Path, title: str | None = None) -> None:
     """Fig. 7 over seeds: per run and controller, the mean across its seeds of the 25-trial averages
     of the final evaluation, the success rate and the insertion time.
 
@@ -315,8 +289,9 @@ def plot_seeds(summaries: list[dict[str, Any]], path: Path) -> None:
     b.set_ylabel("insertion time, steps")
     b.set_ylim(0, 105)
     b.set_xlabel("trial")
-    seeds_text = ", ".join(f"{s['seeds'][0]}-{s['seeds'][-1]}" for s in summaries[:1])
-    fig.suptitle(f"peg-in-hole, seed 000 Fig. 7: 25-trial means, averaged over seeds {seeds_text}")
+    seeds = summaries[0]["seeds"]
+    span = f"seed {seeds[0]}" if len(seeds) == 1 else f"averaged over seeds {seeds[0]}-{seeds[-1]}"
+    fig.suptitle(title or f"peg-in-hole, seed 000 Fig. 7: 25-trial means, {span}")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -356,7 +331,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--jobs", type=int, default=2, help="processes (default 2)")
     parser.add_argument("--summary", type=Path, metavar="PATH", help="write the summary JSON here")
-    parser.add_argument("--plots", type=Path, metavar="DIR", help="write peg_learning_seed<N>.png here")
+    parser.add_argument(
+        "--plots",
+        type=Path,
+        metavar="DIR",
+        help="write peg_learning_seed<N>.png and peg_learning_seeds.png here",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
     parser.add_argument(
         "--replot",
@@ -420,11 +400,9 @@ def run(args: argparse.Namespace) -> int:
         write_json_atomic(args.summary, summary)
     if args.plots is not None:
         for s in seeds:
-            plot(
-                summary["per_seed"][str(s)],
-                args.plots / f"peg_learning_seed{s}.png",
-                f"peg-in-hole (seed 000 Fig. 7), pybullet, seed {s}, learner {args.variant}",
-            )
+            one = {**summary, "seeds": [s], "per_seed": {str(s): summary["per_seed"][str(s)]}}
+            plot_seeds([one], args.plots / f"peg_learning_seed{s}.png")
+        plot_seeds([summary], args.plots / "peg_learning_seeds.png")
     for c in controllers:
         agg = summary["aggregate"][c]
         line = (

@@ -311,8 +311,9 @@ def test_aen_bias_input() -> None:
 def test_per_step_cost_is_low() -> None:
     g = GARIC(NeurofuzzyNetwork(rng=np.random.default_rng(0)), np.random.default_rng(0))
     x = np.array([10.0, 800.0])
-    start = time.perf_counter()
+    # CPU time of this process, not wall time: other work on a shared machine must not fail it.
+    start = time.process_time()
     for k in range(3000):
         g.act(x)
         g.learn(0.1, x, k % 500 == 499)
-    assert time.perf_counter() - start < 1.0  # ~0.1 s on a laptop: well above 3000 ticks/s
+    assert time.process_time() - start < 1.0  # ~0.1 s on a laptop: well above 3000 ticks/s
