@@ -17,12 +17,17 @@ hyper-parameter and interface choice was made on them), 10-19 the held-out ones 
 Progress goes to stderr; ``--summary`` writes everything as JSON; ``--plots`` draws Fig. 7 (final
 evaluation, success rate and insertion time, 25-trial moving means) per seed and averaged over the
 seeds, with the baselines drawn in; ``--replot`` redraws the averaged figure from summaries.
+
+A long run loses nothing when it is killed: with ``--summary PATH`` every finished (seed,
+controller) run is written at once to ``PATH.parts/`` and a rerun with the same options reuses the
+parts whose options match (trials, variant, window, world) instead of running them again.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import statistics
 import sys
 import time
@@ -175,6 +180,36 @@ def _job(
     return summary
 
 
+def _part_key(trials: int, variant: Variant, window_only: bool, learns: bool) -> dict[str, Any]:
+    """What a finished run's numbers depend on besides seed and controller (checked on reuse)."""
+    from sim_backends.bullet.peg import PegWorldConfig
+
+    return {
+        "trials": trials,
+        "variant": dataclasses.asdict(variant),
+        "window_only": bool(window_only and not learns),
+        "world": dataclasses.asdict(PegWorldConfig()),
+    }
+
+
+def _load_part(path: Path, key: dict[str, Any]) -> dict[str, Any] | None:
+    """A finished run's summary from ``path`` if it exists and was made with ``key``'s options.
+
+    A missing, unreadable, malformed or mismatched file gives None (the run is redone), never an error.
+    """
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict) or data.get("key") != json.loads(json.dumps(key)):
+        return None
+    result = data.get("result")
+    needed = ("mean_final_evaluation_window", "success_rate_window", "max_penetration_mm", "per_trial")
+    if not isinstance(result, dict) or any(k not in result for k in needed):
+        return None
+    return result
+
+
 def run_experiment(
     seeds: list[int],
     trials: int,
@@ -183,24 +218,49 @@ def run_experiment(
     jobs: int = 2,
     progress: bool = True,
     baselines_window_only: bool = False,
+    parts_dir: Path | None = None,
 ) -> dict[str, Any]:
     """Every (seed, controller) pair, ``jobs`` processes at a time; returns the summary dict.
 
     ``baselines_window_only``: controllers that do not learn run only the window's trials (the
     same trials as the learner's window; the earlier ones are drawn, not run).
+    ``parts_dir``: each finished pair is written there as ``seed<S>-<controller>.json`` at once,
+    and a pair whose file is there with the same options is read instead of run.
 
     Raises:
         KeyError: for an unknown controller name (before anything runs).
+        OSError: when a part cannot be written.
     """
+    from hil.cli import write_json_atomic
+
     for name in controllers:
         if name not in CONTROLLERS:
             raise KeyError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
     per_seed: dict[int, dict[str, Any]] = {s: {} for s in seeds}
-    pairs = [(s, c) for s in seeds for c in controllers]
+    pairs = []
+    for s in seeds:
+        for c in controllers:
+            part = None
+            if parts_dir is not None:
+                key = _part_key(trials, variant, baselines_window_only, c == "learner")
+                part = _load_part(parts_dir / f"seed{s}-{c}.json", key)
+            if part is None:
+                pairs.append((s, c))
+            else:
+                per_seed[s][c] = part
+                if progress:
+                    print(f"peg-learning: seed {s} {c}: reused {parts_dir}/seed{s}-{c}.json", file=sys.stderr)
+
+    def finished(s: int, c: str, result: dict[str, Any]) -> None:
+        per_seed[s][c] = result
+        if parts_dir is not None:
+            key = _part_key(trials, variant, baselines_window_only, c == "learner")
+            write_json_atomic(parts_dir / f"seed{s}-{c}.json", {"key": key, "result": result})
+
     if jobs <= 1:
         for s, c in pairs:
-            per_seed[s][c] = _job(s, trials, c, variant, progress, baselines_window_only)
-    else:
+            finished(s, c, _job(s, trials, c, variant, progress, baselines_window_only))
+    elif pairs:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
             futures = {
                 pool.submit(_job, s, trials, c, variant, progress, baselines_window_only): (s, c)
@@ -208,7 +268,7 @@ def run_experiment(
             }
             for fut in as_completed(futures):
                 s, c = futures[fut]
-                per_seed[s][c] = fut.result()
+                finished(s, c, fut.result())
     return {
         "seeds": seeds,
         "trials": trials,
@@ -352,8 +412,6 @@ def run(args: argparse.Namespace) -> int:
     from hil.cli import write_json_atomic
 
     if args.replot:
-        import json
-
         if args.plots is None:
             print("peg-learning: --replot needs --plots DIR", file=sys.stderr)
             return 2
@@ -390,6 +448,7 @@ def run(args: argparse.Namespace) -> int:
         jobs=args.jobs,
         progress=not args.quiet,
         baselines_window_only=args.baselines_window_only,
+        parts_dir=None if args.summary is None else args.summary.with_name(args.summary.name + ".parts"),
     )
     summary["wall_time_s"] = time.monotonic() - t0
     summary["variant"] = {"name": args.variant, **dataclasses.asdict(variant)}

@@ -122,6 +122,33 @@ def test_cli_run_writes_summary_and_figure(tmp_path: Path) -> None:
     assert peg_learning.run(bad) == 2
 
 
+def test_a_killed_run_resumes_from_its_parts_and_redoes_bad_or_mismatched_ones(tmp_path: Path) -> None:
+    """Each finished (seed, controller) run is on disk at once; a rerun reuses only matching parts."""
+    variant = VARIANTS[DEFAULT_VARIANT]
+    parts = tmp_path / "parts"
+    first = peg_learning.run_experiment(
+        [2], 2, ["open-loop", "pd-servo"], variant, jobs=1, progress=False, parts_dir=parts
+    )
+    assert sorted(p.name for p in parts.iterdir()) == ["seed2-open-loop.json", "seed2-pd-servo.json"]
+    # Mark the stored open-loop part so reuse is visible; corrupt the pd-servo part.
+    stored = json.loads((parts / "seed2-open-loop.json").read_text())
+    stored["result"]["wall_time_s"] = -1.0
+    (parts / "seed2-open-loop.json").write_text(json.dumps(stored))
+    (parts / "seed2-pd-servo.json").write_text("{not json")
+    again = peg_learning.run_experiment(
+        [2], 2, ["open-loop", "pd-servo"], variant, jobs=1, progress=False, parts_dir=parts
+    )
+    assert again["per_seed"]["2"]["open-loop"]["wall_time_s"] == -1.0  # reused
+    assert again["per_seed"]["2"]["pd-servo"]["wall_time_s"] >= 0.0  # redone
+    assert again["per_seed"]["2"]["pd-servo"]["per_trial"] == first["per_seed"]["2"]["pd-servo"]["per_trial"]
+    # Other options (here the trial count) never reuse a part made with different ones.
+    longer = peg_learning.run_experiment(
+        [2], 3, ["open-loop"], variant, jobs=1, progress=False, parts_dir=parts
+    )
+    assert longer["per_seed"]["2"]["open-loop"]["wall_time_s"] >= 0.0
+    assert len(longer["per_seed"]["2"]["open-loop"]["per_trial"]["steps"]) == 3
+
+
 def _fixed_trials(controller: str, n: int, seed: int = 0) -> list[tuple[bool, int]]:
     """``n`` trials of one controller, each starting with the peg 5 mm inside the bore (no offset)."""
     from hil.experiments.peg_controllers import make_controller
