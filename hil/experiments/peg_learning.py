@@ -180,6 +180,9 @@ def _job(
     return summary
 
 
+_PART_NEEDS = ("mean_final_evaluation_window", "success_rate_window", "max_penetration_mm", "per_trial")
+
+
 def _part_key(trials: int, variant: Variant, window_only: bool, learns: bool) -> dict[str, Any]:
     """What a finished run's numbers depend on besides seed and controller (checked on reuse)."""
     from sim_backends.bullet.peg import PegWorldConfig
@@ -190,24 +193,6 @@ def _part_key(trials: int, variant: Variant, window_only: bool, learns: bool) ->
         "window_only": bool(window_only and not learns),
         "world": dataclasses.asdict(PegWorldConfig()),
     }
-
-
-def _load_part(path: Path, key: dict[str, Any]) -> dict[str, Any] | None:
-    """A finished run's summary from ``path`` if it exists and was made with ``key``'s options.
-
-    A missing, unreadable, malformed or mismatched file gives None (the run is redone), never an error.
-    """
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return None
-    if not isinstance(data, dict) or data.get("key") != json.loads(json.dumps(key)):
-        return None
-    result = data.get("result")
-    needed = ("mean_final_evaluation_window", "success_rate_window", "max_penetration_mm", "per_trial")
-    if not isinstance(result, dict) or any(k not in result for k in needed):
-        return None
-    return result
 
 
 def run_experiment(
@@ -231,7 +216,7 @@ def run_experiment(
         KeyError: for an unknown controller name (before anything runs).
         OSError: when a part cannot be written.
     """
-    from hil.cli import write_json_atomic
+    from hil.experiments.parts import load_part, save_part
 
     for name in controllers:
         if name not in CONTROLLERS:
@@ -243,7 +228,7 @@ def run_experiment(
             part = None
             if parts_dir is not None:
                 key = _part_key(trials, variant, baselines_window_only, c == "learner")
-                part = _load_part(parts_dir / f"seed{s}-{c}.json", key)
+                part = load_part(parts_dir / f"seed{s}-{c}.json", key, _PART_NEEDS)
             if part is None:
                 pairs.append((s, c))
             else:
@@ -255,7 +240,7 @@ def run_experiment(
         per_seed[s][c] = result
         if parts_dir is not None:
             key = _part_key(trials, variant, baselines_window_only, c == "learner")
-            write_json_atomic(parts_dir / f"seed{s}-{c}.json", {"key": key, "result": result})
+            save_part(parts_dir / f"seed{s}-{c}.json", key, result)
 
     if jobs <= 1:
         for s, c in pairs:
@@ -410,6 +395,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the experiment from parsed arguments; returns the process exit code (0, or 2 for bad options)."""
     from hil.cli import write_json_atomic
+    from hil.experiments.parts import parts_dir_for
 
     if args.replot:
         if args.plots is None:
@@ -448,7 +434,7 @@ def run(args: argparse.Namespace) -> int:
         jobs=args.jobs,
         progress=not args.quiet,
         baselines_window_only=args.baselines_window_only,
-        parts_dir=None if args.summary is None else args.summary.with_name(args.summary.name + ".parts"),
+        parts_dir=None if args.summary is None else parts_dir_for(args.summary),
     )
     summary["wall_time_s"] = time.monotonic() - t0
     summary["variant"] = {"name": args.variant, **dataclasses.asdict(variant)}
