@@ -46,7 +46,7 @@ from hil.telemetry import Telemetry
 from learners.base import LearnerStateError as _LearnerStateMismatch
 
 CONTROL_MODES = ("inactive", "active", "fault", "estop")
-"""The daemon's control mode (DESIGN.md telemetry ``mode``), the lifecycle of issue 6:
+"""The daemon's control mode (DESIGN.md telemetry ``mode``) and its lifecycle:
 
 * ``inactive`` until the first good sensor read (and after the run): the safe command;
 * ``active``: the learner's commands go to the rig (through the safety supervisor);
@@ -698,7 +698,7 @@ class Session:
         self.loop.stop()
 
     def summary(self) -> dict[str, Any]:
-        """The run summary (the keys of issue #2 and a few more)."""
+        """The run summary (the keys the README lists under the run summary)."""
         self._flush_stage_times()
         cfg = self.rig.config
         wall = max(self._wall_end - self._wall_start, 1e-9)

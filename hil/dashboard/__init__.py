@@ -9,7 +9,7 @@
   :data:`UPDATE_INTERVAL_S` (see :func:`hello_message` and :class:`UpdateCursor` for the fields).
   Messages from the client are read (so a close is noticed) and ignored.
 
-The session runs its loop in another thread. This module only *reads* the attributes the issue 6
+The session runs its loop in another thread. This module only *reads* the attributes the dashboard's
 spec lists (mode, progress counters, learning, the :class:`~hil.control.LiveFeed`, the rig's
 identity and sensor names) and never calls into the loop, so a slow or hostile browser cannot
 delay a tick: the worst it can do is cost this server's thread some CPU.

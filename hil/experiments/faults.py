@@ -1,4 +1,4 @@
-"""``hil experiment faults``: the fault matrix of issue 8 (item 4), and the real-time soak.
+"""``hil experiment faults``: the fault matrix (docs/BENCHMARKS.md), and the real-time soak.
 
 Each row injects one fault into a running rig and checks four things: the expected safe behaviour
 was observed, no command outside the limits reached the rig, no checkpoint was lost or corrupted,

@@ -1,4 +1,4 @@
-"""The fault matrix's wire rows (issue 8 item 4): faults of the transport between the daemon and its rig.
+"""The fault matrix's wire rows: faults of the transport between the daemon and its rig.
 
 Rows (:data:`WIRE_ROWS`, name -> row function; the row contract is in ``hil/experiments/faults.py``):
 

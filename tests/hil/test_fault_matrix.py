@@ -1,4 +1,4 @@
-"""The fault matrix (issue 8 item 4), rows of hil.experiments.faults at test size, and a short soak.
+"""The fault matrix, rows of hil.experiments.faults at test size, and a short soak.
 
 Each row runs a real rig (simulated backend, real session, real daemon subprocesses for the
 checkpoint rows) with the fault injected; every command is audited at the backend's write.

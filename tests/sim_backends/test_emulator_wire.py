@@ -41,7 +41,7 @@ def daemon_config(tmp_path: Path, base: str, replacements: dict[str, str]) -> Pa
     text = text.replace('dbc = "beam.dbc"', f'dbc = "{ROOT / "deploy" / "beam.dbc"}"')
     text = re.sub(r"^token_file = .*$", "", text, flags=re.M)  # no /etc/hil here: commands are not tested
     if "[lifecycle]" not in text:
-        # Issue 4: control resumes by itself once the rig talks again (the production default waits
+        # Control resumes by itself once the rig talks again (the production default waits
         # for an operator's clear; see tests/hil/test_control_mode.py).
         text += '\n[lifecycle]\nresume_after_fault = "auto"\n'
     text += "\n[api]\nenabled = false\n"
