@@ -15,7 +15,8 @@
                    [--variant NAME] [--baselines-window-only] [--jobs N] [--summary PATH] [--plots DIR]
     hil experiment snake-headlift [--seed N] [--episodes 500] [--summary PATH] [--plots DIR]
     hil experiment beam-crosscheck [--seed N] [--summary PATH] [--plots DIR]
-    hil experiment gripper-sensor-failure [--seed N] [--tests N] --summary PATH [--plots DIR]
+    hil experiment gripper-sensor-failure [--seed N | --seeds A-B] [--tests N] [--offsets MN,...]
+                   --summary PATH [--plots DIR]
     hil monitor [--connect ENDPOINT] [--mode peer|client] [--json] [RIG ...]
     hil router [--listen ENDPOINT] [--config FILE.json5]
     hil record [--connect ENDPOINT] --out FILE.mcap [--duration S]
@@ -274,6 +275,10 @@ def build_parser() -> argparse.ArgumentParser:
     snake_headlift.add_arguments(sh)
     gs = exp_sub.add_parser("gripper-sensor-failure", help="seed 001 Figs. 9-12: the force-sensor failure")
     gs.add_argument("--seed", type=int, default=0, help="seed of the teacher, the tests and the learners")
+    gs.add_argument("--seeds", metavar="A-B", help="several seeds (10-19, or 1,4,7): per seed and medians")
+    gs.add_argument(
+        "--offsets", metavar="MN,...", help="also sweep the supervised rules' drops over these force offsets"
+    )
     gs.add_argument("--tests", type=_positive_int, default=10, help="tests per learner (default 10)")
     gs.add_argument("--interactions", type=_positive_int, default=8, help="interactions per test (default 8)")
     gs.add_argument("--interaction-s", type=_positive_float, default=6.0, help="length of one interaction, s")

@@ -148,7 +148,36 @@ class RawFilterConfig:
     kind: Literal["raw"] = "raw"
 
 
-FilterConfig = KalmanConfig | RawFilterConfig
+@dataclass(frozen=True)
+class GripperKalmanConfig:
+    """``[filter]`` with ``kind = "gripper-kalman"``: the gripper's Kalman filter on force and slip
+    (:class:`hil.filters.GripperKalmanFilter`). The sensor noise is the filter's belief, from the
+    sensors' datasheet-level resolution (never the simulator's ``[backend.noise]``)."""
+
+    kind: Literal["gripper-kalman"] = "gripper-kalman"
+    force_sigma_mN: float = field(default=5.0, metadata=field_range(0.0, 1000.0))
+    """Assumed white noise of the strain-gauge bridge, mN."""
+    force_quantum_mN: float = field(default=2.0, metadata=field_range(0.0, 1000.0))
+    """Assumed resolution of the force reading, mN (adds q^2/12 to the measurement variance)."""
+    force_max_mN: float = field(default=2500.0, metadata=field_range(1.0, 1e6))
+    """The force sensor's full scale, mN: the estimate stays within 0..force_max."""
+    slip_sigma_mm_s: float = field(default=0.3, metadata=field_range(0.0, 100.0))
+    """Assumed count jitter of the slip roller, mm/s."""
+    slip_quantum_mm_s: float = field(default=0.5, metadata=field_range(0.0, 100.0))
+    """Assumed resolution of the slip reading, mm/s."""
+    force_accel_sigma_mN_s2: float = field(default=2.0e4, metadata=field_range(1.0, 1e9))
+    """Process noise of the force, mN/s^2: in normal operation the drive's force rate changes by
+    its full ~20 N/s over about a second; faster changes (a drop, the can put back, a squeeze
+    from the open gripper) are steps, which the gate hands to the filter by re-centring."""
+    slip_step_sigma_mm_s: float = field(default=20.0, metadata=field_range(0.01, 1000.0))
+    """Process noise of the slip per tick, mm/s (a slip starts and stops within a tick)."""
+    gate_sigma: float = field(default=5.0, metadata=field_range(1.0, 100.0))
+    """Innovations beyond this many standard deviations are rejected ..."""
+    gate_max_rejects: int = field(default=1, metadata=field_range(0, 1000))
+    """... for at most this many consecutive ticks; then the filter re-centres on the reading."""
+
+
+FilterConfig = KalmanConfig | RawFilterConfig | GripperKalmanConfig
 
 
 # -- task ------------------------------------------------------------------------------------------
@@ -340,6 +369,9 @@ class GARICConfig:
     """With ``inputs``: the AEN divides each state variable by these."""
     action_limits: tuple[float, float] = (-1.5, 5.0)
     """The SAM keeps the action inside these (the gripper's -1.5 .. +5 V)."""
+    asn_update: Literal["aen-gradient", "reinforce"] = "aen-gradient"
+    """Eq. (1)'s dv/dw: "aen-gradient" is the chain rule through the AEN as printed (dv/df from the
+    critic's voltage input times df/dw); "reinforce" is df/dw with the sign from r_hat s."""
 
 
 @dataclass(frozen=True)
@@ -556,6 +588,11 @@ class HilConfig:
         if task_rig != rig:
             raise ValueError(
                 ("task.kind", f"is {self.task.kind!r}, a task of the {task_rig} rig, not {rig!r}")
+            )
+        filter_rig = "gripper" if isinstance(self.filter, (RawFilterConfig, GripperKalmanConfig)) else "beam"
+        if filter_rig != rig:
+            raise ValueError(
+                ("filter.kind", f"is {self.filter.kind!r}, a filter of the {filter_rig} rig, not {rig!r}")
             )
         safety_rig = "beam" if isinstance(self.safety, SafetyConfig) else "gripper"
         if safety_rig != rig:

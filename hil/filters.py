@@ -10,6 +10,11 @@ The beam's ball position (pressure strip, sigma 2 mm, 1 % outliers up to +-30 mm
   simulated rig's physics: a real rig's motor and noise are only known approximately;
 * :class:`DifferencingFilter` - seed 000's own estimator: "Both velocities are calculated by
   evaluating the differences of the positions at successive increments of time."
+
+The gripper's slip (roller encoder, 0.5 mm/s counts) and force (strain gauge, 2 mN, 5 mN noise)
+go to its controller as [slip mm/s, force mN], either as read (:class:`RawFilter`, seed 001's own
+controller) or through :class:`GripperKalmanFilter`, a filterpy ``KalmanFilter`` on force, force
+rate and slip with innovation gating.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ from filterpy.kalman import KalmanFilter
 
 if TYPE_CHECKING:
     from hil.backend import Reading
-    from hil.config import KalmanConfig
+    from hil.config import GripperKalmanConfig, KalmanConfig
 
 STATE_NAMES = ("ball_position_m", "ball_velocity_m_s", "beam_angle_rad", "beam_rate_rad_s")
 
@@ -167,7 +172,50 @@ class LeanKalmanFilter(KalmanFilter):
         self.K, self.SI = k, si
 
 
-class BeamKalmanFilter(Filter):
+class _KalmanCheckpoint(Filter):
+    """The checkpoint of a gated Kalman filter: estimate, covariance, counters.
+
+    Subclasses set ``kind`` and ``dim`` and keep ``kf`` (a filterpy ``KalmanFilter``),
+    ``_initialised`` and ``_consecutive`` (consecutive rejections per measured component).
+    """
+
+    kind = ""
+    dim = 0
+    kf: KalmanFilter
+    _initialised: bool
+    _consecutive: list[int]
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "initialised": self._initialised,
+            "x": self.kf.x.copy(),
+            "P": self.kf.P.copy(),
+            "rejected_total": self.rejected_total,
+            "consecutive_rejects": np.array(self._consecutive, dtype=np.int64),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore ``state_dict``.
+
+        Raises:
+            ValueError: for another filter's state, wrong shapes or non-finite values (a
+                checkpoint file is input like any other).
+        """
+        if state.get("kind") != self.kind:
+            raise ValueError(f"filter state is for {state.get('kind')!r}, not {self.kind!r}")
+        n = self.dim
+        x = np.array(state["x"], dtype=float).reshape(n, 1)
+        p = np.array(state["P"], dtype=float).reshape(n, n)
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(p))):
+            raise ValueError(f"{self.kind} filter state holds non-finite values")
+        self.kf.x, self.kf.P = x, p
+        self._initialised = bool(state["initialised"])
+        self.rejected_total = int(state.get("rejected_total", 0))
+        self._consecutive = [int(v) for v in np.asarray(state.get("consecutive_rejects", (0, 0))).tolist()]
+
+
+class BeamKalmanFilter(_KalmanCheckpoint):
     """Linear Kalman filter (filterpy) for the beam, gating outliers on the innovation.
 
     A measurement component whose innovation exceeds ``gate_sigma`` standard deviations of its
@@ -182,6 +230,9 @@ class BeamKalmanFilter(Filter):
             noise and the gating parameters.
         period_s: the loop period, s.
     """
+
+    kind = "kalman"
+    dim = 4
 
     def __init__(self, config: KalmanConfig, period_s: float) -> None:
         self.config = config
@@ -284,25 +335,6 @@ class BeamKalmanFilter(Filter):
                 x[0], x[1], changed = -self._end, max(x[1], 0.0), True
         return changed
 
-    def state_dict(self) -> dict[str, Any]:
-        return {
-            "kind": "kalman",
-            "initialised": self._initialised,
-            "x": self.kf.x.copy(),
-            "P": self.kf.P.copy(),
-            "rejected_total": self.rejected_total,
-            "consecutive_rejects": np.array(self._consecutive, dtype=np.int64),
-        }
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        if state.get("kind") != "kalman":
-            raise ValueError(f"filter state is for {state.get('kind')!r}, not 'kalman'")
-        self.kf.x = np.array(state["x"], dtype=float).reshape(4, 1)
-        self.kf.P = np.array(state["P"], dtype=float).reshape(4, 4)
-        self._initialised = bool(state["initialised"])
-        self.rejected_total = int(state.get("rejected_total", 0))
-        self._consecutive = [int(v) for v in np.asarray(state.get("consecutive_rejects", (0, 0))).tolist()]
-
 
 class DifferencingFilter(Filter):
     """Seed 000's estimator: positions as read, velocities by finite differences over one period."""
@@ -340,6 +372,124 @@ class DifferencingFilter(Filter):
         prev = np.asarray(state["prev"], dtype=float)
         self._prev = None if not np.all(np.isfinite(prev)) else (float(prev[0]), float(prev[1]))
         self.rejected_total = int(state.get("rejected_total", 0))
+
+
+class GripperKalmanFilter(_KalmanCheckpoint):
+    """Kalman filter (filterpy) for the gripper's force and slip readings, with innovation gating.
+
+    State [force mN, force rate mN/s, slip mm/s]; the force follows a constant-rate model driven by
+    white noise in its second derivative (the drive and the can change the force at up to about
+    20 N/s, and a drop ends it within milliseconds), the slip a random walk (a slip starts and
+    stops within a tick). Each reading's noise is its sensor's: Gaussian noise plus the
+    quantisation's q^2/12. The estimate handed to the controller is [slip, force] as the raw
+    readings are, with the physical bounds (force in 0..force_max, slip >= 0) projected.
+
+    Gating rejects a component whose innovation exceeds ``gate_sigma`` standard deviations for at
+    most ``gate_max_rejects`` consecutive ticks; then the reading is accepted and the filter is
+    re-centred on it (a real step: a drop, the can put back, or a sensor that has started to read
+    high). A filter cannot tell a constant offset from a real force and does not try: after a step
+    it follows the reading, offset included.
+
+    Args:
+        config: the assumed sensor noise, process noise and gating.
+        period_s: the loop period, s.
+    """
+
+    kind = "gripper-kalman"
+    dim = 3
+
+    def __init__(self, config: GripperKalmanConfig, period_s: float) -> None:
+        self.config = config
+        self.period_s = period_s
+        kf = LeanKalmanFilter(dim_x=3, dim_z=2)
+        dt = period_s
+        kf.F = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+        kf.H = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # z = [slip, force]
+        r_slip = config.slip_sigma_mm_s**2 + config.slip_quantum_mm_s**2 / 12.0
+        r_force = config.force_sigma_mN**2 + config.force_quantum_mN**2 / 12.0
+        kf.R = np.diag([r_slip, r_force])
+        q = np.zeros((3, 3))
+        q[0:2, 0:2] = Q_discrete_white_noise(2, dt=dt, var=config.force_accel_sigma_mN_s2**2)
+        q[2, 2] = config.slip_step_sigma_mm_s**2
+        kf.Q = q
+        kf.inv = _inverse_2x2
+        self.kf = kf
+        self._r = (r_slip, r_force)
+        self._z = np.zeros((2, 1))
+        self._gate2 = config.gate_sigma**2
+        self.reset()
+
+    def reset(self) -> None:
+        self._initialised = False
+        self._consecutive = [0, 0]
+        self.rejected_total = 0
+
+    def _centre(self, slip: float | None, force: float | None) -> None:
+        """Put the estimate on the given readings (None keeps that part), velocities unknown."""
+        kf = self.kf
+        c = self.config
+        if force is not None:
+            kf.x[0, 0], kf.x[1, 0] = force, 0.0
+            kf.P[0:2, :] = 0.0
+            kf.P[:, 0:2] = 0.0
+            kf.P[0, 0] = self._r[1]
+            kf.P[1, 1] = (c.force_accel_sigma_mN_s2 * self.period_s) ** 2
+        if slip is not None:
+            kf.x[2, 0] = slip
+            kf.P[2, :] = 0.0
+            kf.P[:, 2] = 0.0
+            kf.P[2, 2] = self._r[0]
+
+    def update(self, reading: Reading, command_V: float) -> State:
+        kf = self.kf
+        values = reading.values.tolist()
+        slip, force = float(values[0]), float(values[1])
+        if not self._initialised:
+            self.kf.x = np.zeros((3, 1))
+            self.kf.P = np.eye(3)
+            self._centre(slip if math.isfinite(slip) else 0.0, force if math.isfinite(force) else 0.0)
+            self._initialised = True
+            rejected = (not math.isfinite(slip)) + (not math.isfinite(force))
+        else:
+            kf.predict()
+            x_force, _, x_slip = kf.x[:, 0].tolist()
+            p_force, _, p_slip = kf.P.diagonal().tolist()
+            ok_slip, resync_slip = self._accept(0, slip, slip - x_slip, p_slip + self._r[0])
+            ok_force, resync_force = self._accept(1, force, force - x_force, p_force + self._r[1])
+            if ok_slip and ok_force:
+                z = self._z
+                z[0, 0] = slip
+                z[1, 0] = force
+                kf.update(z, H=kf.H)
+            elif ok_slip:
+                kf.update_sequential(0, slip)
+            elif ok_force:
+                kf.update_sequential(1, force)
+            if resync_slip or resync_force:
+                self._centre(slip if resync_slip else None, force if resync_force else None)
+            rejected = (not ok_slip and not resync_slip) + (not ok_force and not resync_force)
+        x = kf.x
+        if x[0, 0] < 0.0 or x[0, 0] > self.config.force_max_mN:
+            x[0, 0] = min(max(x[0, 0], 0.0), self.config.force_max_mN)
+        if x[2, 0] < 0.0:
+            x[2, 0] = 0.0
+        self.rejected_total += rejected
+        estimate = np.array((x[2, 0], x[0, 0]))
+        variance = np.array((kf.P[2, 2], kf.P[0, 0]))
+        return State(reading.t, estimate, variance, reading, rejected)
+
+    def _accept(self, i: int, z: float, innovation: float, s: float) -> tuple[bool, bool]:
+        """(use this component in the update, re-centre on it) for component ``i`` (0 slip, 1 force)."""
+        if not math.isfinite(z):
+            return False, False
+        if innovation * innovation <= self._gate2 * s:
+            self._consecutive[i] = 0
+            return True, False
+        self._consecutive[i] += 1
+        if self._consecutive[i] > self.config.gate_max_rejects:
+            self._consecutive[i] = 0
+            return False, True
+        return False, False
 
 
 class RawFilter(Filter):

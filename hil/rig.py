@@ -18,6 +18,7 @@ from hil.clock import Clock
 from hil.config import (
     ASEACEConfig,
     GARICConfig,
+    GripperKalmanConfig,
     GripperSafetyConfig,
     GripperTaskConfig,
     HilConfig,
@@ -26,7 +27,7 @@ from hil.config import (
     RawFilterConfig,
     SRVBoxesConfig,
 )
-from hil.filters import BeamKalmanFilter, DifferencingFilter, Filter, RawFilter, State
+from hil.filters import BeamKalmanFilter, DifferencingFilter, Filter, GripperKalmanFilter, RawFilter, State
 from hil.safety import GripperSafetySupervisor, SafetySupervisor
 from hil.tasks import Evaluation
 from hil.tasks.beam import BeamBalanceTask
@@ -126,6 +127,7 @@ def _garic(cfg: GARICConfig, rng: np.random.Generator) -> Learner:
         beta1=cfg.beta1,
         beta2=cfg.beta2,
         gamma=cfg.gamma,
+        asn_update=cfg.asn_update,
     )
 
 
@@ -147,6 +149,7 @@ def _hybrid(cfg: HybridConfig, rng: np.random.Generator) -> Learner:
         beta1=cfg.beta1,
         beta2=cfg.beta2,
         gamma=cfg.gamma,
+        asn_update=cfg.asn_update,
     )
 
 
@@ -242,6 +245,8 @@ def build_rig(
     safety: SafetySupervisor
     if isinstance(config.filter, RawFilterConfig):
         filt = RawFilter(2)
+    elif isinstance(config.filter, GripperKalmanConfig):
+        filt = GripperKalmanFilter(config.filter, period)
     elif config.filter.kind == "kalman":
         # The filter's model is its own ([filter]): it never reads the simulated truth.
         filt = BeamKalmanFilter(config.filter, period)

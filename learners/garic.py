@@ -29,21 +29,33 @@ Internal reinforcement, eq. (2), gamma = 0.47:
     transition after construction or ``end_episode``.
 ASN update, eq. (1): w_ij(n) = w_ij(n-1) + eta sum_{k=0..n} m^(n-k) r_hat(k) s(k) dv(k)/dw_ij.
     We implement its recursive (momentum) form
-        dw(n) = eta r_hat(n) s(n) df(n)/dw + m dw(n-1),   w <- clip(w + dw(n), 0, 1),
+        dw(n) = eta r_hat(n) s(n) dv(n)/dw + m dw(n-1),   w <- clip(w + dw(n), 0, 1),
     which equals the discounted sum when each term's gradient is taken at its own step k, with
-    eta = m = 0.75. Reading of dv/dw: Berenji & Khedkar's eq. (29) uses dv/dp = (dv/df)(df/dp)
-    with dv/df estimated by a finite difference of successive v over successive f; that estimate is
-    noisy and unbounded when f barely changes. We use the simpler, well-behaved reading
-    dv/dw ~ s df/dw with r_hat carrying the sign (the REINFORCE-like form: if the perturbation s
-    was followed by a positive internal reinforcement, move f towards f'), and df/dw the ASN's
-    analytic CoS gradient at the step's state. The momentum dw is cleared by ``end_episode``.
+    eta = m = 0.75. ``asn_update`` selects the reading of dv/dw:
+
+    * ``"aen-gradient"`` (default, eq. (1) as printed): dv/dw = (dv/df)(df/dw), the chain rule
+      through the AEN (Berenji & Khedkar's eq. (29) dv/dp = (dv/df)(df/dp)). The ASN's weights
+      reach v only through the action: the voltage is the AEN's third input, the one applied
+      before the state it sees, so the action f'(n) chosen at step n enters the prediction of the
+      state that follows, v(n+1), and dv/df = dv/dx_3 / 6.5 there in closed form,
+          dv/dx_3 = b_3 + sum_j c_j y_j (1 - y_j) a_3j,
+      with the weights before this step's AEN update (a clipped action has df'/df = 0 at the
+      limit, kept as 1: the paper does not say, and the rig's clip is outside the network).
+      Berenji & Khedkar estimated dv/df by a finite difference of successive v over successive
+      f; the AEN here is differentiable in its voltage input, so no estimate is needed.
+    * ``"reinforce"``: dv/dw ~ df/dw with r_hat s carrying the sign (if the perturbation s was
+      followed by a positive internal reinforcement, move f towards f'), the update this project
+      used before; kept selectable and measured beside the printed one.
+
+    df/dw is the ASN's analytic CoS gradient at the step's state. The momentum dw is cleared by
+    ``end_episode``.
 Hybrid (section 7): :func:`overwrite_within` copies SLN weights that lie within 5 % of the ASN's.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -52,6 +64,8 @@ from learners.base import flush_underflow as _flush_underflow
 from learners.fuzzy import VOLTAGE_MAX, VOLTAGE_MIN, NeurofuzzyNetwork
 
 _FLUSH_EVERY = 128
+ASN_UPDATES = ("aen-gradient", "reinforce")
+AsnUpdate = Literal["aen-gradient", "reinforce"]
 _EXP_CAP = 700.0  # math.exp overflows above ~709.78
 
 
@@ -99,6 +113,11 @@ class GARIC(Learner):
         aen_bias: add a constant input x_0 = 1 to the AEN (the paper has none).
         aen_init: the AEN's weights start uniform in [-aen_init, aen_init].
         initial_voltage: the voltage input of the AEN before any action (and after end_episode).
+        asn_update: eq. (1)'s dv/dw: ``"aen-gradient"`` (the chain rule through the AEN, as
+            printed) or ``"reinforce"`` (df/dw, the sign from r_hat s); see the module docstring.
+
+    Raises:
+        ValueError: for a parameter outside its range or an unknown ``asn_update``.
     """
 
     kind = "garic"
@@ -125,7 +144,10 @@ class GARIC(Learner):
         aen_bias: bool = False,
         aen_init: float = 0.1,
         initial_voltage: float = 0.0,
+        asn_update: AsnUpdate = "aen-gradient",
     ) -> None:
+        if asn_update not in ASN_UPDATES:
+            raise ValueError(f"asn_update must be one of {', '.join(ASN_UPDATES)}, got {asn_update!r}")
         if not 0.0 <= gamma <= 1.0:
             raise ValueError(f"gamma must be in [0, 1], got {gamma}")
         if not 0.0 <= momentum < 1.0:
@@ -164,6 +186,7 @@ class GARIC(Learner):
         self.aen_bias = bool(aen_bias)
         self.aen_init = float(aen_init)
         self.initial_voltage = float(initial_voltage)
+        self.asn_update: AsnUpdate = asn_update
         n_in = len(self.input_scales) + 1 + (1 if self.aen_bias else 0)
         # The structure that gives the weights their meaning, as the network describes itself.
         self.structure = tuple(k for k in asn.describe() if k.endswith("_centres"))
@@ -213,6 +236,15 @@ class GARIC(Learner):
         sigma = math.exp(min(-r_hat, _EXP_CAP))
         return min(max(sigma, self.sigma_min), self.sigma_max)
 
+    def dv_dvoltage(self, z: np.ndarray) -> float:
+        """dv/df: the AEN prediction's derivative in its voltage input at inputs ``z``, per volt.
+
+        v = b . z + c . y with y_j = sigmoid(sum_i a_ij z_i), and the voltage enters as the last
+        input z_3 = (f + 1.5) / 6.5: dv/df = (b_3 + sum_j c_j y_j (1 - y_j) a_3j) / 6.5.
+        """
+        y = 1.0 / (1.0 + np.exp(-(z @ self.a)))
+        return float(self.b[-1] + (self.c * y * (1.0 - y)) @ self.a[-1]) / self.voltage_scale
+
     def internal_reinforcement(self, r: float, v_prev: float, v_next: float, failure: bool) -> float:
         """Eq. (2) for a transition that is not from the start state."""
         if failure:
@@ -240,15 +272,17 @@ class GARIC(Learner):
         if not self._pending:
             return
         self._pending = False
+        # The state that follows the action, as the AEN sees it: its voltage input is the action.
+        z_next = self.aen_inputs_vector(x_next, self._last_voltage)
         if self._start:
             r_hat = 0.0  # eq. (2), start state
             self._start = False
         else:
-            v_next = 0.0
-            if not failure:
-                z_next = self.aen_inputs_vector(x_next, self._last_voltage)
-                v_next = self.aen(z_next)[1]
+            v_next = 0.0 if failure else self.aen(z_next)[1]
             r_hat = self.internal_reinforcement(float(reinforcement), self._v, v_next, failure)
+        step = self.eta * r_hat * self._s
+        if step != 0.0 and self.asn_update == "aen-gradient":
+            step *= self.dv_dvoltage(z_next)  # eq. (1): dv/dw = (dv/df)(df/dw), weights before the update
         if r_hat != 0.0:
             y = self._y
             z = self._z
@@ -256,9 +290,8 @@ class GARIC(Learner):
             self.a += (self.beta2 * r_hat) * np.outer(z, y * (1.0 - y) * _sgn(self.c))
             self.b += (self.beta1 * r_hat) * z
             self.c += (self.beta1 * r_hat) * y
-        # ASN, eq. (1) in momentum form: dw(n) = eta r_hat s df/dw + m dw(n-1).
+        # ASN, eq. (1) in momentum form: dw(n) = eta r_hat s dv/dw + m dw(n-1).
         self.dw *= self.momentum
-        step = self.eta * r_hat * self._s
         if step != 0.0:
             self.dw += step * self.asn.gradient_at(self._mu, self._f, self._den)
         w = self.asn.w
@@ -304,6 +337,7 @@ class GARIC(Learner):
             "force_scale": self.force_scale,
             "aen_init": self.aen_init,
             "initial_voltage": self.initial_voltage,
+            "asn_update": self.asn_update,
         }
 
     def stats(self) -> dict[str, float]:

@@ -30,38 +30,35 @@ def _three_panels(traces: list[tuple[dict[str, list[float]], str, str]], path: P
     plt.close(fig)
 
 
-def plot_all(
-    directory: Path,
-    normal: dict[str, Any],
-    failed: dict[str, Any],
-    per_mode: dict[str, list[list[dict[str, Any]]]],
-    summary: dict[str, Any],
-) -> None:
-    """fig9.png .. fig12.png as in seed 001 section 8.2."""
+def plot_all(directory: Path, traces: dict[str, Any], summary: dict[str, Any], *, tests: int) -> None:
+    """fig9.png .. fig12.png as in seed 001 section 8.2, from one seed.
+
+    ``traces``: ``normal`` and ``failed`` (the supervised controller alone) and
+    ``per_mode_first_test`` (mode -> the first test's trace per interaction, None where not kept);
+    ``summary``: that seed's summary (drops per interaction summed over its ``tests`` tests).
+    """
     _three_panels(
-        [(normal["trace"], "normal", "-"), (failed["trace"], "force failure at 5.5 s", "--")],
+        [(traces["normal"], "normal", "-"), (traces["failed"], "force failure at 5.5 s", "--")],
         directory / "fig9.png",
         "Supervised learning: normal (-) and with sensor failure (--) (seed 001 Fig. 9)",
     )
-    rl = per_mode["rl"][0]
-    if len(rl) < 2:
+    first = traces["per_mode_first_test"]
+    rl = first.get("rl", [])
+    if len(rl) < 2 or rl[1] is None:
         return
     _three_panels(
-        [
-            (rl[1]["trace"], "1st interaction after failure", "-"),
-            (rl[5]["trace"], "5th interaction after", "--"),
-        ]
-        if len(rl) > 5 and "trace" in rl[5]
-        else [(rl[1]["trace"], "1st interaction after failure", "-")],
+        [(rl[1], "1st interaction after failure", "-"), (rl[5], "5th interaction after", "--")]
+        if len(rl) > 5 and rl[5] is not None
+        else [(rl[1], "1st interaction after failure", "-")],
         directory / "fig10.png",
         "Reinforcement learning after the sensor failure (seed 001 Fig. 10)",
     )
-    hybrid = per_mode["hybrid"][0]
-    supervised = per_mode["supervised"][0]
-    if len(hybrid) < 2 or len(supervised) < 2:
+    hybrid = first.get("hybrid", [])
+    supervised = first.get("supervised", [])
+    if len(hybrid) < 2 or len(supervised) < 2 or hybrid[1] is None or supervised[1] is None:
         return
     _three_panels(
-        [(hybrid[1]["trace"], "hybrid", "-"), (supervised[1]["trace"], "supervised", "--")],
+        [(hybrid[1], "hybrid", "-"), (supervised[1], "supervised", "--")],
         directory / "fig11.png",
         "Hybrid (-) and supervised (--), first interaction after the failure (seed 001 Fig. 11)",
     )
@@ -81,8 +78,8 @@ def plot_all(
         label=f"hybrid (total {summary['total_drops']['hybrid']})",
     )
     ax.set_xlabel("interaction (the failure at 5.5 s of the first)")
-    ax.set_ylabel(f"drops over {summary['tests']} tests")
-    ax.set_title("Object drops after a simulated force-sensor failure (seed 001 Fig. 12)")
+    ax.set_ylabel(f"drops over {tests} tests")
+    ax.set_title(f"Drops after a simulated force-sensor failure, seed {summary['seed']} (seed 001 Fig. 12)")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

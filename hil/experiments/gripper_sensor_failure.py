@@ -13,15 +13,24 @@
 
 Drops and crushes are counted from the simulator's truth (the experimenter sees the can fall); the
 controllers only ever see the sensors.
+
+``--seeds A-B`` runs all of it for each seed (teacher, rules, tests, learners) and reports each seed
+and the medians over them; the figures come from the first seed. ``--offsets 0,100,...`` adds a
+sweep: the supervised rules over the same tests with each force offset (mN) from 5.5 s of the
+first interaction. With ``--summary PATH`` each finished seed is written to ``PATH.parts/`` at once
+and a rerun with the same options and config reuses it.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import itertools
 import statistics
 import sys
+from collections.abc import Callable
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -67,9 +76,11 @@ def run_interaction(
     duration_s: float,
     failure_from_s: float | None,
     keep_trace: bool = False,
+    offset_mN: float = FAILURE_OFFSET_MN,
 ) -> dict[str, Any]:
     """One interaction: the can placed between the open fingers, the experimenter's script, the
-    learner in charge (it keeps what it learned). Returns drops, crushes and optionally a trace."""
+    learner in charge (it keeps what it learned). The force reading is ``offset_mN`` high from
+    ``failure_from_s`` (trial time, s; None: never). Returns drops, crushes and optionally a trace."""
     from hil.experiments.lockstep import run_lockstep
 
     # Seed 001 section 8: "experiments were carried out with a range of weights in the metal can,
@@ -78,7 +89,7 @@ def run_interaction(
     extra_g = float(np.random.default_rng(seed).choice(TEST_MASSES_G))
     backend = replace(
         config.backend,
-        force_offset_mN=FAILURE_OFFSET_MN if failure_from_s is not None else 0.0,
+        force_offset_mN=offset_mN if failure_from_s is not None else 0.0,
         force_offset_from_s=failure_from_s if failure_from_s is not None else float("inf"),
         disturbance=replace(config.backend.disturbance, seed=seed),
         initial=replace(config.backend.initial, extra_mass_g=extra_g),
@@ -113,7 +124,7 @@ def _learner(config: HilConfig, kind: str, rules: dict[str, Any], seed: int) -> 
     if kind == "supervised":
         return NeurofuzzyController(rules["net"].copy())
     base = config.learner if isinstance(config.learner, GARICConfig) else GARICConfig()
-    rates = {k: getattr(base, k) for k in ("eta", "momentum", "beta1", "beta2", "gamma")}
+    rates = {k: getattr(base, k) for k in ("eta", "momentum", "beta1", "beta2", "gamma", "asn_update")}
     rng = np.random.default_rng(seed)
     if kind == "hybrid":
         ds = rules["dataset"]
@@ -140,8 +151,10 @@ def run_test(
     interaction_s: float,
     failure: bool = True,
     keep_traces: bool = False,
+    offset_mN: float = FAILURE_OFFSET_MN,
 ) -> list[dict[str, Any]]:
-    """One test: ``interactions`` interactions, the failure from 5.5 s of the first (or none)."""
+    """One test: ``interactions`` interactions, the failure (``offset_mN``) from 5.5 s of the
+    first (or none)."""
     learner = _learner(config, kind, rules, seed=10_000 + test)
     results = []
     try:
@@ -154,6 +167,7 @@ def run_test(
                     duration_s=interaction_s,
                     failure_from_s=(FAILURE_AT_S if i == 0 else 0.0) if failure else None,
                     keep_trace=keep_traces and i in (0, 1, 5),
+                    offset_mN=offset_mN,
                 )
             )
     finally:
@@ -167,28 +181,78 @@ def interactions_to_adapt(drops: list[int]) -> int:
     return max((i for i, d in enumerate(drops) if d > 0), default=0)
 
 
-def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
-    """Run the experiment from parsed CLI arguments; see the module docstring."""
-    from hil.cli import write_json_atomic
+def parse_seeds(text: str) -> list[int]:
+    """``"10-19"`` -> 10..19, ``"3"`` -> [3], ``"1,4,7"`` -> [1, 4, 7].
 
-    config = load_config(args.config)
-    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
-    say(f"gripper-sensor-failure: teacher and supervised training (seed {args.seed})")
-    rules = supervised_rules(config, args.seed)
+    Raises:
+        ValueError: for anything else (negative, empty, reversed, more than 1000 seeds).
+    """
+    seeds: list[int] = []
+    for part in text.split(","):
+        lo, sep, hi = part.strip().partition("-")
+        if not lo.isdigit() or (sep and not hi.isdigit()):
+            raise ValueError(f"seeds must look like 10-19, 3 or 1,4,7, got {text!r}")
+        a, b = int(lo), int(hi) if sep else int(lo)
+        if b < a:
+            raise ValueError(f"seed range {part.strip()!r} is reversed")
+        seeds.extend(range(a, b + 1))
+        if len(seeds) > 1000:
+            raise ValueError("at most 1000 seeds")
+    return seeds
+
+
+def parse_offsets(text: str) -> list[float]:
+    """``"0,100,200"`` -> [0.0, 100.0, 200.0] (mN, each within the sensor's +-2500 mN).
+
+    Raises:
+        ValueError: for a value that is not a finite number in range, or more than 50 of them.
+    """
+    out = []
+    for part in text.split(","):
+        try:
+            value = float(part)
+        except ValueError:
+            raise ValueError(
+                f"offsets must be numbers in mN separated by commas, got {part.strip()!r}"
+            ) from None
+        if not -2500.0 <= value <= 2500.0:
+            raise ValueError(f"offset {value!r} mN is outside -2500..2500")
+        out.append(value)
+    if not 1 <= len(out) <= 50:
+        raise ValueError("give 1 to 50 offsets")
+    return out
+
+
+def run_seed(
+    config: HilConfig,
+    seed: int,
+    *,
+    tests: int,
+    interactions: int,
+    interaction_s: float,
+    offsets: list[float],
+    keep_traces: bool,
+    say: Callable[..., None],
+) -> dict[str, Any]:
+    """Everything of the experiment for one seed: teacher and rules, the supervised controller
+    alone, the four modes over ``tests`` tests, the offset sweep. Returns the seed's summary (with
+    the traces the figures need under ``"traces"`` if ``keep_traces``)."""
+    say(f"gripper-sensor-failure: seed {seed}: teacher and supervised training")
+    rules = supervised_rules(config, seed)
     train = rules["train"]
     say(
         f"  dataset {len(rules['dataset'].targets)} samples from {rules['dataset'].trials_kept} good trials; "
         f"back-propagation {train.epochs} epochs, criterion {train.mse_history[-1]:.4f} "
         f"({'met' if train.converged else 'not met'})"
     )
-    long_s = 2 * args.interaction_s
+    long_s = 2 * interaction_s
     normal = run_interaction(
-        config, _learner(config, "supervised", rules, 0), seed=args.seed, duration_s=long_s,
-        failure_from_s=None, keep_trace=True,
+        config, _learner(config, "supervised", rules, 0), seed=seed, duration_s=long_s,
+        failure_from_s=None, keep_trace=keep_traces,
     )  # fmt: skip
     failed = run_interaction(
-        config, _learner(config, "supervised", rules, 0), seed=args.seed, duration_s=long_s,
-        failure_from_s=FAILURE_AT_S, keep_trace=True,
+        config, _learner(config, "supervised", rules, 0), seed=seed, duration_s=long_s,
+        failure_from_s=FAILURE_AT_S, keep_trace=keep_traces,
     )  # fmt: skip
     say(f"  supervised: {normal['drops']} drops in normal operation, {failed['drops']} with the failure")
     per_mode: dict[str, list[list[dict[str, Any]]]] = {}
@@ -200,30 +264,42 @@ def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
     }
     for kind, learner_kind in learner_of.items():
         runs = []
-        for test in range(args.tests):
+        for test in range(tests):
             runs.append(
                 run_test(
                     config,
                     learner_kind,
                     rules,
-                    test=args.seed * 1000 + test,
-                    interactions=args.interactions,
-                    interaction_s=args.interaction_s,
+                    test=seed * 1000 + test,
+                    interactions=interactions,
+                    interaction_s=interaction_s,
                     failure=kind != "supervised_normal",
-                    keep_traces=test == 0,
+                    keep_traces=keep_traces and test == 0,
                 )
             )
             say(f"  {kind:>10} test {test}: drops per interaction {[r['drops'] for r in runs[-1]]}")
         per_mode[kind] = runs
+    sweep: dict[str, int] = {}
+    for offset in offsets:
+        total = 0
+        for test in range(tests):
+            runs_ = run_test(
+                config,
+                "supervised",
+                rules,
+                test=seed * 1000 + test,
+                interactions=interactions,
+                interaction_s=interaction_s,
+                failure=offset != 0.0,
+                offset_mN=offset,
+            )
+            total += sum(r["drops"] for r in runs_)
+        sweep[f"{offset:g}"] = total
+        say(f"  supervised with a {offset:g} mN offset: {total} drops over {tests} tests")
     drops = {k: [[r["drops"] for r in test] for test in v] for k, v in per_mode.items()}
     crushes = {k: [[r["crushes"] for r in test] for test in v] for k, v in per_mode.items()}
-    summary = {
-        "experiment": "gripper-sensor-failure",
-        "seed": args.seed,
-        "tests": args.tests,
-        "interactions": args.interactions,
-        "interaction_s": args.interaction_s,
-        "failure": {"offset_mN": FAILURE_OFFSET_MN, "from_s_of_first_interaction": FAILURE_AT_S},
+    summary: dict[str, Any] = {
+        "seed": seed,
         "teacher": {
             "samples": len(rules["dataset"].targets),
             "trials_run": rules["dataset"].trials_run,
@@ -241,18 +317,119 @@ def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
         "adapted_within_6": {
             k: sum(1 for t in drops[k] if interactions_to_adapt(t) <= 6) for k in ("rl", "hybrid")
         },
+        "offset_sweep_supervised_drops": sweep,
+        "compute_p99_us_max": {
+            k: max(r["compute_p99_us"] for test in v for r in test) for k, v in per_mode.items()
+        },
     }
     summary["interactions_to_adapt_median"] = {
         k: statistics.median(v) for k, v in summary["interactions_to_adapt"].items()
     }
+    if keep_traces:
+        summary["traces"] = {
+            "normal": normal["trace"],
+            "failed": failed["trace"],
+            "per_mode_first_test": {k: [r.get("trace") for r in v[0]] for k, v in per_mode.items() if v},
+        }
+    return summary
+
+
+def medians(per_seed: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """Across seeds: the median total drops per mode, tests adapted within 6 interactions, the
+    seeds on which the supervised controller dropped the can with and without the failure, and the
+    sweep's median drops per offset."""
+    rows = [per_seed[s] for s in sorted(per_seed)]
+    modes = rows[0]["total_drops"].keys()
+    out: dict[str, Any] = {
+        "total_drops": {m: statistics.median(r["total_drops"][m] for r in rows) for m in modes},
+        "adapted_within_6": {
+            m: statistics.median(r["adapted_within_6"][m] for r in rows) for m in ("rl", "hybrid")
+        },
+        "seeds_supervised_drops_with_failure": [
+            r["seed"] for r in rows if r["total_drops"].get("supervised", 0) > 0
+        ],
+        "seeds_supervised_drops_normal": [
+            r["seed"] for r in rows if r["total_drops"].get("supervised_normal", 0) > 0
+        ],
+    }
+    offsets = rows[0]["offset_sweep_supervised_drops"].keys()
+    out["offset_sweep_supervised_drops"] = {
+        o: statistics.median(r["offset_sweep_supervised_drops"][o] for r in rows) for o in offsets
+    }
+    return out
+
+
+def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
+    """Run the experiment from parsed CLI arguments (see the module docstring); returns the exit
+    code: 0, or 2 for bad ``--seeds`` / ``--offsets``."""
+    from hil.cli import write_json_atomic
+    from hil.experiments.parts import load_part, parts_dir_for, save_part
+
+    try:
+        seeds = parse_seeds(args.seeds) if args.seeds else [args.seed]
+        offsets = parse_offsets(args.offsets) if args.offsets else []
+    except ValueError as exc:
+        print(f"gripper-sensor-failure: {exc}", file=sys.stderr)
+        return 2
+    config = load_config(args.config)
+    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
+    key = {
+        "tests": args.tests,
+        "interactions": args.interactions,
+        "interaction_s": args.interaction_s,
+        "offsets": offsets,
+        "config_sha256": hashlib.sha256(Path(args.config).read_bytes()).hexdigest(),
+    }
+    parts = parts_dir_for(args.summary)
+    per_seed: dict[int, dict[str, Any]] = {}
+    for i, seed in enumerate(seeds):
+        part_path = parts / f"seed{seed}.json"
+        keep = i == 0 and args.plots is not None
+        part = load_part(part_path, {**key, "traces": keep}, ("total_drops", "offset_sweep_supervised_drops"))
+        if part is not None:
+            say(f"gripper-sensor-failure: seed {seed}: reused {part_path}")
+        else:
+            part = run_seed(
+                config,
+                seed,
+                tests=args.tests,
+                interactions=args.interactions,
+                interaction_s=args.interaction_s,
+                offsets=offsets,
+                keep_traces=keep,
+                say=say,
+            )
+            save_part(part_path, {**key, "traces": keep}, part)
+        per_seed[seed] = part
+        say(
+            f"gripper-sensor-failure: seed {seed}: total drops {part['total_drops']}, "
+            f"tests adapted within 6 interactions {part['adapted_within_6']}"
+        )
+    first = per_seed[seeds[0]]
+    traces = first.pop("traces", None)
+    summary = {
+        "experiment": "gripper-sensor-failure",
+        "seeds": seeds,
+        "tests": args.tests,
+        "interactions": args.interactions,
+        "interaction_s": args.interaction_s,
+        "failure": {"offset_mN": FAILURE_OFFSET_MN, "from_s_of_first_interaction": FAILURE_AT_S},
+        "offsets": offsets,
+        "per_seed": {str(s): {k: v for k, v in per_seed[s].items() if k != "traces"} for s in seeds},
+        "median": medians(per_seed),
+    }
     write_json_atomic(args.summary, summary)
-    if args.plots is not None:
+    if args.plots is not None and traces is not None:
         from hil.experiments.gripper_plots import plot_all
 
         args.plots.mkdir(parents=True, exist_ok=True)
-        plot_all(args.plots, normal, failed, per_mode, summary)
+        plot_all(args.plots, traces, first, tests=args.tests)
+    med = summary["median"]
     say(
-        f"gripper-sensor-failure: total drops {summary['total_drops']}, crushes {summary['crushes']}, "
-        f"interactions to adapt (median) {summary['interactions_to_adapt_median']}; summary {args.summary}"
+        f"gripper-sensor-failure: seeds {seeds[0]}..{seeds[-1]}: median total drops {med['total_drops']}, "
+        f"tests adapted within 6 (median) {med['adapted_within_6']}, supervised dropped with the failure on "
+        f"{len(med['seeds_supervised_drops_with_failure'])} of {len(seeds)} seeds"
+        + (f", sweep (offset mN: median drops) {med['offset_sweep_supervised_drops']}" if offsets else "")
+        + f"; summary {args.summary}"
     )
     return 0

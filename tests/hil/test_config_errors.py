@@ -296,6 +296,16 @@ def test_a_section_that_is_not_a_table(
             "safety.kind",
             "not the 'gripper' rig's",
         ),
+        (
+            '[rig]\nid = "x"\nkind = "gripper"\n[filter]\nkind = "kalman"\n',
+            "filter.kind",
+            "a filter of the beam rig, not 'gripper'",
+        ),
+        (
+            '[rig]\nid = "x"\n[filter]\nkind = "gripper-kalman"\n',
+            "filter.kind",
+            "a filter of the gripper rig, not 'beam'",
+        ),
     ],
 )
 def test_wrong_types_and_cross_field_checks(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 from typing import Any
@@ -9,7 +10,7 @@ from typing import Any
 import pytest
 
 from hil.clock import VirtualClock
-from hil.config import load_config
+from hil.config import GripperKalmanConfig, load_config
 from hil.rig import build_rig
 from hil.session import RunOptions, Session
 
@@ -45,6 +46,20 @@ def test_each_learner_runs_the_gripper_within_limits(name: str) -> None:
     assert summary["loop"]["period_ms"] == 17.0
     by_kind = summary["safety"]["by_kind"]
     assert set(by_kind) <= {"clamp", "slew", "force_limit"}
+
+
+def test_the_gripper_runs_through_its_kalman_filter() -> None:
+    """The same rig with ``[filter] kind = "gripper-kalman"``: GARIC sees filtered slip and force."""
+    config = dataclasses.replace(load_config(DEPLOY / "gripper-sim.toml"), filter=GripperKalmanConfig())
+    clock = VirtualClock()
+    rig = build_rig(config, clock=clock, seed=0, lockstep=True)
+    session = Session(rig, clock, RunOptions(lockstep=True, duration_s=10.0, resume=False, checkpoints=False))
+    summary = session.run()
+    assert summary["filter"] == "gripper-kalman"
+    assert summary["ticks"] == math.ceil(10.0 / 0.017)
+    assert set(summary["safety"]["by_kind"]) <= {"clamp", "slew", "force_limit"}
+    state = rig.filter.state_dict()
+    assert state["kind"] == "gripper-kalman" and state["initialised"]
 
 
 def test_garic_runs_the_beam_from_config() -> None:

@@ -173,13 +173,14 @@ def test_sam_clips_to_action_limits_and_s_uses_the_applied_action() -> None:
 
 
 def test_asn_momentum_update_by_hand() -> None:
+    """The ``reinforce`` reading of eq. (1): dv/dw ~ df/dw, the sign from r_hat s."""
     eps = _eps()
     w0 = np.zeros((20, 8))
     w0[4, M := 4] = 0.6
     w0[4, 1] = 0.2
     w0[8, 7] = 1.0
     net = NeurofuzzyNetwork(weights=w0)
-    g = GARIC(net, np.random.default_rng(SEED), aen_init=0.1)
+    g = GARIC(net, np.random.default_rng(SEED), aen_init=0.1, asn_update="reinforce")
     g.a[:] = 0.0
     g.b[:] = 0.0
     g.c[:] = 0.0
@@ -218,6 +219,59 @@ def test_asn_momentum_update_by_hand() -> None:
 
     g.end_episode()
     assert not g.dw.any()
+
+
+def test_dv_dvoltage_is_the_aens_derivative_in_its_voltage_input() -> None:
+    g = GARIC(NeurofuzzyNetwork(), np.random.default_rng(5), aen_init=1.0)
+    x = np.array([12.0, 900.0])
+    for volts in (-1.0, 0.5, 3.3):
+        h = 1e-6
+        up = g.aen(g.aen_inputs_vector(x, volts + h))[1]
+        down = g.aen(g.aen_inputs_vector(x, volts - h))[1]
+        z = g.aen_inputs_vector(x, volts)
+        assert g.dv_dvoltage(z) == pytest.approx((up - down) / (2 * h), rel=1e-6)
+
+
+def test_asn_update_as_printed_goes_through_the_aen() -> None:
+    """Eq. (1) as printed: dw = eta r_hat s (dv/df)(df/dw), dv/df at the state after the action,
+    whose voltage input is that action, with the AEN weights before this step's update."""
+    w0 = np.zeros((20, 8))
+    w0[4, 4] = 0.6
+    w0[4, 1] = 0.2
+    w0[8, 7] = 1.0
+    x = np.array([7.5, 0.0])  # rules 4 (mu 0.75) and 8 (mu 0.25); f = 2.9
+    mu = np.zeros(20)
+    mu[4], mu[8] = 0.75, 0.25
+    g = GARIC(NeurofuzzyNetwork(weights=w0.copy()), np.random.default_rng(SEED), aen_init=0.5)
+    assert g.asn_update == "aen-gradient"
+    a0 = g.act(x)[0]
+    g.learn(0.0, x, False)  # start state: r_hat 0, neither the AEN nor the ASN moves
+    a1 = g.act(x)[0]
+    s1 = a1 - 2.9  # sigma = exp(-0) = 1
+    v_prev = g.aen(g.aen_inputs_vector(x, a0))[1]  # v(t-1): its voltage input is the action before
+    z_next = g.aen_inputs_vector(x, a1)
+    v_next = g.aen(z_next)[1]
+    dvdf = g.dv_dvoltage(z_next)
+    assert dvdf != 0.0
+    g.learn(0.4, x, False)
+    r_hat = 0.4 + 0.47 * v_next - v_prev
+    assert g.stats()["r_hat"] == pytest.approx(r_hat, rel=1e-12)
+    grad = np.outer(mu, (C - 2.9) / 0.85)
+    np.testing.assert_allclose(g.dw, 0.75 * r_hat * s1 * dvdf * grad, rtol=1e-10, atol=1e-15)
+    # The same step with the reinforce reading differs by exactly the factor dv/df.
+    r = GARIC(
+        NeurofuzzyNetwork(weights=w0.copy()),
+        np.random.default_rng(SEED),
+        aen_init=0.5,
+        asn_update="reinforce",
+    )
+    r.act(x)
+    r.learn(0.0, x, False)
+    r.act(x)
+    r.learn(0.4, x, False)
+    np.testing.assert_allclose(r.dw * dvdf, g.dw, rtol=1e-10, atol=1e-15)
+    with pytest.raises(ValueError, match="asn_update"):
+        GARIC(NeurofuzzyNetwork(), np.random.default_rng(0), asn_update="finite-difference")  # type: ignore[arg-type]
 
 
 def test_no_exploration_no_asn_learning() -> None:
