@@ -328,7 +328,7 @@ def plot_seeds(summaries: list[dict[str, Any]], path: Path, title: str | None = 
             b.plot(trial, steps, style, label=label)
     a.set_ylabel("final evaluation")
     a.set_ylim(0.5, 1.02)
-    a.legend(loc="lower right", fontsize="small")
+    m.legend(loc="upper left", fontsize="small", ncol=2)  # the success panel has room above its curves
     m.set_ylabel("success rate")
     m.set_ylim(0, 1.02)
     b.set_ylabel("insertion time, steps")
