@@ -391,6 +391,10 @@ def _bases() -> dict[str, dict[str, Any]]:
         {"kind": "offset", "sensor": "ball_position_m", "start_s": 1.0, "duration_s": 2.0}
     ]
     bases["beam-ase-ace-faults"] = ase
+    # The gripper's Kalman filter, which no shipped config selects by default.
+    filtered = copy.deepcopy(bases["gripper-sim"])
+    filtered["filter"] = {"kind": "gripper-kalman"}
+    bases["gripper-sim-kalman"] = filtered
     return bases
 
 
