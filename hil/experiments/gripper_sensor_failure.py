@@ -181,6 +181,20 @@ def interactions_to_adapt(drops: list[int]) -> int:
     return max((i for i, d in enumerate(drops) if d > 0), default=0)
 
 
+# The modules whose code makes a seed's numbers: a part made by other code is not reused.
+_RESULT_MODULES = (
+    "sim_backends.gripper",
+    "sim_backends.gripper_sensors",
+    "hil.config_gripper",
+    "hil.teacher",
+    "hil.tasks.gripper",
+    "learners.fuzzy",
+    "learners.garic",
+    "learners.hybrid",
+    "hil.experiments.gripper_sensor_failure",
+)
+
+
 def parse_seeds(text: str) -> list[int]:
     """``"10-19"`` -> 10..19, ``"3"`` -> [3], ``"1,4,7"`` -> [1, 4, 7].
 
@@ -363,7 +377,7 @@ def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
     """Run the experiment from parsed CLI arguments (see the module docstring); returns the exit
     code: 0, or 2 for bad ``--seeds`` / ``--offsets``."""
     from hil.cli import write_json_atomic
-    from hil.experiments.parts import load_part, parts_dir_for, save_part
+    from hil.experiments.parts import load_part, parts_dir_for, save_part, source_digest
 
     try:
         seeds = parse_seeds(args.seeds) if args.seeds else [args.seed]
@@ -379,6 +393,7 @@ def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
         "interaction_s": args.interaction_s,
         "offsets": offsets,
         "config_sha256": hashlib.sha256(Path(args.config).read_bytes()).hexdigest(),
+        "code": source_digest(*_RESULT_MODULES),
     }
     parts = parts_dir_for(args.summary)
     per_seed: dict[int, dict[str, Any]] = {}

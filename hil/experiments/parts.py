@@ -2,13 +2,17 @@
 
 An experiment that runs for an hour writes each finished piece (a seed, a seed and controller) to
 ``<summary>.parts/<name>.json`` at once, with the options it was made with; a rerun with the same
-options reads the piece instead of running it again. A part file is an input like any other: a
-missing, unreadable, malformed or mismatched file is ignored (the piece is run again), never an
-error.
+options reads the piece instead of running it again. The options include a digest of the source
+of the modules that make the numbers (:func:`source_digest`), so a part made by other code is run
+again rather than mixed with new results. A part file is an input like any other: a missing,
+unreadable, malformed or mismatched file is ignored (the piece is run again), never an error.
 """
 
 from __future__ import annotations
 
+import hashlib
+import importlib
+import inspect
 import json
 from pathlib import Path
 from typing import Any
@@ -17,6 +21,21 @@ from typing import Any
 def parts_dir_for(summary: Path) -> Path:
     """Where the parts of the run that writes ``summary`` go: ``<summary>.parts/`` beside it."""
     return summary.with_name(summary.name + ".parts")
+
+
+def source_digest(*modules: str) -> str:
+    """SHA-256 (16 hex digits) of the source files of the named modules, in the given order.
+
+    Raises:
+        ImportError: for a module that cannot be imported; OSError if its source cannot be read.
+    """
+    h = hashlib.sha256()
+    for name in modules:
+        path = inspect.getsourcefile(importlib.import_module(name))
+        if path is None:
+            raise OSError(f"no source file for module {name}")
+        h.update(name.encode() + b"\0" + Path(path).read_bytes() + b"\0")
+    return h.hexdigest()[:16]
 
 
 def _plain(key: dict[str, Any]) -> Any:

@@ -183,11 +183,23 @@ def _job(
 _PART_NEEDS = ("mean_final_evaluation_window", "success_rate_window", "max_penetration_mm", "per_trial")
 
 
+# The modules whose code makes a run's numbers: a part made by other code is not reused.
+_RESULT_MODULES = (
+    "sim_backends.bullet.peg",
+    "hil.tasks.peg",
+    "hil.experiments.peg_controllers",
+    "learners.srv_backprop",
+    "hil.experiments.peg_learning",
+)
+
+
 def _part_key(trials: int, variant: Variant, window_only: bool, learns: bool) -> dict[str, Any]:
     """What a finished run's numbers depend on besides seed and controller (checked on reuse)."""
+    from hil.experiments.parts import source_digest
     from sim_backends.bullet.peg import PegWorldConfig
 
     return {
+        "code": source_digest(*_RESULT_MODULES),
         "trials": trials,
         "variant": dataclasses.asdict(variant),
         "window_only": bool(window_only and not learns),
