@@ -293,24 +293,29 @@ def run_seed(
             )
             say(f"  {kind:>10} test {test}: drops per interaction {[r['drops'] for r in runs[-1]]}")
         per_mode[kind] = runs
+    drops = {k: [[r["drops"] for r in test] for test in v] for k, v in per_mode.items()}
+    # The supervised rules on these same tests have run already without the offset and with the
+    # paper's (they are a fixed controller on seeded rigs): the sweep reuses those two totals.
+    ran = {0.0: "supervised_normal", FAILURE_OFFSET_MN: "supervised"}
     sweep: dict[str, int] = {}
     for offset in offsets:
-        total = 0
-        for test in range(tests):
-            runs_ = run_test(
-                config,
-                "supervised",
-                rules,
-                test=seed * 1000 + test,
-                interactions=interactions,
-                interaction_s=interaction_s,
-                failure=offset != 0.0,
-                offset_mN=offset,
-            )
-            total += sum(r["drops"] for r in runs_)
+        if offset in ran:
+            total = int(sum(map(sum, drops[ran[offset]])))
+        else:
+            total = 0
+            for test in range(tests):
+                runs_ = run_test(
+                    config,
+                    "supervised",
+                    rules,
+                    test=seed * 1000 + test,
+                    interactions=interactions,
+                    interaction_s=interaction_s,
+                    offset_mN=offset,
+                )
+                total += sum(r["drops"] for r in runs_)
         sweep[f"{offset:g}"] = total
         say(f"  supervised with a {offset:g} mN offset: {total} drops over {tests} tests")
-    drops = {k: [[r["drops"] for r in test] for test in v] for k, v in per_mode.items()}
     crushes = {k: [[r["crushes"] for r in test] for test in v] for k, v in per_mode.items()}
     summary: dict[str, Any] = {
         "seed": seed,
