@@ -172,18 +172,48 @@ class LeanKalmanFilter(KalmanFilter):
         self.K, self.SI = k, si
 
 
-class _KalmanCheckpoint(Filter):
-    """The checkpoint of a gated Kalman filter: estimate, covariance, counters.
+# What the innovation gate says of one measured component (:meth:`_GatedKalman._gate`).
+GATE_USE, GATE_REJECT, GATE_RESYNC = 0, 1, 2
 
-    Subclasses set ``kind`` and ``dim`` and keep ``kf`` (a filterpy ``KalmanFilter``),
-    ``_initialised`` and ``_consecutive`` (consecutive rejections per measured component).
+
+class _GatedKalman(Filter):
+    """What the gated Kalman filters share: the innovation gate, reset, the checkpoint.
+
+    Subclasses set ``kind`` and ``dim``, keep ``kf`` (a filterpy ``KalmanFilter``) and
+    ``config`` (with ``gate_max_rejects``), set ``_gate2`` (the gate in standard deviations,
+    squared) and measure two components.
     """
 
     kind = ""
     dim = 0
     kf: KalmanFilter
+    config: Any
+    _gate2: float
     _initialised: bool
     _consecutive: list[int]
+
+    def reset(self) -> None:
+        self._initialised = False
+        self._consecutive = [0, 0]
+        self.rejected_total = 0
+
+    def _gate(self, i: int, z: float, innovation: float, s: float) -> int:
+        """Gate measured component ``i`` on its normalised innovation (``s`` its variance).
+
+        GATE_USE within ``gate_sigma``; GATE_REJECT beyond it (and for a missing value); after
+        ``gate_max_rejects`` consecutive rejections GATE_RESYNC: a real step (or a filter that lost
+        track), which the filter takes instead of coasting forever.
+        """
+        if not math.isfinite(z):
+            return GATE_REJECT
+        if innovation * innovation <= self._gate2 * s:
+            self._consecutive[i] = 0
+            return GATE_USE
+        self._consecutive[i] += 1
+        if self._consecutive[i] > self.config.gate_max_rejects:
+            self._consecutive[i] = 0
+            return GATE_RESYNC
+        return GATE_REJECT
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -215,7 +245,7 @@ class _KalmanCheckpoint(Filter):
         self._consecutive = [int(v) for v in np.asarray(state.get("consecutive_rejects", (0, 0))).tolist()]
 
 
-class BeamKalmanFilter(_KalmanCheckpoint):
+class BeamKalmanFilter(_GatedKalman):
     """Linear Kalman filter (filterpy) for the beam, gating outliers on the innovation.
 
     A measurement component whose innovation exceeds ``gate_sigma`` standard deviations of its
@@ -260,11 +290,6 @@ class BeamKalmanFilter(_KalmanCheckpoint):
         self._end = config.model_end_m
         self.reset()
 
-    def reset(self) -> None:
-        self._initialised = False
-        self._consecutive = [0, 0]
-        self.rejected_total = 0
-
     def _initialise(self, reading: Reading) -> None:
         pos, ang = float(reading.values[0]), float(reading.values[1])
         kf = self.kf
@@ -286,8 +311,8 @@ class BeamKalmanFilter(_KalmanCheckpoint):
         z0, z1 = values[0], values[1]
         x0, _, x2, _ = kf.x[:, 0].tolist()
         p0, _, p2, _ = kf.P.diagonal().tolist()
-        ok0 = self._accept(0, z0, z0 - x0, p0 + self._r0)
-        ok1 = self._accept(1, z1, z1 - x2, p2 + self._r1)
+        ok0 = self._gate(0, z0, z0 - x0, p0 + self._r0) != GATE_REJECT  # a resync is taken as is
+        ok1 = self._gate(1, z1, z1 - x2, p2 + self._r1) != GATE_REJECT
         if ok0 and ok1:
             z = self._z
             z[0, 0] = z0
@@ -304,19 +329,6 @@ class BeamKalmanFilter(_KalmanCheckpoint):
         rejected = (not ok0) + (not ok1)
         self.rejected_total += rejected
         return State(reading.t, np.array(estimate), kf.P.diagonal().copy(), reading, rejected)
-
-    def _accept(self, i: int, z: float, innovation: float, s: float) -> bool:
-        """Gate one measurement component on its normalised innovation."""
-        if not math.isfinite(z):
-            return False
-        if innovation * innovation <= self._gate2 * s:
-            self._consecutive[i] = 0
-            return True
-        self._consecutive[i] += 1
-        if self._consecutive[i] > self.config.gate_max_rejects:
-            self._consecutive[i] = 0
-            return True
-        return False
 
     def _project(self, x: list[float], values: list[float]) -> bool:
         """Enforce what the rig's geometry makes certain (bumpers and end stops) on estimate ``x``.
@@ -374,7 +386,7 @@ class DifferencingFilter(Filter):
         self.rejected_total = int(state.get("rejected_total", 0))
 
 
-class GripperKalmanFilter(_KalmanCheckpoint):
+class GripperKalmanFilter(_GatedKalman):
     """Kalman filter (filterpy) for the gripper's force and slip readings, with innovation gating.
 
     State [force mN, force rate mN/s, slip mm/s]; the force follows a constant-rate model driven by
@@ -419,11 +431,6 @@ class GripperKalmanFilter(_KalmanCheckpoint):
         self._gate2 = config.gate_sigma**2
         self.reset()
 
-    def reset(self) -> None:
-        self._initialised = False
-        self._consecutive = [0, 0]
-        self.rejected_total = 0
-
     def _centre(self, slip: float | None, force: float | None) -> None:
         """Put the estimate on the given readings (None keeps that part), velocities unknown."""
         kf = self.kf
@@ -454,8 +461,10 @@ class GripperKalmanFilter(_KalmanCheckpoint):
             kf.predict()
             x_force, _, x_slip = kf.x[:, 0].tolist()
             p_force, _, p_slip = kf.P.diagonal().tolist()
-            ok_slip, resync_slip = self._accept(0, slip, slip - x_slip, p_slip + self._r[0])
-            ok_force, resync_force = self._accept(1, force, force - x_force, p_force + self._r[1])
+            gate_slip = self._gate(0, slip, slip - x_slip, p_slip + self._r[0])
+            gate_force = self._gate(1, force, force - x_force, p_force + self._r[1])
+            ok_slip, resync_slip = gate_slip == GATE_USE, gate_slip == GATE_RESYNC
+            ok_force, resync_force = gate_force == GATE_USE, gate_force == GATE_RESYNC
             if ok_slip and ok_force:
                 z = self._z
                 z[0, 0] = slip
@@ -477,19 +486,6 @@ class GripperKalmanFilter(_KalmanCheckpoint):
         estimate = np.array((x[2, 0], x[0, 0]))
         variance = np.array((kf.P[2, 2], kf.P[0, 0]))
         return State(reading.t, estimate, variance, reading, rejected)
-
-    def _accept(self, i: int, z: float, innovation: float, s: float) -> tuple[bool, bool]:
-        """(use this component in the update, re-centre on it) for component ``i`` (0 slip, 1 force)."""
-        if not math.isfinite(z):
-            return False, False
-        if innovation * innovation <= self._gate2 * s:
-            self._consecutive[i] = 0
-            return True, False
-        self._consecutive[i] += 1
-        if self._consecutive[i] > self.config.gate_max_rejects:
-            self._consecutive[i] = 0
-            return False, True
-        return False, False
 
 
 class RawFilter(Filter):
