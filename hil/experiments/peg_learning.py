@@ -234,13 +234,18 @@ def run_experiment(
         if name not in CONTROLLERS:
             raise KeyError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
     per_seed: dict[int, dict[str, Any]] = {s: {} for s in seeds}
+    # One key per controller (it reads the result modules' source), for every seed's load and save.
+    keys = (
+        {c: _part_key(trials, variant, baselines_window_only, c == "learner") for c in controllers}
+        if parts_dir is not None
+        else {}
+    )
     pairs = []
     for s in seeds:
         for c in controllers:
             part = None
             if parts_dir is not None:
-                key = _part_key(trials, variant, baselines_window_only, c == "learner")
-                part = load_part(parts_dir / f"seed{s}-{c}.json", key, _PART_NEEDS)
+                part = load_part(parts_dir / f"seed{s}-{c}.json", keys[c], _PART_NEEDS)
             if part is None:
                 pairs.append((s, c))
             else:
@@ -251,8 +256,7 @@ def run_experiment(
     def finished(s: int, c: str, result: dict[str, Any]) -> None:
         per_seed[s][c] = result
         if parts_dir is not None:
-            key = _part_key(trials, variant, baselines_window_only, c == "learner")
-            save_part(parts_dir / f"seed{s}-{c}.json", key, result)
+            save_part(parts_dir / f"seed{s}-{c}.json", keys[c], result)
 
     if jobs <= 1:
         for s, c in pairs:
@@ -314,11 +318,9 @@ def plot_seeds(summaries: list[dict[str, Any]], path: Path, title: str | None = 
     A learner is labelled with its variant; baselines that every run shares (same seeds, same
     trials) are drawn once. Baselines run only over the window start there.
     """
-    import matplotlib
+    from hil.experiments.plots import _pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     fig, (a, m, b) = plt.subplots(3, 1, figsize=(7.5, 8.5), sharex=True)
     drawn: set[tuple[str, tuple[int, ...]]] = set()
     for summary in summaries:
