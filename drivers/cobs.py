@@ -2,7 +2,7 @@
 
 COBS rewrites a byte string so that it contains no 0x00, at a cost of at most one byte per 254 (plus
 one), so that 0x00 can delimit frames on a byte stream: a receiver that loses sync simply waits for
-the next 0x00 (the gripper ICD, DESIGN.md "Wire ICDs").
+the next 0x00 (the gripper ICD, docs/icd.md).
 
 The encoded form is a sequence of blocks ``code, data[code - 1]``: each block stands for its
 ``code - 1`` data bytes followed by an implied 0x00, except that a block with code 0xFF (254 data

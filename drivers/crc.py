@@ -1,4 +1,4 @@
-"""The two CRCs of the wire ICDs (DESIGN.md "Wire ICDs"), table-driven.
+"""The two CRCs of the wire ICDs (docs/icd.md), table-driven.
 
 * CRC-8/SAE-J1850: poly 0x1D, init 0xFF, xorout 0xFF, not reflected (check value of b"123456789": 0x4B),
   over bytes 0-6 of every beam CAN frame.

@@ -1,6 +1,6 @@
 """Clocks: the one place hil reads time.
 
-The loop owns time (DESIGN.md): every component that needs the time gets a :class:`Clock`
+The loop owns time (docs/architecture.md): every component that needs the time gets a :class:`Clock`
 injected. :class:`MonotonicClock` is real time for a rig; :class:`VirtualClock` is lockstep time for
 simulated backends, where "sleeping" until a deadline simply moves the clock to it.
 """

@@ -19,7 +19,7 @@ from typing import Any, Literal
 from hil.errors import ConfigError
 from hil.tomlconf import build, choices, field_range, load_toml
 
-# -- the beam rig (DESIGN.md "The rigs", seed 000 Fig. 9) ------------------------------------------
+# -- the beam rig (docs/icd.md "The rigs", seed 000 Fig. 9) ------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -50,7 +50,7 @@ class BeamPhysics:
 
 @dataclass(frozen=True)
 class BeamNoise:
-    """Sensor models of the beam (DESIGN.md): noise, outliers, quantisation."""
+    """Sensor models of the beam (docs/icd.md "The rigs"): noise, outliers, quantisation."""
 
     position_sigma_m: float = field(default=0.002, metadata=field_range(0.0, 0.1))
     outlier_probability: float = field(default=0.01, metadata=field_range(0.0, 1.0))
@@ -471,7 +471,7 @@ class ApiConfig:
 
 @dataclass(frozen=True)
 class TelemetryConfig:
-    """``[telemetry]``: the Zenoh session the daemon publishes on (DESIGN.md "Telemetry over Zenoh").
+    """``[telemetry]``: the Zenoh session the daemon publishes on (docs/icd.md "Telemetry over Zenoh").
 
     The default is a peer listening on loopback only, so ``hil monitor --connect tcp/127.0.0.1:7447``
     on the same machine sees the rig and nothing is exposed to the network; a site points its rigs

@@ -14,7 +14,7 @@ actuators, so a new rig needs a DBC and a config, not code (``docs/hardware.md``
     message = "BEAM_SENSORS"
     signal = "ball_position"
 
-The serial backend speaks the gripper ICD of ``DESIGN.md`` (COBS frames with CRC-16), whose fields
+The serial backend speaks the gripper ICD of ``docs/icd.md`` (COBS frames with CRC-16), whose fields
 are fixed, so it only needs the port.
 """
 
@@ -87,7 +87,7 @@ class CanFaultFlag:
 
 @dataclass(frozen=True)
 class CanHeartbeat:
-    """The rig's heartbeat message (DESIGN.md ``RIG_HEARTBEAT``)."""
+    """The rig's heartbeat message (docs/icd.md ``RIG_HEARTBEAT``)."""
 
     message: str = "RIG_HEARTBEAT"
     state_signal: str = "state"
@@ -107,7 +107,7 @@ class CanBackendConfig:
     channel: str = "can0"
     """python-can channel, passed through (``can0``, ``/dev/ttyACM0``, ``239.74.163.2``, ...)."""
     bitrate: int | None = field(default=500_000, metadata=field_range(1))
-    """Bus bit rate, bit/s (DESIGN.md: 500 kbit/s); None leaves the interface's own setting."""
+    """Bus bit rate, bit/s (docs/icd.md: 500 kbit/s); None leaves the interface's own setting."""
     bus_options: dict[str, str] = field(default_factory=dict)
     """Further keyword arguments for ``can.Bus``, as strings (``sleep_after_open = "0"``); numbers
     and booleans are converted (``"0"`` -> 0, ``"true"`` -> True)."""
@@ -149,7 +149,7 @@ class CanBackendConfig:
 
 @dataclass(frozen=True)
 class SerialBackendConfig:
-    """``[backend]`` with ``kind = "serial"``: the gripper on a serial port (DESIGN.md gripper ICD)."""
+    """``[backend]`` with ``kind = "serial"``: the gripper on a serial port (the gripper ICD, docs/icd.md)."""
 
     kind: Literal["serial"] = "serial"
     port: str = "/dev/ttyUSB0"

@@ -1,4 +1,4 @@
-"""Configuration of the simulated two-finger gripper (seed 001 section 2; DESIGN.md "The rigs").
+"""Configuration of the simulated two-finger gripper (seed 001 section 2; docs/icd.md "The rigs").
 
 ``[backend]`` with ``kind = "sim"`` and ``model = "gripper"`` is a :class:`GripperSimConfig`; its tables
 ``[backend.physics]``, ``[backend.noise]``, ``[backend.disturbance]`` and ``[backend.initial]`` are the

@@ -3,7 +3,7 @@
     hil record [--connect ENDPOINT ...] [--mode peer|client] [--scout] --out FILE.mcap
                [--duration S] [--keys 'hil/**'] [--progress S]
 
-Data flow (DESIGN.md "Telemetry over Zenoh")::
+Data flow (docs/icd.md "Telemetry over Zenoh")::
 
     Zenoh threads                      one writer thread
     subscriber  hil/**        ─┐
@@ -13,7 +13,7 @@ Data flow (DESIGN.md "Telemetry over Zenoh")::
                                                                                  FILE.mcap
 
 One MCAP channel per key (topic = the Zenoh key, message encoding ``json``), with a JSON Schema
-(encoding ``jsonschema``) per message kind of DESIGN.md: telemetry, episode, event, stats, status,
+(encoding ``jsonschema``) per message kind of docs/icd.md: telemetry, episode, event, stats, status,
 alive. Keys of no known kind are still recorded, on schema-less channels (schema id 0); a payload that
 is not JSON goes on a second channel of the same topic with message encoding
 ``application/octet-stream`` so that the JSON channels stay decodable. A liveliness token appearing or

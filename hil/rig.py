@@ -182,7 +182,7 @@ def seed_sequence(seed: int) -> tuple[int, int]:
 
 
 class Task(Protocol):
-    """The task contract (DESIGN.md): reinforcement and failure, recovery, and the action map."""
+    """The task contract (docs/architecture.md): reinforcement and failure, recovery, and the action map."""
 
     @property
     def recovering(self) -> bool: ...

@@ -1,4 +1,4 @@
-"""One run of a rig: the tick of DESIGN.md, stop conditions, checkpoints and the summary.
+"""One run of a rig: the tick of docs/architecture.md, stop conditions, checkpoints and the summary.
 
 Per tick (each stage timed)::
 
@@ -46,7 +46,7 @@ from hil.telemetry import Telemetry
 from learners.base import LearnerStateError as _LearnerStateMismatch
 
 CONTROL_MODES = ("inactive", "active", "fault", "estop")
-"""The daemon's control mode (DESIGN.md telemetry ``mode``) and its lifecycle:
+"""The daemon's control mode (the telemetry ``mode`` of docs/icd.md) and its lifecycle:
 
 * ``inactive`` until the first good sensor read (and after the run): the safe command;
 * ``active``: the learner's commands go to the rig (through the safety supervisor);

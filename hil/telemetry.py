@@ -1,4 +1,4 @@
-"""Telemetry over Eclipse Zenoh, and the few remote commands a rig accepts (DESIGN.md "Telemetry").
+"""Telemetry over Eclipse Zenoh, and the few remote commands a rig accepts (docs/icd.md).
 
 The loop hands each tick's numbers to :meth:`Telemetry.publish_tick`, which only appends a tuple to
 a bounded queue (a few microseconds); everything else happens on the telemetry thread: opening the

@@ -1,4 +1,4 @@
-"""The learner contract (DESIGN.md "Contracts").
+"""The learner contract (docs/architecture.md "Contracts").
 
 A learner maps an observation vector to an action and learns on-line from the reinforcement that
 followed. It never sees the backend, the clock or the config file: everything it needs arrives as

@@ -1,8 +1,8 @@
-"""Analytic ball-on-beam rig (seed 000, Fig. 9; parameters in DESIGN.md "The rigs").
+"""Analytic ball-on-beam rig (seed 000, Fig. 9; parameters in docs/icd.md "The rigs").
 
 Physics, integrated with fixed sub-steps of at most ``substep_s``:
 
-* motor (first order in beam rate, DESIGN.md): th'' = (K u - th') / tau, K = rate_at_full / u_max,
+* motor (first order in beam rate, docs/icd.md): th'' = (K u - th') / tau, K = rate_at_full / u_max,
   solved exactly over each sub-step because u is held constant (zero-order hold);
 * beam bumpers at +-bumper_rad, inelastic: the beam stops dead and stays while pushed into them;
 * ball rolling without slipping (solid sphere, hence 5/7): x'' = (5/7)(x th'^2 - g sin th) - c x',

@@ -1,4 +1,4 @@
-"""The beam's sensor model, shared by the analytic and the pybullet beam (DESIGN.md "The rigs").
+"""The beam's sensor model, shared by the analytic and the pybullet beam (docs/icd.md "The rigs").
 
 Pressure-strip ball position with Gaussian noise and a fraction of outliers (the ball jumps),
 quantised to the ADC step and clipped to the strip; potentiometer angle with noise, quantised; the

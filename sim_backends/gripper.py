@@ -1,4 +1,4 @@
-"""Analytic two-finger gripper holding a thin-walled can (seed 001 section 2; DESIGN.md "The rigs").
+"""Analytic two-finger gripper holding a thin-walled can (seed 001 section 2; docs/icd.md "The rigs").
 
 Physics, integrated with fixed sub-steps of at most ``substep_s`` (parameters and the reasons for
 them in :mod:`hil.config_gripper`):

@@ -2,7 +2,7 @@
 
 :class:`HilRigEnv` assembles the rig of a config file with :func:`hil.rig.build_rig` (backend, filter,
 task, safety supervisor) on a :class:`~hil.clock.VirtualClock` and runs it in lockstep: one
-:meth:`~HilRigEnv.step` is one loop period of DESIGN.md's tick, with the agent in the learner's place::
+:meth:`~HilRigEnv.step` is one loop period (docs/architecture.md), with the agent in the learner's place::
 
     safety.check(action, state) -> command; backend.write(command); clock += period_s;
     backend.read() -> reading; filter.update(reading, held command) -> state; task.evaluate(state)

@@ -140,7 +140,7 @@ class _RxListener(can.Listener):
 
 
 class CanBackend(Backend):
-    """A rig on a CAN bus (``[backend] kind = "can"``), e.g. the beam of DESIGN.md's CAN ICD.
+    """A rig on a CAN bus (``[backend] kind = "can"``), e.g. the beam of the CAN ICD of docs/icd.md.
 
     Sensors, actuators, fault flags and the heartbeat are mapped onto DBC signals by the config
     (:class:`~hil.config_drivers.CanBackendConfig`). After a successful :meth:`open`, :meth:`read`

@@ -1,6 +1,6 @@
 """Frames of a DBC <-> physical signal values, with the beam ICD's rolling counter and CRC.
 
-The ICD (DESIGN.md "Wire ICDs") protects every rig frame that carries a ``counter`` and a ``crc``
+The ICD (docs/icd.md) protects every rig frame that carries a ``counter`` and a ``crc``
 signal: the counter goes +1 mod 16 per frame, and the crc is CRC-8/SAE-J1850 over bytes 0-6 (the crc
 itself sits in byte 7). :class:`CanFrameCodec` fills both on :meth:`~CanFrameCodec.encode` and checks
 both on :meth:`~CanFrameCodec.decode`, which never raises: whatever arrives on a bus is either a
@@ -23,7 +23,7 @@ from cantools.database.can import Signal as DbcSignal
 from drivers.crc import crc8_sae_j1850
 from hil.errors import BackendError
 
-# Bytes the CRC covers (DESIGN.md: "over bytes 0-6"); the crc signal must be the byte after them.
+# Bytes the CRC covers (docs/icd.md: "over bytes 0-6"); the crc signal must be the byte after them.
 CRC_COVERED_BYTES = 7
 
 REJECT_REASONS: tuple[str, ...] = ("crc", "counter", "length", "unknown_id", "malformed")

@@ -1,4 +1,4 @@
-"""The gripper rig on a serial port: COBS frames with CRC-16 (DESIGN.md "Wire ICDs", gripper).
+"""The gripper rig on a serial port: COBS frames with CRC-16 (docs/icd.md, gripper).
 
 :mod:`drivers.serial.protocol` encodes and decodes the frames; :mod:`drivers.serial.backend` runs
 them over pyserial behind hil's backend contract. Registered as ``"serial"`` in

@@ -1,4 +1,4 @@
-"""The gripper on a serial port (DESIGN.md gripper ICD) behind hil's backend contract.
+"""The gripper on a serial port (the gripper ICD, docs/icd.md) behind hil's backend contract.
 
 Threads: the loop thread calls :meth:`SerialBackend.read` (returns at once, from a latest-value
 cache) and :meth:`SerialBackend.write` (encodes and hands one COMMAND frame to the OS, never

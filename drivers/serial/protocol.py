@@ -1,4 +1,4 @@
-"""The gripper's serial ICD (DESIGN.md "Wire ICDs"): frame encoding and a resynchronising decoder.
+"""The gripper's serial ICD (docs/icd.md): frame encoding and a resynchronising decoder.
 
 On the wire every frame is ``cobs_encode(payload + crc) + b"\\x00"`` where ``crc`` is the
 CRC-16/CCITT-FALSE of ``payload``, little endian, and the payload is ``type uint8, seq uint8`` and

@@ -1,4 +1,4 @@
-"""Ball-on-beam rig (seed 000, Fig. 9; DESIGN.md "The rigs") simulated in pybullet.
+"""Ball-on-beam rig (seed 000, Fig. 9; docs/icd.md "The rigs") simulated in pybullet.
 
 The same rig as :mod:`sim_backends.beam`, with the ball's dynamics left to a rigid-body engine
 instead of the closed-form x'' = (5/7)(x th'^2 - g sin th) - c x':
@@ -15,7 +15,7 @@ instead of the closed-form x'' = (5/7)(x th'^2 - g sin th) - c x':
   pybullet's own velocity damping is off; instead a force along the beam of (7/5) m (-c x' + roughness)
   is applied at the centre every step, which is exactly the analytic model's rolling resistance
   -c x' and surface random walk once the 5/7 of rolling is taken out.
-* **Motor** (DESIGN.md): th'' = (K u - th') / tau with u held between writes. The rate state is
+* **Motor** (docs/icd.md): th'' = (K u - th') / tau with u held between writes. The rate state is
   integrated exactly over each step and imposed as the target of pybullet's velocity motor with a
   large force limit: the amplifier-driven motor is stiff, so the ball's load does not slow the beam,
   as in the analytic model. Chosen over torque control because a torque would need the beam's

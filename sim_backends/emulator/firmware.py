@@ -6,7 +6,7 @@ into frames and hands it the commands it decoded. Everything is stamped on an in
 emulator runs on the monotonic clock, shared by every process on the machine, which is what lets a
 test compare the rig's and the daemon's times).
 
-Watchdog (DESIGN.md): "the rig zeroes the motor and reports state 3 if no valid command arrives for
+Watchdog (docs/icd.md): "the rig zeroes the motor and reports state 3 if no valid command arrives for
 200 ms". It is armed by the first valid command (a rig switched on before its host waits in state 1,
 ready); the next valid command clears the fault (state 1 with the enable bit clear, 2 with it set).
 

@@ -1,6 +1,6 @@
 """The wire side of the emulated rigs: the beam's CAN frames and the gripper's serial frames.
 
-A link turns the firmware's sensor samples into the ICD's frames (DESIGN.md "Wire ICDs"), sends the
+A link turns the firmware's sensor samples into the ICD's frames (docs/icd.md), sends the
 heartbeat, and hands the firmware every valid command it receives (on its own receiver thread, so a
 command acts on the simulation the moment it arrives, as on firmware with a receive interrupt).
 """

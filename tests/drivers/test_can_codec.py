@@ -1,4 +1,4 @@
-"""CanFrameCodec against deploy/beam.dbc and the beam ICD (DESIGN.md "Wire ICDs")."""
+"""CanFrameCodec against deploy/beam.dbc and the beam ICD (docs/icd.md)."""
 
 from __future__ import annotations
 

@@ -25,7 +25,7 @@ G = PHYSICS.g_m_s2
 
 
 def continuous_matrix(physics: BeamPhysics) -> np.ndarray:
-    """The augmented 5x5 linear model [x, v, th, w, u] with u held (u' = 0), from DESIGN.md."""
+    """The augmented 5x5 linear model [x, v, th, w, u] with u held (u' = 0), from docs/icd.md."""
     k = physics.rate_at_full_rad_s / physics.voltage_max_V
     a = np.zeros((5, 5))
     a[0, 1] = 1.0

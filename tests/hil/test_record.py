@@ -1,7 +1,7 @@
 """hil record: schemas, the MCAP sink, the recorder's queue, and end to end over real Zenoh on loopback.
 
 The end-to-end tests run ``python -m hil.record`` as a subprocess against a peer session of this process
-that listens on a free loopback port (no multicast scouting), publishing the DESIGN.md payloads.
+that listens on a free loopback port (no multicast scouting), publishing the payloads of docs/icd.md.
 """
 
 from __future__ import annotations

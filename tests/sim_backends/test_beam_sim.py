@@ -18,7 +18,7 @@ from hil.errors import BackendError, UnknownBackendError
 from sim_backends.beam import BeamSim
 
 PERIOD_S = 0.05
-K_RAD_S_PER_V = 2.0 / 10.0  # DESIGN.md: full command (10 V) turns the beam at 2 rad/s
+K_RAD_S_PER_V = 2.0 / 10.0  # docs/icd.md: full command (10 V) turns the beam at 2 rad/s
 TAU_S = 0.1
 G = 9.81
 BUMPER_RAD = math.radians(20.0)
