@@ -156,6 +156,9 @@ def build_parser() -> argparse.ArgumentParser:
     teach.add_argument("--seed", type=int, default=0)
     teach.add_argument("--trials", type=_positive_int, default=15, help="good trials to keep (default 15)")
     teach.add_argument("--max-epochs", type=_positive_int, default=60, help="back-propagation epochs at most")
+    teach.add_argument(
+        "--teacher", choices=("band", "minimum-force"), default="band", help="the scripted teacher"
+    )
 
     rules = sub.add_parser("rules", help="print a neurofuzzy rule base as seed 001's Table 1")
     rules.add_argument("checkpoint", type=Path, help="a checkpoint file, or a directory (its newest)")
@@ -283,6 +286,12 @@ def build_parser() -> argparse.ArgumentParser:
     gs.add_argument("--interactions", type=_positive_int, default=8, help="interactions per test (default 8)")
     gs.add_argument("--interaction-s", type=_positive_float, default=6.0, help="length of one interaction, s")
     gs.add_argument("--config", type=Path, default=Path("deploy/gripper-sim.toml"), help="rig config")
+    gs.add_argument(
+        "--teacher",
+        choices=("band", "minimum-force"),
+        default="band",
+        help="the scripted teacher: a fixed hold band, or the operator who seeks the minimum force",
+    )
     gs.add_argument("--summary", type=Path, required=True, metavar="PATH", help="summary JSON")
     gs.add_argument("--plots", type=Path, metavar="DIR", help="write fig9..fig12 PNGs here")
     gs.add_argument("--quiet", action="store_true")
@@ -607,7 +616,9 @@ def cmd_teach(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     if config.rig.kind != "gripper":
         raise ConfigError(args.config, "rig.kind", "hil teach needs a gripper rig")
-    out = supervised_rules(config, args.seed, max_epochs=args.max_epochs, trials=args.trials)
+    out = supervised_rules(
+        config, args.seed, max_epochs=args.max_epochs, trials=args.trials, teacher=args.teacher
+    )
     args.out.mkdir(parents=True, exist_ok=True)
     out["dataset"].save(args.out / "dataset.npz")
     np.savez(args.out / "rules.npz", w=out["net"].w)

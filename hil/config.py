@@ -239,6 +239,10 @@ class GripperTaskConfig:
     gripped_force_mN: float = field(default=400.0, metadata=field_range(0.0, 2500.0))
     """A drop is inferred when the force falls below drop_force_mN after having exceeded this."""
     drop_force_mN: float = field(default=250.0, metadata=field_range(0.0, 2500.0))
+    """... 250 mN sits above the sensor-failure offset, so the learner hears of every drop. Seed 001
+    infers a drop when "the force signal falls to zero from a positive value": 30 mN (the touch
+    threshold, 6 sigma of the strain gauge's noise) is that reading, and with an offset the learner
+    then never hears of a drop (``deploy/gripper-sim-rubber.toml``)."""
     alpha: float = field(default=0.85, metadata=field_range(0.0, 1.0))
     """Transition probability into the desired state (seed 001: 0.85); used for expected rewards."""
     beta: float = field(default=0.12, metadata=field_range(0.0, 1.0))

@@ -74,13 +74,34 @@ class GripperPhysics:
     crush_hardening_mN_per_mm: float = field(default=200.0, metadata=field_range(0.0, 1e6))
     """The yield force grows by this much per mm of permanent deformation (the crumpled wall stiffens):
     a stalled drive at full voltage (2500 mN) crushes the can by 2.5 mm and stops."""
+    friction: Literal["rate-strengthening", "rubber"] = "rate-strengthening"
+    """The pads' sliding friction. ``rate-strengthening``: mu = mu_kinetic + mu_per_mm_s |w| from the
+    first mm/s of slip, so every slip is catchable. ``rubber``: a viscoelastic curve with a static
+    value, a narrow creep band up to a peak and weakening past it (``mu_creep_peak``,
+    ``creep_speed_mm_s``, ``weakening_speed_mm_s``, ``mu_kinetic`` as its high-speed value): a load
+    above the peak runs away (``deploy/gripper-sim-rubber.toml`` and docs/gripper-world.md)."""
     mu_static: float = field(default=0.5, metadata=field_range(0.0, 5.0, lo_open=True))
     """Static friction coefficient at each of the two contacts: the grip holds a load up to
-    2 mu_static F."""
+    2 mu_static F (rubber pads on a painted can: 0.5 is a handbook-level value)."""
+    mu_creep_peak: float = field(default=0.55, metadata=field_range(0.0, 5.0, lo_open=True))
+    """Peak of the rubber's friction curve, reached at ``creep_speed_mm_s``: between 0 and that
+    speed the can creeps (mu rises from mu_static, linearly), so a load up to 2 mu_creep_peak F
+    only creeps and stops when the load falls or the grip rises. Viscoelastic rubber friction peaks
+    about 10 % above its static value (Grosch-type master curves)."""
+    creep_speed_mm_s: float = field(default=5.0, metadata=field_range(0.01, 1000.0))
+    """Slip speed of the friction peak, mm/s: ten counts of the slip sensor, so incipient slip (a
+    creep) is what the sensor sees first; rubber on smooth surfaces at room temperature peaks at
+    millimetres to centimetres per second."""
     mu_kinetic: float = field(default=0.45, metadata=field_range(0.0, 5.0))
-    """Kinetic friction coefficient of a slipping can (at zero slip speed)."""
+    """Kinetic friction coefficient. ``rate-strengthening``: at zero slip speed. ``rubber``: well past
+    the peak (mu falls from mu_creep_peak towards this with the scale ``weakening_speed_mm_s``)."""
+    weakening_speed_mm_s: float = field(default=40.0, metadata=field_range(0.01, 1000.0))
+    """Speed scale of the weakening past the peak, mm/s: mu = mu_kinetic + (peak - mu_kinetic)
+    exp(-(|w| - creep_speed) / weakening_speed). A load above 2 mu_creep_peak F runs away: the
+    faster it slides, the less friction holds it."""
     mu_per_mm_s: float = field(default=0.004, metadata=field_range(0.0, 1.0))
-    """Rate strengthening of the rubber pads: mu = mu_kinetic + mu_per_mm_s |slip speed| (per mm/s)."""
+    """Rate strengthening, per mm/s: ``rate-strengthening``: mu = mu_kinetic + this |w|; ``rubber``:
+    added to the curve (0 there: none). The pybullet gripper uses it as its only speed dependence."""
     can_mass_g: float = field(default=30.0, metadata=field_range(1.0, 10000.0))
     """Mass of the empty can, g."""
     g_m_s2: float = field(default=9.81, metadata=field_range(0.0, 100.0))
@@ -96,6 +117,8 @@ class GripperPhysics:
     def validate(self) -> None:
         if self.mu_kinetic > self.mu_static:
             raise ValueError(("mu_kinetic", f"must not exceed mu_static ({self.mu_static!r})"))
+        if self.mu_creep_peak < self.mu_static:
+            raise ValueError(("mu_creep_peak", f"must not be below mu_static ({self.mu_static!r})"))
 
 
 @dataclass(frozen=True)
@@ -172,6 +195,9 @@ class DisturbanceConfig:
     (``inf``: never). The can only fits once the gap is at least its width plus
     ``replace_clearance_mm``; until then the experimenter waits for the fingers to open."""
     replace_clearance_mm: float = field(default=2.0, metadata=field_range(0.0, 1000.0))
+    mass_ramp_s: float = field(default=0.0, metadata=field_range(0.0, 10.0))
+    """A mass change is a hand lowering a weight into the can (or lifting one out): the extra mass
+    moves linearly to its new value over this time, s (0: a step)."""
 
     def validate(self) -> None:
         for i, (t, mass) in enumerate(self.mass_changes):

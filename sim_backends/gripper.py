@@ -280,6 +280,7 @@ class GripperSim(GripperSensorModel, SimulatedBackend):
         self._deform = 0.0
         self._width = p.can_diameter_mm
         self._extra_g = init.extra_mass_g
+        self._ramp = (0.0, 0.0, 0.0, False)  # extra mass ramp: from g, to g, start s, active
         self._can = HELD if init.can_present else AWAY
         self._away_since = 0.0
         self._z = 0.0
@@ -371,6 +372,8 @@ class GripperSim(GripperSensorModel, SimulatedBackend):
         script.ensure(te1)
         next_mass = script.next_mass_time()
         pulsing = script.pulse_active(te0, te1)
+        ramp_s = dist.mass_ramp_s
+        ramp_from, ramp_to, ramp_t0, ramping = self._ramp
 
         e = math.exp(-h / self._tau)
         relax = self._tau * (1.0 - e)
@@ -379,6 +382,10 @@ class GripperSim(GripperSensorModel, SimulatedBackend):
         gap_max = self._gap_max
         diameter = p.can_diameter_mm
         mu_s2, mu_k2, mu_v2 = 2.0 * p.mu_static, 2.0 * p.mu_kinetic, 2.0 * p.mu_per_mm_s
+        mu_pk2 = 2.0 * p.mu_creep_peak
+        v_creep, v_weak = p.creep_speed_mm_s, p.weakening_speed_mm_s
+        creep_slope2 = (mu_pk2 - mu_s2) / v_creep  # 2 d(mu)/d|w| in the creep band, per mm/s
+        rubber = p.friction == "rubber"
         g = p.g_m_s2
         length = p.contact_length_mm
         reach = p.roller_reach_mm
@@ -398,11 +405,22 @@ class GripperSim(GripperSensorModel, SimulatedBackend):
             if ts >= next_mass:
                 new = script.take_mass(ts)
                 if new is not None:
-                    extra = new
-                    mass = can_g + extra
-                    weight = mass * g
-                    acc = 1000.0 / mass
+                    if ramp_s > 0.0:  # the experimenter lowers the weight in (or lifts it out)
+                        ramp_from, ramp_to, ramp_t0, ramping = extra, new, ts, True
+                    else:
+                        extra = new
+                        mass = can_g + extra
+                        weight = mass * g
+                        acc = 1000.0 / mass
                 next_mass = script.next_mass_time()
+            if ramping:
+                frac = (ts + h - ramp_t0) / ramp_s
+                if frac >= 1.0:
+                    frac, ramping = 1.0, False
+                extra = ramp_from + (ramp_to - ramp_from) * frac
+                mass = can_g + extra
+                weight = mass * g
+                acc = 1000.0 / mass
             # Drive: exact over the sub-step for the target speed set by the force at its start.
             if u >= 0.0:
                 vs = kv * (u - force * stall_inv)
@@ -448,8 +466,23 @@ class GripperSim(GripperSensorModel, SimulatedBackend):
             if w == 0.0 and -mu_s2 * force <= load <= mu_s2 * force:
                 continue  # static friction holds
             sign = 1.0 if w > 0.0 or (w == 0.0 and load > 0.0) else -1.0
-            # Coulomb part explicit, rate-strengthening part implicit (stiff when gripped hard).
-            w1 = (w + h * acc * (load - sign * mu_k2 * force)) / (1.0 + h * acc * mu_v2 * force)
+            aw = w * sign
+            if not rubber:
+                # Coulomb part explicit, rate-strengthening part implicit (stiff when gripped hard).
+                w1 = (w + h * acc * (load - sign * mu_k2 * force)) / (1.0 + h * acc * mu_v2 * force)
+            elif aw < v_creep:
+                # Creep band: mu rises from mu_static to mu_creep_peak, implicit (stiff at a hard
+                # grip: time constant ~3 ms at 1 N on a 70 g can).
+                w1 = (w + h * acc * (load - sign * mu_s2 * force)) / (
+                    1.0 + h * acc * (creep_slope2 + mu_v2) * force
+                )
+                if w1 * sign > v_creep:  # left the band within the sub-step: continue explicitly
+                    w1 = w + h * acc * (load - sign * (mu_pk2 + mu_v2 * aw) * force)
+            else:
+                # Past the peak the rubber's friction weakens towards mu_kinetic (explicit: the
+                # weakening is destabilising, never stiff).
+                mu2 = mu_k2 + (mu_pk2 - mu_k2) * math.exp(-(aw - v_creep) / v_weak) + mu_v2 * aw
+                w1 = w + h * acc * (load - sign * mu2 * force)
             if w1 * sign < 0.0:
                 w1 = 0.0  # friction stopped the can within the sub-step
             dz = 0.5 * (w + w1) * h
@@ -463,6 +496,7 @@ class GripperSim(GripperSensorModel, SimulatedBackend):
 
         self._gap, self._v, self._force, self._deform, self._width = gap, v, force, deform, width
         self._can, self._z, self._w, self._roller, self._extra_g = can, z, w, roller, extra
+        self._ramp = (ramp_from, ramp_to, ramp_t0, ramping)
         self._te = te1
         self._t += dt_s
 

@@ -14,6 +14,13 @@
 Drops and crushes are counted from the simulator's truth (the experimenter sees the can fall); the
 controllers only ever see the sensors.
 
+``--teacher minimum-force`` records the demonstrations with the operator who eases off to incipient
+slip (:class:`hil.teacher.TeacherPolicy`); run it in the rubber-pad world
+(``--config deploy/gripper-sim-rubber.toml``). Every parameter of that world was fixed before any
+failure run, each from the paper, a handbook-level estimate or normal operation (the teacher's
+trials kept, pulls the teacher survives), never from the failure: docs/gripper-world.md lists which
+criterion fixed each, and the result measured in it.
+
 ``--seeds A-B`` runs all of it for each seed (teacher, rules, tests, learners) and reports each seed
 and the medians over them; the figures come from the first seed. ``--offsets 0,100,...`` adds a
 sweep: the supervised rules over the same tests with each force offset (mN) from 5.5 s of the
@@ -44,12 +51,19 @@ TEST_MASSES_G = (35.0, 40.0)
 TRACE_COLUMNS = ("t", "command_V", "raw.slip_mm_s", "raw.force_mN", "truth.grip_force_mN", "truth.dropped")
 
 
-def supervised_rules(config: HilConfig, seed: int, max_epochs: int = 60, trials: int = 15) -> dict[str, Any]:
-    """Record the teacher's dataset and train the rules by back-propagation (section 4)."""
-    from hil.teacher import record_dataset
+def supervised_rules(
+    config: HilConfig, seed: int, max_epochs: int = 60, trials: int = 15, teacher: str = "band"
+) -> dict[str, Any]:
+    """Record the teacher's dataset (``teacher``: a :data:`hil.teacher.TEACHER_KINDS` policy) and
+    train the rules by back-propagation (section 4).
+
+    Raises:
+        RuntimeError: if the teacher does not keep ``trials`` good trials out of 60.
+    """
+    from hil.teacher import TeacherPolicy, record_dataset
     from learners.fuzzy import NeurofuzzyNetwork, train_supervised
 
-    dataset = record_dataset(config, seed=seed, trials=trials)
+    dataset = record_dataset(config, seed=seed, trials=trials, policy=TeacherPolicy(kind=teacher))
     f = config.learner.fuzzy if isinstance(config.learner, GARICConfig) else GARICConfig().fuzzy
     net = NeurofuzzyNetwork(
         f.slip_centres_mm_s,
@@ -247,12 +261,13 @@ def run_seed(
     offsets: list[float],
     keep_traces: bool,
     say: Callable[..., None],
+    teacher: str = "band",
 ) -> dict[str, Any]:
     """Everything of the experiment for one seed: teacher and rules, the supervised controller
     alone, the four modes over ``tests`` tests, the offset sweep. Returns the seed's summary (with
     the traces the figures need under ``"traces"`` if ``keep_traces``)."""
-    say(f"gripper-sensor-failure: seed {seed}: teacher and supervised training")
-    rules = supervised_rules(config, seed)
+    say(f"gripper-sensor-failure: seed {seed}: teacher ({teacher}) and supervised training")
+    rules = supervised_rules(config, seed, teacher=teacher)
     train = rules["train"]
     say(
         f"  dataset {len(rules['dataset'].targets)} samples from {rules['dataset'].trials_kept} good trials; "
@@ -397,6 +412,7 @@ def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
         "interactions": args.interactions,
         "interaction_s": args.interaction_s,
         "offsets": offsets,
+        "teacher": args.teacher,
         "config_sha256": hashlib.sha256(Path(args.config).read_bytes()).hexdigest(),
         "code": source_digest(*_RESULT_MODULES),
     }
@@ -418,6 +434,7 @@ def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
                 offsets=offsets,
                 keep_traces=keep,
                 say=say,
+                teacher=args.teacher,
             )
             save_part(part_path, {**key, "traces": keep}, part)
         per_seed[seed] = part
@@ -435,6 +452,7 @@ def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
         "interaction_s": args.interaction_s,
         "failure": {"offset_mN": FAILURE_OFFSET_MN, "from_s_of_first_interaction": FAILURE_AT_S},
         "offsets": offsets,
+        "teacher": args.teacher,
         "per_seed": {str(s): {k: v for k, v in per_seed[s].items() if k != "traces"} for s in seeds},
         "median": medians(per_seed),
     }
