@@ -54,6 +54,7 @@ from prometheus_client.metrics_core import (
 from prometheus_client.registry import Collector, CollectorRegistry
 from prometheus_client.utils import floatToGoString
 
+from hil.http_guard import GuardedAppRunner
 from hil.jsonsafe import jsonable
 from hil.session import CONTROL_MODES, Session
 
@@ -528,6 +529,8 @@ class _Api:
             )
         elif mode != "active":
             reason = f"the control mode is {mode!r}"
+        elif s.telemetry is not None and not s.telemetry.commands_alive():
+            reason = "the thread that answers remote commands is not running"
         body: dict[str, Any] = {
             "healthy": reason is None,
             "mode": mode,
@@ -874,7 +877,7 @@ class ApiServer:
     async def _serve(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._stopping = asyncio.Event()
-        runner = web.AppRunner(self.app, handle_signals=False, shutdown_timeout=SHUTDOWN_TIMEOUT_S)
+        runner = GuardedAppRunner(self.app, handle_signals=False, shutdown_timeout=SHUTDOWN_TIMEOUT_S)
         try:
             await runner.setup()
             site = web.TCPSite(runner, self.host, self.port)

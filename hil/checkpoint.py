@@ -169,8 +169,14 @@ class CheckpointStore:
         self._prune()
         return info
 
-    def load_latest(self) -> tuple[dict[str, Any], CheckpointInfo] | None:
+    def load_latest(
+        self, validate: Callable[[dict[str, Any]], None] | None = None
+    ) -> tuple[dict[str, Any], CheckpointInfo] | None:
         """Load the newest usable checkpoint.
+
+        ``validate`` checks a decoded payload's content (finite values, the sections and shapes its
+        user expects) and raises ``ValueError`` for one it cannot use: that file is corrupt like
+        one with a bad checksum, and the next older one is tried.
 
         Files are tried newest first. A file with a bad magic line or header, a truncated or
         over-long body, a checksum mismatch, or a body that cannot be decoded (including one that
@@ -195,6 +201,11 @@ class CheckpointStore:
             try:
                 created, body = _unframe(data)
                 payload = _decode_body(body, created)
+                if validate is not None:
+                    try:
+                        validate(payload)
+                    except ValueError as exc:
+                        raise _Corrupt(f"content: {exc}") from None
             except _Corrupt as exc:
                 self._corrupt.add(path)
                 self._report(CorruptCheckpointError(path, str(exc)))
@@ -668,3 +679,54 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
         return _decode_body(body, created)
     except _Corrupt as exc:
         raise CorruptCheckpointError(path, str(exc)) from exc
+
+
+def first_nonfinite(tree: Any, where: str = "", *, allow_inf: bool = False) -> str | None:
+    """The path of the first NaN (or, unless ``allow_inf``, infinite) number in a payload tree,
+    None if there is none. Hyperparameters and bounds may rightly be infinite; weights may not."""
+    if isinstance(tree, Mapping):
+        for key, value in tree.items():
+            found = first_nonfinite(value, f"{where}.{key}" if where else str(key), allow_inf=allow_inf)
+            if found is not None:
+                return found
+        return None
+    if isinstance(tree, (list, tuple)):
+        for i, value in enumerate(tree):
+            found = first_nonfinite(value, f"{where}[{i}]", allow_inf=allow_inf)
+            if found is not None:
+                return found
+        return None
+    bad = np.isnan if allow_inf else (lambda v: ~np.isfinite(v))
+    if isinstance(tree, float | np.floating) and bool(bad(float(tree))):
+        return where
+    if isinstance(tree, np.ndarray) and tree.dtype.kind in "fc" and bool(np.any(bad(tree))):
+        return where
+    return None
+
+
+def layout_mismatch(expected: Any, got: Any, where: str = "") -> str | None:
+    """Where ``got`` differs from ``expected`` in its keys, array shapes or leaf kinds (numbers,
+    strings, booleans), None when it has the same layout. Values are not compared."""
+    here = where or "the payload"
+    if isinstance(expected, Mapping):
+        if not isinstance(got, Mapping):
+            return f"{here}: a table is expected"
+        if set(expected) != set(got):
+            missing = sorted(set(expected) - set(got))
+            extra = sorted(set(got) - set(expected))
+            return f"{here}: missing {missing}, unexpected {extra}"
+        for key in expected:
+            found = layout_mismatch(expected[key], got[key], f"{where}.{key}" if where else str(key))
+            if found is not None:
+                return found
+        return None
+    if isinstance(expected, np.ndarray):
+        if not isinstance(got, np.ndarray) or got.shape != expected.shape:
+            shape = getattr(got, "shape", type(got).__name__)
+            return f"{here}: an array of shape {expected.shape} is expected, got {shape}"
+        if got.dtype.kind != expected.dtype.kind:
+            return f"{here}: dtype {got.dtype} where {expected.dtype} is expected"
+        return None
+    if isinstance(expected, bool) or isinstance(got, bool):
+        return None if type(expected) is type(got) or expected is None or got is None else f"{here}: kind"
+    return None

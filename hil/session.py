@@ -18,6 +18,7 @@ for ``stop_when_balanced`` consecutive ticks.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -32,7 +33,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from hil.backend import Command, Reading
-from hil.checkpoint import CheckpointStore
+from hil.checkpoint import CheckpointStore, first_nonfinite, layout_mismatch
 from hil.clock import Clock
 from hil.control import CommandInbox, LiveFeed, RemoteCommand
 from hil.errors import CheckpointError, CorruptCheckpointError, HilError, LearnerStateError
@@ -246,7 +247,7 @@ class Session:
         """
         if self.checkpoints is None:
             return False
-        found = self.checkpoints.load_latest()
+        found = self.checkpoints.load_latest(validate=self._validate_payload)
         if found is None:
             return False
         payload, info = found
@@ -266,6 +267,32 @@ class Session:
                 flush=True,
             )
         return True
+
+    def _validate_payload(self, payload: dict[str, Any]) -> None:
+        """Refuse (``ValueError``) a checkpoint whose checksum is right but whose content this rig
+        cannot use: a missing section, a NaN or infinity anywhere, learner arrays of other shapes
+        than this learner's, a filter state or progress that does not load. A checkpoint of another
+        learner kind passes, so that ``load_state_dict`` reports it as the operator's mistake."""
+        for section in ("learner", "filter", "progress"):
+            if not isinstance(payload.get(section), dict):
+                raise ValueError(f"no {section!r} section")
+        bad = first_nonfinite(payload["learner"].get("arrays", {}), "learner.arrays") or first_nonfinite(
+            {k: payload[k] for k in ("learner", "filter", "progress")}, allow_inf=True
+        )
+        if bad is not None:
+            raise ValueError(f"{bad} is not finite")
+        learner = self.rig.learner
+        state = payload["learner"]
+        if state.get("kind") == learner.kind and state.get("version") == getattr(learner, "version", None):
+            own = {name: np.asarray(v) for name, v in learner.parameters().items()}
+            wrong = layout_mismatch(own, state.get("arrays"), "learner.arrays")
+            if wrong is not None:
+                raise ValueError(wrong)
+        try:
+            copy.deepcopy(self.rig.filter).load_state_dict(payload["filter"])
+            Progress.from_dict(payload["progress"])
+        except (KeyError, ValueError, TypeError, IndexError) as exc:
+            raise ValueError(f"does not load: {type(exc).__name__}: {exc}") from None
 
     def save_checkpoint(self, reason: str) -> None:
         """Write a checkpoint now; a failure to write is reported, never fatal to the loop."""

@@ -37,6 +37,7 @@ from hil.jsonsafe import jsonable
 COMMAND_TIMEOUT_S = 2.0  # a command the loop has not applied by then is answered as not applied
 STATS_PERIOD_S = 1.0
 DRAIN_PERIOD_S = 0.005  # the telemetry thread wakes this often (batching: no per-tick wake-up)
+REFUSED_EVENTS_PER_S = 10  # command_refused events per second at most (the rest are counted)
 
 
 def read_token(path: str | Path) -> str:
@@ -101,6 +102,10 @@ class Telemetry:
             target=self._serve_commands, name=f"commands-{rig_id}", daemon=True
         )
         self._cmd_wake = threading.Event()
+        self._cmd_started = False
+        self._refused_window_s = -math.inf
+        self._refused_in_window = 0
+        self._refused_suppressed = 0
         self.stats_provider: Callable[[], dict[str, Any]] | None = None
         self.status_provider: Callable[[], dict[str, Any]] | None = None
         self.last_stats: dict[str, Any] | None = None
@@ -115,6 +120,7 @@ class Telemetry:
             "open_attempts": 0,
             "commands_accepted": 0,
             "commands_refused": 0,
+            "command_thread_restarts": 0,
             # Stats periods (1 s) in which the session was open but reached no router or peer: a put
             # to nobody neither raises nor drops, so this is how a lost router shows.
             "seconds_unreached": 0,
@@ -172,6 +178,7 @@ class Telemetry:
         self._started = time.monotonic()
         self._thread.start()
         self._cmd_thread.start()
+        self._cmd_started = True
 
     def close(self) -> None:
         """Publish what is queued, undeclare everything and close the session (idempotent)."""
@@ -267,6 +274,7 @@ class Telemetry:
                     next_open = now + backoff
                     backoff = min(backoff * 2, 5.0)
             self._drain()
+            self._supervise_commands()
             if now >= next_stats:
                 next_stats = now + STATS_PERIOD_S
                 self._publish_stats()
@@ -388,7 +396,12 @@ class Telemetry:
             self._cmd_wake.clear()
             while self._queries:
                 name, query = self._queries.popleft()
-                self._answer(name, query)
+                try:
+                    self._answer(name, query)
+                except Exception as exc:  # no query may end the thread that answers e-stops
+                    self.counters["errors"] += 1
+                    self.last_error = f"command {name}: {type(exc).__name__}"
+                    self._reply(query, {"ok": False, "reason": "internal error answering the query"})
         while self._queries:
             _, query = self._queries.popleft()
             self._reply(query, {"ok": False, "reason": "the daemon is stopping"})
@@ -397,8 +410,7 @@ class Telemetry:
         refusal = self._check(query)
         if refusal is not None:
             self.counters["commands_refused"] += 1
-            self.publish("event", {"t": time.monotonic(), "kind": "command_refused",
-                                   "detail": {"command": name, "reason": refusal}})  # fmt: skip
+            self._refused_event(name, refusal)
             self._reply(query, {"ok": False, "reason": refusal})
             return
         on = self._last_body.get("on", True)
@@ -411,6 +423,38 @@ class Telemetry:
             )
             return
         self._reply(query, {"command": name, **result})
+
+    def _refused_event(self, name: str, reason: str) -> None:
+        """At most :data:`REFUSED_EVENTS_PER_S` ``command_refused`` events per second; the ones left
+        out are counted in the next one's ``suppressed`` (a flood of bad queries must not flood the
+        event stream or the queue)."""
+        now = time.monotonic()
+        if now - self._refused_window_s >= 1.0:
+            self._refused_window_s, self._refused_in_window = now, 0
+        if self._refused_in_window >= REFUSED_EVENTS_PER_S:
+            self._refused_suppressed += 1
+            return
+        self._refused_in_window += 1
+        detail: dict[str, Any] = {"command": name, "reason": reason}
+        if self._refused_suppressed:
+            detail["suppressed"] = self._refused_suppressed
+            self._refused_suppressed = 0
+        self.publish("event", {"t": now, "kind": "command_refused", "detail": detail})
+
+    def commands_alive(self) -> bool:
+        """True while the thread that answers command queries runs (or was never started)."""
+        return self._cmd_thread.is_alive() or not self._cmd_started
+
+    def _supervise_commands(self) -> None:
+        """Restart the command thread if it ever died (reported as an event and counted)."""
+        if self._cmd_started and not self._stop.is_set() and not self._cmd_thread.is_alive():
+            self.counters["command_thread_restarts"] += 1
+            self.last_error = "the command thread died: restarted"
+            self.publish("event", {"t": time.monotonic(), "kind": "command_thread_restarted", "detail": {}})
+            self._cmd_thread = threading.Thread(
+                target=self._serve_commands, name=f"commands-{self.rig_id}", daemon=True
+            )
+            self._cmd_thread.start()
 
     def _check(self, query: Any) -> str | None:
         """None if the query carries the token and a well-formed body, else the reason."""
@@ -427,7 +471,13 @@ class Telemetry:
         if not isinstance(body, dict):
             return "payload must be a JSON object"
         token = body.get("token")
-        if not isinstance(token, str) or not hmac.compare_digest(token.encode(), self._token.encode()):
+        if not isinstance(token, str):
+            return "bad or missing token"
+        try:
+            given = token.encode("utf-8")  # a lone surrogate (valid JSON) does not encode
+        except UnicodeEncodeError:
+            return "bad or missing token"
+        if not hmac.compare_digest(given, self._token.encode("utf-8")):
             return "bad or missing token"
         if "on" in body and not isinstance(body["on"], bool):
             return '"on" must be true or false'

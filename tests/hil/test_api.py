@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import http.client
 import json
+import logging
 import threading
 import time
 import urllib.parse
@@ -694,3 +695,23 @@ def test_a_withdrawn_command_is_never_applied_later() -> None:
         assert reply.status == 503 and "withdrawn" in reply.json()["error"]
     cmd = session.inbox.take()
     assert cmd is not None and cmd.claim() is False  # the loop would skip it
+
+
+def test_a_token_in_a_malformed_header_never_reaches_the_log(
+    live: tuple[Session, ApiServer], caplog: pytest.LogCaptureFixture
+) -> None:
+    import socket
+
+    _, server = live
+    caplog.set_level(logging.DEBUG)
+    for tail in ("\x00", "\x01garbage", " \x7f"):
+        with socket.create_connection(("127.0.0.1", server.port), timeout=5.0) as sock:
+            sock.sendall(
+                f"POST /estop HTTP/1.1\r\nHost: 127.0.0.1\r\nAuthorization: Bearer {TOKEN}{tail}\r\n"
+                "Content-Length: 0\r\n\r\n".encode("latin-1")
+            )
+            reply = sock.recv(65536)
+        assert reply.split(b" ", 2)[1].startswith(b"4"), reply[:80]
+        assert TOKEN.encode() not in reply  # nor echoed back in the error page
+    assert TOKEN not in caplog.text
+    assert call(server, "GET", "/health").status in (200, 503)

@@ -139,3 +139,46 @@ def test_safety_keeps_every_written_command_in_limits(config: HilConfig) -> None
     commands = np.array(s.trace_column("command_V"))
     assert np.max(np.abs(commands)) <= 3.0 + 1e-12
     assert s.rig.safety.trips["clamp"] > 0
+
+
+def _rewrite_newest(tmp_path: Path, change: Any) -> Path:
+    """Re-save the newest checkpoint with ``change`` applied to its payload: a valid checksum over
+    bad content, as a buggy writer or a hostile file would have."""
+    store = CheckpointStore(tmp_path)
+    payload, info = store.load_latest()  # type: ignore[misc]
+    change(payload)
+    store.save(payload, created_s=info.created_s + 1.0)
+    return store.list()[-1].path
+
+
+def _nan_weights(payload: dict[str, Any]) -> None:
+    name = next(iter(payload["learner"]["arrays"]))
+    payload["learner"]["arrays"][name] = np.full_like(payload["learner"]["arrays"][name], np.nan)
+
+
+def _wrong_shape(payload: dict[str, Any]) -> None:
+    name = next(iter(payload["learner"]["arrays"]))
+    payload["learner"]["arrays"][name] = np.zeros(3)
+
+
+@pytest.mark.parametrize(
+    "change",
+    [_nan_weights, _wrong_shape, lambda p: p.pop("filter"), lambda p: p["progress"].clear()],
+    ids=["nan-weights", "wrong-shape", "no-filter", "empty-progress"],
+)
+def test_a_checksum_valid_checkpoint_with_bad_content_is_corrupt_and_the_previous_used(
+    config: HilConfig, tmp_path: Path, change: Any
+) -> None:
+    s = make_session(config, 5, tmp_path, max_ticks=500)
+    s.run()
+    good = s.rig.learner.state_dict()
+    bad = _rewrite_newest(tmp_path, change)
+    s2 = make_session(config, 5, tmp_path, max_ticks=1)
+    assert s2.resume()
+    assert s2.checkpoint_info["corrupt"][0]["path"] == str(bad)
+    for name, array in good["arrays"].items():
+        np.testing.assert_array_equal(s2.rig.learner.state_dict()["arrays"][name], array)
+    # Saves after it never prune the checkpoint that validated in favour of the bad one.
+    for _ in range(4):
+        s2.save_checkpoint("test")
+    assert bad.exists()

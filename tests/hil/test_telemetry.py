@@ -227,3 +227,74 @@ def test_a_lost_subscriber_side_shows_as_unreached_seconds(tmp_path: Path, port:
         stats = d.telemetry.stats()
         assert stats["remote_nodes"] == 0 and stats["errors"] == 0
         assert d.telemetry.last_stats["telemetry"]["remote_nodes"] == 0
+
+
+def query_raw(session: zenoh.Session, key: str, payload: str) -> dict[str, Any]:
+    replies = list(session.get(key, payload=payload, timeout=5.0))
+    assert len(replies) == 1, replies
+    assert replies[0].ok is not None, replies[0].err
+    return json.loads(replies[0].ok.payload.to_bytes())
+
+
+def test_a_lone_surrogate_token_is_refused_and_commands_keep_working(tmp_path: Path, port: int) -> None:
+    # '{"token": "\\ud800"}' is valid JSON whose string does not encode to UTF-8: it once raised in
+    # the token check, the query went unanswered and the command thread ended.
+    with Daemon(tmp_path, port, 30.0, TOKEN) as daemon:
+        s = client_session(port)
+        try:
+            wait_for(lambda: daemon.session.session_ticks > 5, 5.0, "the loop")
+            for _ in range(3):
+                reply = query_raw(s, "hil/rigT/cmd/estop", '{"token": "\\ud800"}')
+                assert reply["ok"] is False and "bad or missing token" in reply["reason"]
+            assert daemon.telemetry.commands_alive()
+            assert query(s, "hil/rigT/cmd/estop", {"token": TOKEN})["ok"] is True
+        finally:
+            s.close()
+
+
+class _ThreadKiller(BaseException):
+    """Not an Exception: what would end the command thread if anything let it through."""
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")
+def test_an_error_answering_is_replied_and_a_dead_command_thread_is_restarted(
+    tmp_path: Path, port: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    with Daemon(tmp_path, port, 30.0, TOKEN) as daemon:
+        s = client_session(port)
+        tel = daemon.telemetry
+        try:
+            wait_for(lambda: daemon.session.session_ticks > 5, 5.0, "the loop")
+            real_submit = tel.inbox.submit
+
+            def broken(*a: Any, **k: Any) -> Any:
+                raise RuntimeError("boom")
+
+            monkeypatch.setattr(tel.inbox, "submit", broken)
+            reply = query(s, "hil/rigT/cmd/estop", {"token": TOKEN})
+            assert reply["ok"] is False and "internal error" in reply["reason"]
+            assert tel.commands_alive()
+
+            def kill(*a: Any, **k: Any) -> Any:
+                raise _ThreadKiller
+
+            monkeypatch.setattr(tel.inbox, "submit", kill)
+            # The thread dies on this one (its query goes unanswered: the client times out).
+            list(s.get("hil/rigT/cmd/estop", payload=json.dumps({"token": TOKEN}), timeout=1.0))
+            wait_for(lambda: tel.counters["command_thread_restarts"] == 1, 5.0, "the restart")
+            monkeypatch.setattr(tel.inbox, "submit", real_submit)
+            assert query(s, "hil/rigT/cmd/estop", {"token": TOKEN})["ok"] is True
+        finally:
+            s.close()
+
+
+def test_refused_command_events_are_rate_limited() -> None:
+    config = load_config(ROOT / "deploy" / "beam-sim.toml")
+    tel = Telemetry(config.telemetry, "rigR", token=TOKEN)
+    for _ in range(100):
+        tel._refused_event("estop", "bad or missing token")
+    events = [p for kind, p in tel._other if kind == "event"]
+    assert len(events) == 10
+    tel._refused_window_s -= 1.0  # the next second
+    tel._refused_event("estop", "bad or missing token")
+    assert tel._other[-1][1]["detail"]["suppressed"] == 90

@@ -1,0 +1,82 @@
+"""The API's HTTP server with errors that leak nothing (docs/security.md).
+
+aiohttp answers a request it cannot parse with an error page that quotes the offending bytes and
+logs the same bytes with a traceback: a header line such as ``Authorization: Bearer <token>\\x00``
+puts the token into the log and echoes it back. :class:`GuardedAppRunner` serves the application
+with a request handler whose error page is the status line only and whose log line names the peer,
+the status and the kind of error, at most once per :data:`BAD_REQUEST_LOG_EVERY_S` (the rest are
+counted into the next line).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from http import HTTPStatus
+from typing import Any
+
+from aiohttp import web
+from aiohttp.web_protocol import RequestHandler
+from aiohttp.web_server import Server
+
+log = logging.getLogger("hil.api")
+
+BAD_REQUEST_LOG_EVERY_S = 10.0
+"""At most one log line about unparsable requests per this many seconds."""
+
+
+class _BadRequestLog:
+    """Rate-limited, content-free log lines about requests aiohttp could not handle."""
+
+    def __init__(self) -> None:
+        self.last_s = -float("inf")
+        self.suppressed = 0
+
+    def note(self, remote: str | None, status: int, exc: BaseException | None) -> None:
+        now = time.monotonic()
+        if now - self.last_s < BAD_REQUEST_LOG_EVERY_S:
+            self.suppressed += 1
+            return
+        more = f" (and {self.suppressed} more since the last line)" if self.suppressed else ""
+        self.last_s, self.suppressed = now, 0
+        kind = type(exc).__name__ if exc is not None else "error"
+        log.warning("api: %s answered %d (%s)%s", remote or "a peer", status, kind, more)
+
+
+BAD_REQUESTS = _BadRequestLog()
+
+
+class _RedactingHandler(RequestHandler):
+    """aiohttp's request handler with an error path that quotes nothing the peer sent."""
+
+    def handle_error(
+        self,
+        request: Any,
+        status: int = 500,
+        exc: BaseException | None = None,
+        message: str | None = None,
+    ) -> web.StreamResponse:
+        BAD_REQUESTS.note(getattr(request, "remote", None), status, exc)
+        if request.writer.output_size > 0:  # as aiohttp: part of a response went out already
+            raise ConnectionError("response already started; cannot send the error page")
+        try:
+            phrase = HTTPStatus(status).phrase
+        except ValueError:
+            phrase = "Error"
+        resp = web.Response(status=status, text=f"{status} {phrase}\n", content_type="text/plain")
+        resp.force_close()
+        return resp
+
+
+class _RedactingServer(Server):
+    def __call__(self) -> RequestHandler:
+        return _RedactingHandler(self, loop=self._loop, **self._kwargs)
+
+
+class GuardedAppRunner(web.AppRunner):
+    """``web.AppRunner`` whose connections use :class:`_RedactingHandler`."""
+
+    async def _make_server(self) -> Server:
+        server = await super()._make_server()
+        server.__class__ = _RedactingServer  # same layout, one method more: a safe class swap
+        return server
