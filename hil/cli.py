@@ -484,10 +484,18 @@ def cmd_run(args: argparse.Namespace) -> int:
         api = ApiServer(session, token, config.api.host, config.api.port)
         try:
             api.start()
-        except OSError as exc:  # the port is taken: the rig still runs, without its web side
-            print(f"hil: warning: HTTP API not started on {config.api.host}:{config.api.port}: {exc}",
-                  file=sys.stderr)  # fmt: skip
-            api = None
+        except (OSError, RuntimeError) as exc:
+            # Fail closed: a squatter on the port would answer e-stops "ok" and collect the token.
+            # Nothing has been driven yet (the backend opens in session.run).
+            if telemetry is not None:
+                telemetry.close()
+            rig.learner.close()
+            print(
+                f"hil: {args.config}: api.port: cannot serve the HTTP API on {config.api.host}:"
+                f"{config.api.port} ({exc}); free the port or set [api] enabled = false",
+                file=sys.stderr,
+            )
+            return EXIT_CONFIG
         else:
             print(f"hil: {config.rig.id}: dashboard and API on {api.url}/", file=sys.stderr, flush=True)
 

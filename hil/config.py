@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
@@ -551,19 +552,29 @@ class RealtimeConfig:
     the loop's thread can wait for another thread to hand over the interpreter, us."""
 
 
+_RIG_ID_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}")
+
+
 @dataclass(frozen=True)
 class RigConfig:
     """``[rig]``: identity and timing."""
 
     id: str
     kind: Literal["beam", "gripper"] = "beam"
-    period_s: float = field(default=0.05, metadata=field_range(0.0, 10.0, lo_open=True))
+    period_s: float = field(default=0.05, metadata=field_range(0.001, 10.0))
+    """Loop period, s: 1 ms at least (a Python loop cannot keep a shorter one)."""
     description: str = ""
 
     def validate(self) -> None:
-        if not self.id or any(c in self.id for c in "/*?$# "):
+        # The id names checkpoint directories and Zenoh keys: letters, digits, '-' and '_' only, so
+        # that it can never be a path (".."), a key wildcard, a newline or a bidirectional override.
+        if not _RIG_ID_RE.fullmatch(self.id):
             raise ValueError(
-                ("id", f"must be a non-empty name without '/', '*', '?', '$', '#' or spaces: {self.id!r}")
+                (
+                    "id",
+                    "must be a non-empty name of at most 64 letters, digits, '-' or '_' "
+                    f"starting with a letter or digit: {self.id!r}",
+                )
             )
 
 

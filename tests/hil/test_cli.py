@@ -132,7 +132,7 @@ def _wait_for(predicate, timeout_s: float, what: str) -> None:  # type: ignore[n
 
 def test_sigterm_then_restart_resumes_saved_learner(tmp_path: Path) -> None:
     """Real time: SIGTERM stops cleanly (exit 0, summary, final checkpoint); a restart resumes it."""
-    cfg = write_config(tmp_path)
+    cfg = write_config(tmp_path, "\n[api]\nport = 0\n")  # any free port: a taken one stops the daemon
     ckpt_dir = tmp_path / "ckpt"
     summary = tmp_path / "summary.json"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -190,3 +190,26 @@ def test_missing_hybrid_dataset_is_a_one_line_config_error(
     assert main(["run", str(cfg), "--lockstep", "--ticks", "5", "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and str(cfg) in err and "learner" in err and "hil teach" in err
+
+
+def test_a_taken_api_port_stops_the_daemon_with_one_line_exit_2(tmp_path: Path) -> None:
+    """Fail closed: a squatter on the API port would answer e-stops; the daemon must not run on."""
+    import socket
+
+    with socket.socket() as squatter:
+        squatter.bind(("127.0.0.1", 0))
+        squatter.listen()
+        port = squatter.getsockname()[1]
+        cfg = write_config(tmp_path, f"\n[api]\nenabled = true\nhost = '127.0.0.1'\nport = {port}\n"
+                           "\n[telemetry]\nenabled = false\n")  # fmt: skip
+        proc = subprocess.run(
+            [sys.executable, "-m", "hil.cli", "run", str(cfg), "--quiet", "--duration", "5"],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=60.0,
+        )
+    assert proc.returncode == 2, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "api.port" in lines[0] and str(port) in lines[0], proc.stderr
+    assert not list((tmp_path / "ckpt").glob("*.ckpt"))  # the loop never ran

@@ -291,6 +291,11 @@ def test_a_section_that_is_not_a_table(
             "expected an integer",
         ),
         ('[rig]\nid = "a/b"\n', "rig.id", "must be a non-empty name"),
+        ('[rig]\nid = ".."\n', "rig.id", "must be a non-empty name"),
+        ('[rig]\nid = "rig\\nforged log line"\n', "rig.id", "must be a non-empty name"),
+        ('[rig]\nid = "rig\u202egpj"\n', "rig.id", "must be a non-empty name"),
+        ('[rig]\nid = "' + "r" * 65 + '"\n', "rig.id", "at most 64"),
+        ('[rig]\nid = "x"\nperiod_s = 1e-9\n', "rig.period_s", "must be in [0.001, 10.0]"),
         (
             '[rig]\nid = "x"\nkind = "gripper"\n[safety]\nkind = "beam"\n',
             "safety.kind",
