@@ -242,7 +242,10 @@ class GARIC(Learner):
         v = b . z + c . y with y_j = sigmoid(sum_i a_ij z_i), and the voltage enters as the last
         input z_3 = (f + 1.5) / 6.5: dv/df = (b_3 + sum_j c_j y_j (1 - y_j) a_3j) / 6.5.
         """
-        y = 1.0 / (1.0 + np.exp(-(z @ self.a)))
+        return self._dv_dvoltage_at(1.0 / (1.0 + np.exp(-(z @ self.a))))
+
+    def _dv_dvoltage_at(self, y: np.ndarray) -> float:
+        """dv/df from the AEN's hidden outputs ``y`` at the inputs of interest."""
         return float(self.b[-1] + (self.c * y * (1.0 - y)) @ self.a[-1]) / self.voltage_scale
 
     def internal_reinforcement(self, r: float, v_prev: float, v_next: float, failure: bool) -> float:
@@ -274,15 +277,19 @@ class GARIC(Learner):
         self._pending = False
         # The state that follows the action, as the AEN sees it: its voltage input is the action.
         z_next = self.aen_inputs_vector(x_next, self._last_voltage)
+        y_next: np.ndarray | None = None  # the AEN's hidden outputs at z_next, computed once
         if self._start:
             r_hat = 0.0  # eq. (2), start state
             self._start = False
+        elif failure:
+            r_hat = self.internal_reinforcement(float(reinforcement), self._v, 0.0, failure)
         else:
-            v_next = 0.0 if failure else self.aen(z_next)[1]
+            y_next, v_next = self.aen(z_next)
             r_hat = self.internal_reinforcement(float(reinforcement), self._v, v_next, failure)
         step = self.eta * r_hat * self._s
         if step != 0.0 and self.asn_update == "aen-gradient":
-            step *= self.dv_dvoltage(z_next)  # eq. (1): dv/dw = (dv/df)(df/dw), weights before the update
+            # eq. (1): dv/dw = (dv/df)(df/dw), with the weights before the update
+            step *= self.dv_dvoltage(z_next) if y_next is None else self._dv_dvoltage_at(y_next)
         if r_hat != 0.0:
             y = self._y
             z = self._z
