@@ -472,6 +472,10 @@ class ApiConfig:
     host: str = "127.0.0.1"
     port: int = field(default=8080, metadata=field_range(0, 65535))
     """TCP port (0: any free port, printed at start)."""
+    allowed_hosts: tuple[str, ...] = ()
+    """Host names (beyond IP literals and ``localhost``) the dashboard's WebSocket accepts in the
+    ``Host`` header, e.g. the name a reverse proxy serves it under. A name not listed is refused:
+    that is what stops DNS rebinding."""
 
 
 @dataclass(frozen=True)

@@ -47,18 +47,58 @@ def read_token(path: str | Path) -> str:
         ConfigError: if the file is missing, empty, or readable by group or others (like ssh keys).
     """
     p = Path(path)
+    key = "telemetry.token_file"
     try:
-        mode = p.stat().st_mode
-        text = p.read_text().strip()
+        st = p.stat()
+        if st.st_size > MAX_TOKEN_FILE_BYTES:
+            raise ConfigError(str(p), key, f"is {st.st_size} bytes: a token file holds one short line")
+        raw = p.read_bytes()
     except OSError as exc:
-        raise ConfigError(str(p), "telemetry.token_file", f"cannot read the token: {exc.strerror}") from exc
-    if mode & (stat.S_IRWXG | stat.S_IRWXO):
-        raise ConfigError(
-            str(p), "telemetry.token_file", f"is mode {stat.S_IMODE(mode):04o}: make it 0600 (chmod 600 {p})"
-        )
+        raise ConfigError(str(p), key, f"cannot read the token: {exc.strerror}") from exc
+    if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
+        mode = stat.S_IMODE(st.st_mode)
+        raise ConfigError(str(p), key, f"is mode {mode:04o}: make it 0600 (chmod 600 {p})")
+    if st.st_uid != os.geteuid():
+        raise ConfigError(str(p), key, f"is owned by uid {st.st_uid}, not by the daemon's uid {os.geteuid()}")
+    try:
+        text = raw.decode("utf-8").strip()
+    except UnicodeDecodeError:
+        raise ConfigError(str(p), key, "is not UTF-8 text") from None
     if not text:
-        raise ConfigError(str(p), "telemetry.token_file", "is empty")
+        raise ConfigError(str(p), key, "is empty")
+    if any(not c.isprintable() or c.isspace() for c in text):
+        raise ConfigError(str(p), key, "holds whitespace or control characters: one token on one line")
+    if token_bits(text) < MIN_TOKEN_BITS:
+        raise ConfigError(
+            str(p),
+            key,
+            f"is too weak (~{token_bits(text):.0f} bits, at least {MIN_TOKEN_BITS} needed): make one with "
+            "python3 -c 'import secrets; print(secrets.token_urlsafe(32))'",
+        )
     return text
+
+
+MIN_TOKEN_BITS = 128
+MAX_TOKEN_FILE_BYTES = 4096
+
+
+def token_bits(token: str) -> float:
+    """A generous estimate of a token's strength, bits: its length times log2 of the alphabet of
+    the character classes it uses (lower, upper, digits, punctuation, other). A repeated character
+    counts once per distinct character at most."""
+    classes = (
+        (str.islower, 26),
+        (str.isupper, 26),
+        (str.isdigit, 10),
+    )
+    alphabet = 0
+    for test, size in classes:
+        if any(test(c) for c in token):
+            alphabet += size
+    if any(not (c.isalnum()) for c in token):
+        alphabet += 32
+    distinct = len(set(token))
+    return min(len(token), 4 * distinct) * math.log2(max(alphabet, 2))
 
 
 def _finite(values: Any) -> list[float | None]:

@@ -21,9 +21,11 @@ works on a rig's network without Internet access and ships inside the wheel as p
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 import json
 import logging
 import math
+import urllib.parse
 from importlib import resources
 from typing import TYPE_CHECKING, Any
 
@@ -219,6 +221,33 @@ async def _send_updates(ws: web.WebSocketResponse, session: Session) -> None:
         await ws.close(code=WSCloseCode.INTERNAL_ERROR, message=b"update failed")
 
 
+def _hostname(host: str) -> str:
+    """``example.org:8080`` -> ``example.org``; ``[::1]:8080`` -> ``::1`` (lower case)."""
+    host = host.strip().lower()
+    if host.startswith("["):
+        return host[1 : host.find("]")] if "]" in host else host
+    return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
+
+
+def ws_refusal(host: str | None, origin: str | None, allowed: set[str]) -> str | None:
+    """Why a WebSocket upgrade with these ``Host`` and ``Origin`` headers is refused, or None."""
+    if not host:
+        return "no Host header"
+    name = _hostname(host)
+    try:
+        ipaddress.ip_address(name)
+        literal = True
+    except ValueError:
+        literal = False
+    if not (literal or name == "localhost" or name in allowed):
+        return "Host is not this rig's address (add the name to [api] allowed_hosts)"
+    if origin is not None:
+        parts = urllib.parse.urlsplit(origin.strip())
+        if parts.scheme not in ("http", "https") or parts.netloc.lower() != host.strip().lower():
+            return "cross-origin WebSocket refused"
+    return None
+
+
 def add_routes(app: web.Application, session: Session) -> None:
     """Register ``GET /``, ``GET /static/{name}`` and ``GET /ws`` on ``app`` for ``session``.
 
@@ -251,8 +280,15 @@ def add_routes(app: web.Application, session: Session) -> None:
             raise web.HTTPNotFound(text=f"no static file {name!r}")
         return _file(name)
 
+    allowed = {h.lower() for h in getattr(getattr(session.rig.config, "api", None), "allowed_hosts", ())}
+
     async def websocket(request: web.Request) -> web.WebSocketResponse:
-        """WebSocket of live updates: a hello message, then an update about every 100 ms."""
+        """WebSocket of live updates: a hello message, then an update about every 100 ms. Refused
+        (403) unless ``Host`` is an IP literal, ``localhost`` or an ``[api] allowed_hosts`` name and
+        a browser's ``Origin`` is that same host (cross-site WebSocket hijacking, DNS rebinding)."""
+        refusal = ws_refusal(request.headers.get("Host"), request.headers.get("Origin"), allowed)
+        if refusal is not None:
+            raise web.HTTPForbidden(text=refusal)
         ws = web.WebSocketResponse(timeout=WS_CLOSE_TIMEOUT_S, heartbeat=WS_HEARTBEAT_S)
         await ws.prepare(request)
         sockets = request.app[_SOCKETS]

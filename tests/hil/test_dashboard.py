@@ -403,3 +403,37 @@ def test_page_in_headless_chromium(beam_session: Session) -> None:
         if driver is not None:
             driver.quit()
         server.stop()
+
+
+@pytest.mark.asyncio
+async def test_websocket_refuses_foreign_origins_and_rebound_hosts(
+    aiohttp_client: Any, beam_session: Session
+) -> None:
+    client = await aiohttp_client(dashboard_app(beam_session))
+    port = client.port
+    for headers in (
+        {"Origin": "http://evil.example"},  # cross-site WebSocket hijacking
+        {"Host": f"rebind.evil.example:{port}"},  # DNS rebinding: the page's name, our address
+        {"Host": f"rebind.evil.example:{port}", "Origin": f"http://rebind.evil.example:{port}"},
+        {"Origin": f"http://127.0.0.1:{port + 1}"},  # another port is another origin
+    ):
+        resp = await client.get("/ws", headers={"Connection": "Upgrade", "Upgrade": "websocket",
+                                                "Sec-WebSocket-Version": "13",
+                                                "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ==",
+                                                **headers})  # fmt: skip
+        assert resp.status == 403, headers
+    # The dashboard's own page (same origin) and non-browser clients (no Origin) are served.
+    async with client.ws_connect("/ws", headers={"Origin": f"http://127.0.0.1:{port}"}) as ws:
+        assert strict_json(await ws.receive_str(timeout=2.0))["type"] == "hello"
+
+
+def test_ws_refusal_rules() -> None:
+    from hil.dashboard import ws_refusal
+
+    assert ws_refusal("127.0.0.1:8080", None, set()) is None
+    assert ws_refusal("[::1]:8080", "http://[::1]:8080", set()) is None
+    assert ws_refusal("localhost:8080", "http://localhost:8080", set()) is None
+    assert ws_refusal("rig.lab:8080", None, {"rig.lab"}) is None
+    assert ws_refusal("rig.lab:8080", None, set()) is not None
+    assert ws_refusal(None, None, set()) is not None
+    assert ws_refusal("127.0.0.1:8080", "null", set()) is not None

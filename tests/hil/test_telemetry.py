@@ -191,6 +191,45 @@ def test_token_file_must_be_private(tmp_path: Path) -> None:
         read_token(tmp_path / "missing")
 
 
+@pytest.mark.parametrize(
+    ("content", "problem"),
+    [
+        (b"\xff\xfe not utf-8 \x80", "is not UTF-8"),
+        (b"short", "too weak"),
+        (b"aaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaaa", "too weak"),
+        (b"two tokens-on-one-line-aaaaaaaaaaaaaaaa", "whitespace or control"),
+        (b"x" * 5000, "one short line"),
+    ],
+)
+def test_a_bad_token_file_is_one_config_error(tmp_path: Path, content: bytes, problem: str) -> None:
+    path = tmp_path / "token"
+    path.write_bytes(content)
+    os.chmod(path, 0o600)
+    with pytest.raises(ConfigError, match=problem) as err:
+        read_token(path)
+    assert "\n" not in str(err.value)
+    assert content.decode("latin-1")[:20] not in str(err.value)  # the token is never repeated
+
+
+def test_a_token_file_owned_by_another_user_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "token"
+    path.write_text(TOKEN)
+    os.chmod(path, 0o600)
+    os.chown(path, os.geteuid() + 1, -1) if os.geteuid() == 0 else pytest.skip("needs root to chown")
+    with pytest.raises(ConfigError, match="owned by uid"):
+        read_token(path)
+
+
+def test_generated_tokens_are_strong_and_weak_ones_are_not() -> None:
+    import secrets
+
+    from hil.telemetry import MIN_TOKEN_BITS, token_bits
+
+    assert token_bits(secrets.token_urlsafe(32)) >= MIN_TOKEN_BITS
+    assert token_bits(secrets.token_hex(16)) >= MIN_TOKEN_BITS
+    assert token_bits("password123") < MIN_TOKEN_BITS
+
+
 def test_no_router_never_blocks_the_loop(tmp_path: Path) -> None:
     """Client mode with nobody to connect to: the loop runs on, telemetry counts what it dropped."""
     config = load_config(ROOT / "deploy" / "beam-sim.toml")
