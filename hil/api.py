@@ -54,7 +54,7 @@ from prometheus_client.metrics_core import (
 from prometheus_client.registry import Collector, CollectorRegistry
 from prometheus_client.utils import floatToGoString
 
-from hil.http_guard import GuardedAppRunner
+from hil.http_guard import AuthThrottle, GuardedAppRunner
 from hil.jsonsafe import jsonable
 from hil.session import CONTROL_MODES, Session
 
@@ -156,6 +156,11 @@ def _command_responses(done: str) -> dict[str, dict[str, Any]]:
             "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}},
         },
         "403": _json_response("wrong token, or the daemon has no token configured", "Error"),
+        "429": _json_response(
+            "this peer failed to authenticate too often in the last minute: refused unchecked "
+            "until the minute is over (Retry-After)",
+            "Error",
+        ),
         "409": _json_response("the loop refused the command (its reason in error and reason)", "Refused"),
         "413": {"description": "the body is larger than 1 MiB (aiohttp's limit; a plain-text answer)"},
         "503": _json_response(
@@ -497,6 +502,7 @@ class _Api:
         self.executor: ThreadPoolExecutor | None = None  # made at startup (threads only while serving)
         self.closing = False
         self.document: dict[str, Any] = {}  # the OpenAPI document, made at startup
+        self.throttle = AuthThrottle()
 
     # -- life cycle (aiohttp signals) --
     async def on_startup(self, app: web.Application) -> None:
@@ -588,14 +594,19 @@ class _Api:
         """401/403 unless the request carries the bearer token."""
         if self.token is None:
             return _error(403, "no token configured: remote commands are disabled")
+        peer = request.remote
+        if self.throttle.blocked(peer):
+            return _error(429, "too many failed authentications: try again later", {"Retry-After": "60"})
         scheme, _, given = request.headers.get("Authorization", "").strip().partition(" ")
         given = given.strip()
         if scheme.lower() != "bearer" or not given:
+            self.throttle.failed(peer, "no bearer token")
             return _error(
                 401, "an Authorization: Bearer <token> header is required", {"WWW-Authenticate": _REALM}
             )
         # Bytes, not str: compare_digest refuses non-ASCII str, and a header may carry anything.
         if not hmac.compare_digest(given.encode("utf-8", "surrogateescape"), self.token.encode()):
+            self.throttle.failed(peer, "wrong token")
             return _error(403, "wrong token")
         return None
 

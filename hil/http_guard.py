@@ -80,3 +80,53 @@ class GuardedAppRunner(web.AppRunner):
         server = await super()._make_server()
         server.__class__ = _RedactingServer  # same layout, one method more: a safe class swap
         return server
+
+
+AUTH_FAILURES_PER_WINDOW = 10
+"""Failed authentications one peer may make per :data:`AUTH_WINDOW_S` before it is answered 429."""
+AUTH_WINDOW_S = 60.0
+AUTH_PEERS_TRACKED = 4096
+"""Peers remembered at most (the oldest window is forgotten first): the table cannot grow without bound."""
+
+
+class AuthThrottle:
+    """Failed bearer-token attempts per peer: after :data:`AUTH_FAILURES_PER_WINDOW` in a window
+    the peer is refused without the token being checked until the window ends; every failure is
+    logged, at most once per :data:`BAD_REQUEST_LOG_EVERY_S`, without the token.
+
+    Args:
+        now: the clock, s (injected so that tests need no sleeps).
+    """
+
+    def __init__(self, now: Any = time.monotonic) -> None:
+        self._now = now
+        self._failures: dict[str, tuple[float, int]] = {}  # peer -> (window start s, failures)
+        self._last_log_s = -float("inf")
+        self._unlogged = 0
+
+    def blocked(self, peer: str | None) -> bool:
+        """True while ``peer`` has used up its failures in the current window."""
+        entry = self._failures.get(peer or "?")
+        if entry is None:
+            return False
+        start, count = entry
+        if self._now() - start >= AUTH_WINDOW_S:
+            del self._failures[peer or "?"]
+            return False
+        return count >= AUTH_FAILURES_PER_WINDOW
+
+    def failed(self, peer: str | None, why: str) -> None:
+        key = peer or "?"
+        now = self._now()
+        start, count = self._failures.get(key, (now, 0))
+        if now - start >= AUTH_WINDOW_S:
+            start, count = now, 0
+        self._failures[key] = (start, count + 1)
+        if len(self._failures) > AUTH_PEERS_TRACKED:
+            del self._failures[next(iter(self._failures))]
+        if now - self._last_log_s < BAD_REQUEST_LOG_EVERY_S:
+            self._unlogged += 1
+            return
+        more = f" (and {self._unlogged} more since the last line)" if self._unlogged else ""
+        self._last_log_s, self._unlogged = now, 0
+        log.warning("api: failed authentication from %s: %s%s", key, why, more)

@@ -715,3 +715,29 @@ def test_a_token_in_a_malformed_header_never_reaches_the_log(
         assert TOKEN.encode() not in reply  # nor echoed back in the error page
     assert TOKEN not in caplog.text
     assert call(server, "GET", "/health").status in (200, 503)
+
+
+def test_failed_authentication_is_throttled_per_peer(live: tuple[Session, ApiServer]) -> None:
+    from hil.http_guard import AUTH_FAILURES_PER_WINDOW
+
+    session, server = live
+    for _ in range(AUTH_FAILURES_PER_WINDOW):
+        assert call(server, "POST", "/estop", {}, token="wrong").status == 403
+    # Used up: refused unchecked, even with the right token, and nothing reaches the loop.
+    blocked = call(server, "POST", "/estop", {}, token=TOKEN)
+    assert blocked.status == 429 and blocked.headers["Retry-After"] == "60"
+    assert not session.rig.safety.estopped
+    assert call(server, "GET", "/health").status in (200, 503)  # reads are not throttled
+
+
+def test_auth_throttle_window_on_an_injected_clock() -> None:
+    from hil.http_guard import AUTH_FAILURES_PER_WINDOW, AUTH_WINDOW_S, AuthThrottle
+
+    now = [0.0]
+    throttle = AuthThrottle(now=lambda: now[0])
+    for _ in range(AUTH_FAILURES_PER_WINDOW):
+        assert not throttle.blocked("10.0.0.1")
+        throttle.failed("10.0.0.1", "wrong token")
+    assert throttle.blocked("10.0.0.1") and not throttle.blocked("10.0.0.2")
+    now[0] += AUTH_WINDOW_S
+    assert not throttle.blocked("10.0.0.1")
