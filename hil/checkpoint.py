@@ -60,6 +60,8 @@ _log = logging.getLogger("hil.checkpoint")
 MAGIC = b"HILCKPT1\n"
 # The header line is short; bounding the search keeps a garbage file from making us scan it whole.
 _MAX_HEADER_LEN = 256
+MAX_BODY_BYTES = 256 * 1024 * 1024
+"""Largest checkpoint body loaded, bytes (the learners' states are kilobytes to megabytes)."""
 _HEADER_RE = re.compile(
     rb"sha256=(?P<digest>[0-9a-f]{64}) length=(?P<length>[0-9]{1,20}) created_s=(?P<created>[^\s]{1,40})\n"
 )
@@ -193,9 +195,13 @@ class CheckpointStore:
         """
         for sequence, path in reversed(self._scan()):
             try:
-                data = path.read_bytes()
+                data = _read_capped(path)
             except FileNotFoundError:
                 continue  # removed between listing and reading: not a checkpoint any more
+            except _Corrupt as exc:
+                self._corrupt.add(path)
+                self._report(CorruptCheckpointError(path, str(exc)))
+                continue
             except OSError as exc:
                 raise CheckpointError(f"{path}: cannot read checkpoint: {exc}") from exc
             try:
@@ -400,6 +406,30 @@ def _parse_header(data: bytes) -> tuple[str, int, float, int]:
     if not math.isfinite(created):
         raise _Corrupt("bad header: created_s is not finite")
     return m.group("digest").decode("ascii"), int(m.group("length")), created, end + 1
+
+
+def _read_capped(path: Path) -> bytes:
+    """The whole file, read only after its header says a body of at most :data:`MAX_BODY_BYTES`
+    and the file's size matches it (a huge or padded file is refused before it is read).
+
+    Raises:
+        _Corrupt: bad header, a body over the cap, or a size that does not match the header.
+        OSError: the file cannot be read.
+    """
+    with path.open("rb") as fh:
+        head = fh.read(len(MAGIC) + _MAX_HEADER_LEN)
+        if not head.startswith(MAGIC) or b"\n" not in head[len(MAGIC) :]:
+            return head  # too short or not a checkpoint: _unframe says which
+        _, length, _, offset = _parse_header(head)
+        if length > MAX_BODY_BYTES:
+            raise _Corrupt(f"header says a {length}-byte body, more than the {MAX_BODY_BYTES}-byte cap")
+        found = os.fstat(fh.fileno()).st_size - offset
+        if found < length:
+            raise _Corrupt(f"truncated: header says {length} body bytes, found {found}")
+        if found > length:
+            raise _Corrupt(f"{found - length} unexpected bytes after the body")
+        fh.seek(0)
+        return fh.read(offset + length + 1)
 
 
 def _unframe(data: bytes) -> tuple[float, bytes]:

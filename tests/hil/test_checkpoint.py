@@ -651,3 +651,30 @@ def test_self_referencing_payload_raises(ckdir: Path) -> None:
     payload["a"]["loop"] = payload
     with pytest.raises(CheckpointError, match=re.escape("a.loop")):
         CheckpointStore(ckdir).save(payload, created_s=0.0)
+
+
+def test_a_huge_checkpoint_is_refused_from_its_header_without_being_read(
+    ckdir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import hil.checkpoint as ck
+
+    reports = Reports()
+    store = CheckpointStore(ckdir, on_corrupt=reports)
+    store.save({"gen": 1}, created_s=1.0)
+    big = store.save({"gen": 2, "w": np.zeros(1000)}, created_s=2.0).path
+    monkeypatch.setattr(ck, "MAX_BODY_BYTES", 1000)  # the 8000-byte array is over it
+    reads: list[int] = []
+    real_open = Path.open
+
+    def counting_open(self: Path, *a: object, **k: object) -> object:
+        fh = real_open(self, *a, **k)  # type: ignore[call-overload]
+        if self == big:
+            real_read = fh.read
+            fh.read = lambda n=-1: reads.append(n) or real_read(n)  # type: ignore[method-assign]
+        return fh
+
+    monkeypatch.setattr(Path, "open", counting_open)
+    payload, _ = store.load_latest()  # type: ignore[misc]
+    assert payload["gen"] == 1
+    assert "cap" in reports.errors[0].reason
+    assert reads and all(0 < n <= 512 for n in reads)  # the header only, never the body
