@@ -533,6 +533,9 @@ class _Api:
                 f"no tick for {age_s:.3f} s (more than {HEALTHY_PERIODS} periods of {period_s:g} s): "
                 "the loop is stalled or stopped"
             )
+        elif getattr(s, "persistence_errors", None):
+            # Before the mode: an e-stop whose marker is not on disk must say so while e-stopped.
+            reason = "; ".join(sorted(s.persistence_errors.values()))
         elif mode != "active":
             reason = f"the control mode is {mode!r}"
         elif s.telemetry is not None and not s.telemetry.commands_alive():

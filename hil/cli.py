@@ -540,8 +540,14 @@ def cmd_run(args: argparse.Namespace) -> int:
         summary["telemetry"] = telemetry.stats()
         if not telemetry.stats()["published"]:
             print(f"hil: warning: telemetry published nothing ({telemetry.last_error})", file=sys.stderr)
+    summary_failed = False
     if args.summary is not None:
-        write_json_atomic(args.summary, summary)
+        try:
+            write_json_atomic(args.summary, summary)
+        except OSError as exc:  # disk full, read-only: one line, and the exit code says it
+            why = exc.strerror or exc
+            print(f"hil: error: summary not written to {args.summary}: {why}", file=sys.stderr)
+            summary_failed = True
     loop = summary["loop"]
     print(
         f"hil: {summary['rig']}: {summary['stop_reason'] or 'stopped'} after {summary['ticks']} ticks, "
@@ -550,7 +556,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"lateness p99 {loop['lateness_us']['p99']} us, overruns {loop['overruns']}",
         file=sys.stderr,
     )
-    return EXIT_OK if summary["fault"] is None else EXIT_ERROR
+    return EXIT_OK if summary["fault"] is None and not summary_failed else EXIT_ERROR
 
 
 def cmd_emulate(args: argparse.Namespace) -> int:

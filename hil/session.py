@@ -203,6 +203,8 @@ class Session:
         # An e-stop outlives the process: a marker next to the checkpoints, removed by a clear, so a
         # daemon restarted by systemd (or by hand) comes back e-stopped, not driving.
         self._estop_marker = checkpoint_dir / ESTOP_MARKER if checkpoint_dir is not None else None
+        # What could not be written to disk (checkpoint, e-stop marker): /health reports it.
+        self.persistence_errors: dict[str, str] = {}
         if checkpoint_dir is not None and options.checkpoints:
             self.checkpoints = CheckpointStore(
                 checkpoint_dir, keep=rig.config.checkpoint.keep, on_corrupt=self._report_corrupt
@@ -301,12 +303,14 @@ class Session:
         try:
             info = self.checkpoints.save(self.payload(), created_s=self.clock.now())
         except CheckpointError as exc:
+            self.persistence_errors["checkpoint"] = f"checkpoint not written: {exc}"
             self.event("checkpoint_failed", reason=reason, error=str(exc))
             # Also under --quiet (systemd's unit): a daemon that cannot save must say so in its log.
             stream = self.options.progress if self.options.progress is not None else self.options.announce
             if stream is not None:
                 print(f"\nhil: warning: checkpoint not written: {exc}", file=stream, flush=True)
             return
+        self.persistence_errors.pop("checkpoint", None)
         self.checkpoint_info["last"] = str(info.path)
         self.checkpoint_info["written"] += 1
         self.event("checkpoint", reason=reason, path=str(info.path))
@@ -416,14 +420,28 @@ class Session:
             tmp.write_text(json.dumps({"reason": reason, "t": time.time()}) + "\n")
             os.replace(tmp, marker)
         except OSError as exc:  # the latch in memory holds; say that the one on disk does not
+            self._persistence_failed("estop_marker", f"e-stop marker not written: {exc}")
             self.event("estop_marker_failed", error=str(exc))
+        else:
+            self.persistence_errors.pop("estop_marker", None)
 
     def _clear_estop_marker(self) -> None:
         if self._estop_marker is not None and not self.options.lockstep:
             try:
                 self._estop_marker.unlink(missing_ok=True)
             except OSError as exc:
+                self._persistence_failed("estop_marker", f"e-stop marker not removed: {exc}")
                 self.event("estop_marker_failed", error=str(exc))
+            else:
+                self.persistence_errors.pop("estop_marker", None)
+
+    def _persistence_failed(self, what: str, message: str) -> None:
+        """Remember (for /health) and say once per kind of trouble that something is not on disk."""
+        first = what not in self.persistence_errors
+        self.persistence_errors[what] = message
+        stream = self.options.progress if self.options.progress is not None else self.options.announce
+        if first and stream is not None:
+            print(f"\nhil: error: {message}", file=stream, flush=True)
 
     def _restore_estop(self) -> None:
         """Start e-stopped if the previous process was (its marker is still there)."""

@@ -741,3 +741,20 @@ def test_auth_throttle_window_on_an_injected_clock() -> None:
     assert throttle.blocked("10.0.0.1") and not throttle.blocked("10.0.0.2")
     now[0] += AUTH_WINDOW_S
     assert not throttle.blocked("10.0.0.1")
+
+
+def test_health_reports_an_estop_marker_that_cannot_be_written(tmp_path: Path) -> None:
+    """A lost e-stop marker is an error, not silence: /health says what is not on disk."""
+    blocker = tmp_path / "not-a-directory"
+    blocker.write_text("a file where the checkpoint directory should be\n")
+    cfg = load_config(BEAM_SIM)
+    clock = MonotonicClock()
+    rig = build_rig(cfg, clock=clock, seed=0)
+    options = RunOptions(seed=0, duration_s=SESSION_DURATION_S, checkpoints=True, resume=False)
+    session = Session(rig, clock, options, checkpoint_dir=blocker / "ckpt")
+    with running(session), serving(session) as server:
+        assert call(server, "POST", "/estop", {}, token=TOKEN).status == 200
+        wait_until(lambda: "e-stop marker" in call(server, "GET", "/health").body.decode(), "/health to say")
+        health = call(server, "GET", "/health")
+        assert health.status == 503 and "e-stop marker not written" in health.json()["reason"]
+        assert session.rig.safety.estopped  # the latch in memory holds

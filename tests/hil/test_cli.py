@@ -213,3 +213,17 @@ def test_a_taken_api_port_stops_the_daemon_with_one_line_exit_2(tmp_path: Path) 
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "api.port" in lines[0] and str(port) in lines[0], proc.stderr
     assert not list((tmp_path / "ckpt").glob("*.ckpt"))  # the loop never ran
+
+
+def test_a_summary_that_cannot_be_written_is_one_line_and_exit_1(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)  # the lockstep run's checkpoints land here
+    blocker = tmp_path / "file"
+    blocker.write_text("x\n")
+    code = main(["run", str(BEAM_SIM), "--lockstep", "--ticks", "20", "--quiet",
+                 "--summary", str(blocker / "summary.json")])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 1
+    assert [line for line in err.splitlines() if "summary not written" in line]
+    assert "Traceback" not in err
