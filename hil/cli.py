@@ -465,7 +465,19 @@ def cmd_run(args: argparse.Namespace) -> int:
     telemetry = None
     if config.telemetry.enabled and not args.no_telemetry and (args.telemetry or not args.lockstep):
         from hil.telemetry import Telemetry
+        from hil.zenoh_tools import listen_problem
 
+        if config.telemetry.mode == "peer":
+            for endpoint in config.telemetry.listen:
+                problem = listen_problem(endpoint)
+                if problem is not None:  # fail closed: the remote e-stop path would not be there
+                    rig.learner.close()
+                    print(
+                        f"hil: {args.config}: telemetry.listen: {problem}; free it or set "
+                        "[telemetry] enabled = false",
+                        file=sys.stderr,
+                    )
+                    return EXIT_CONFIG
         telemetry = Telemetry(config.telemetry, config.rig.id, token=token)
     # The live feed serves the dashboard, which lockstep runs never start: no per-tick copy there.
     feed = None if args.lockstep else LiveFeed(sensor_names=tuple(c.name for c in rig.backend.spec.sensors))

@@ -27,3 +27,33 @@ def tool_session_config(connect: Sequence[str], mode: str = "peer", scout: bool 
     except zenoh.ZError as exc:
         raise ValueError(f"bad Zenoh endpoint in {list(connect)}: {exc}") from exc
     return config
+
+
+def listen_problem(endpoint: str) -> str | None:
+    """Why this process cannot listen on a Zenoh ``endpoint`` (``tcp/host:port``, ``tls/...``,
+    ``udp/...``; options after ``#`` ignored), or None if it can or the locator is not one of
+    those. Binds the address once and lets it go: a taken port or a foreign address is found at
+    start, where it is one line, instead of inside Zenoh's background retries."""
+    import socket
+
+    proto, _, rest = endpoint.partition("/")
+    address = rest.split("#", 1)[0].split("?", 1)[0]
+    if proto not in ("tcp", "tls", "udp", "quic") or not address:
+        return None
+    host, sep, port_text = address.rpartition(":")
+    if not sep or not port_text.isdigit():
+        return f"{endpoint!r} is not proto/host:port"
+    host = host.strip("[]")
+    kind = socket.SOCK_DGRAM if proto in ("udp", "quic") else socket.SOCK_STREAM
+    try:
+        infos = socket.getaddrinfo(host, int(port_text), type=kind)
+    except (OSError, UnicodeError) as exc:
+        return f"cannot resolve {host!r}: {exc}"
+    family, _, _, _, sockaddr = infos[0]
+    with socket.socket(family, kind) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind(sockaddr)
+        except OSError as exc:
+            return f"cannot listen on {endpoint}: {exc.strerror or exc}"
+    return None

@@ -132,7 +132,8 @@ def _wait_for(predicate, timeout_s: float, what: str) -> None:  # type: ignore[n
 
 def test_sigterm_then_restart_resumes_saved_learner(tmp_path: Path) -> None:
     """Real time: SIGTERM stops cleanly (exit 0, summary, final checkpoint); a restart resumes it."""
-    cfg = write_config(tmp_path, "\n[api]\nport = 0\n")  # any free port: a taken one stops the daemon
+    # Any free API port and no Zenoh listener: a taken port would stop the daemon (fail closed).
+    cfg = write_config(tmp_path, "\n[api]\nport = 0\n\n[telemetry]\nenabled = false\n")
     ckpt_dir = tmp_path / "ckpt"
     summary = tmp_path / "summary.json"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -227,3 +228,33 @@ def test_a_summary_that_cannot_be_written_is_one_line_and_exit_1(
     assert code == 1
     assert [line for line in err.splitlines() if "summary not written" in line]
     assert "Traceback" not in err
+
+
+def test_a_taken_zenoh_listen_endpoint_stops_the_daemon_with_one_line_exit_2(tmp_path: Path) -> None:
+    import socket
+
+    with socket.socket() as squatter:
+        squatter.bind(("127.0.0.1", 0))
+        squatter.listen()
+        port = squatter.getsockname()[1]
+        cfg = write_config(tmp_path, f'\n[telemetry]\nenabled = true\nmode = "peer"\n'
+                           f'listen = ["tcp/127.0.0.1:{port}"]\n')  # fmt: skip
+        proc = subprocess.run(
+            [sys.executable, "-m", "hil.cli", "run", str(cfg), "--quiet", "--no-api", "--duration", "5"],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=60.0,
+        )
+    assert proc.returncode == 2, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "telemetry.listen" in lines[0] and str(port) in lines[0], proc.stderr
+
+
+def test_listen_problem_names_bad_endpoints() -> None:
+    from hil.zenoh_tools import listen_problem
+
+    assert listen_problem("tcp/127.0.0.1:0") is None
+    assert "not proto/host:port" in (listen_problem("tcp/127.0.0.1") or "")
+    assert "cannot" in (listen_problem("tcp/203.0.113.7:7447") or "")  # not this host's address
+    assert listen_problem("unixsock-stream/var/run/x") is None  # not checked here
