@@ -288,8 +288,17 @@ class BoxesConfig:
             if not hi > lo:
                 raise ValueError((f"ranges[{i}]", f"empty range ({lo}, {hi})"))
         for i, n in enumerate(self.segments):
-            if n < 1:
-                raise ValueError((f"segments[{i}]", "must be >= 1"))
+            if not 1 <= n <= MAX_SEGMENTS:
+                raise ValueError((f"segments[{i}]", f"must be 1 to {MAX_SEGMENTS}, got {n}"))
+        boxes = math.prod(self.segments)
+        if boxes > MAX_BOXES:
+            raise ValueError(("segments", f"make {boxes} boxes; at most {MAX_BOXES} fit a learner's tables"))
+
+
+MAX_SEGMENTS = 1000
+"""Most segments of one state variable in a boxes layer."""
+MAX_BOXES = 1_000_000
+"""Most boxes in all (their product): each box holds a weight per output and critic."""
 
 
 @dataclass(frozen=True)
@@ -616,6 +625,32 @@ class HilConfig:
         safety_rig = "beam" if isinstance(self.safety, SafetyConfig) else "gripper"
         if safety_rig != rig:
             raise ValueError(("safety.kind", f"is {self.safety.kind!r}, not the {rig!r} rig's"))
+        # Cross-checks against a simulated rig's physics (a real rig's limits are its own).
+        physics = getattr(self.backend, "physics", None)
+        if (
+            isinstance(self.safety, SafetyConfig)
+            and hasattr(physics, "voltage_max_V")
+            and self.safety.voltage_limit_V > physics.voltage_max_V
+        ):
+            raise ValueError(
+                (
+                    "safety.voltage_limit_V",
+                    f"{self.safety.voltage_limit_V!r} V is above the amplifier's "
+                    f"backend.physics.voltage_max_V ({physics.voltage_max_V!r} V)",
+                )
+            )
+        if (
+            isinstance(self.task, BeamTaskConfig)
+            and hasattr(physics, "end_m")
+            and self.task.fail_position_m > physics.end_m
+        ):
+            raise ValueError(
+                (
+                    "task.fail_position_m",
+                    f"{self.task.fail_position_m!r} m is beyond the end stops "
+                    f"(backend.physics.end_m = {physics.end_m!r} m): the ball could never reach it",
+                )
+            )
 
     def digest(self) -> str:
         """Short SHA-256 of the effective configuration (what telemetry and checkpoints quote)."""
@@ -693,6 +728,9 @@ def load_config(path: str | Path) -> HilConfig:
         # A DBC next to its config is found wherever the daemon is started from.
         dbc = Path(path).parent / backend.dbc
         config = replace(config, backend=replace(backend, dbc=str(dbc)))
+    backend = config.backend
+    if isinstance(backend, CanBackendConfig) and not Path(backend.dbc).is_file():
+        raise ConfigError(str(path), "backend.dbc", f"no DBC file at {backend.dbc}")
     return config
 
 

@@ -724,3 +724,47 @@ def test_random_text_loads_or_gives_one_config_error(tmp_path: Path, text: str) 
     path = tmp_path / "rig.toml"
     path.write_bytes(text.encode("utf-8", errors="surrogatepass"))
     check_loads_or_one_config_error(path)
+
+
+@pytest.mark.parametrize(
+    ("edit", "key", "problem"),
+    [
+        (
+            ("voltage_limit_V = 10.0", "voltage_limit_V = 12.0"),
+            "safety.voltage_limit_V",
+            "above the amplifier",
+        ),
+        (
+            ("fail_position_m = 0.19 ", "fail_position_m = 0.5 "),
+            "task.fail_position_m",
+            "beyond the end stops",
+        ),
+        (
+            ("segments = [5, 6, 3, 2]", "segments = [1000, 1000, 1000, 2]"),
+            "learner.boxes.segments",
+            "at most",
+        ),
+        (
+            ("segments = [5, 6, 3, 2]", "segments = [100000, 6, 3, 2]"),
+            "learner.boxes.segments[0]",
+            "1 to 1000",
+        ),
+    ],
+    ids=["voltage-above-physics", "failure-beyond-end-stops", "absurd-box-count", "absurd-segments"],
+)
+def test_cross_checks_between_keys_are_one_line_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], edit: tuple[str, str], key: str, problem: str
+) -> None:
+    assert edit[0] in beam_text()
+    path = write(tmp_path, beam_text().replace(*edit))
+    code, lines = run_cli(path, capsys)
+    assert code == 2
+    assert_one_line(2, lines, path, key, problem)
+
+
+def test_a_missing_dbc_file_is_one_line_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    text = (DEPLOY / "beam-can.toml").read_text().replace('dbc = "beam.dbc"', 'dbc = "no-such.dbc"')
+    path = write(tmp_path, text)
+    code, lines = run_cli(path, capsys)
+    assert code == 2
+    assert_one_line(2, lines, path, "backend.dbc", "no DBC file")
