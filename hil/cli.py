@@ -223,8 +223,10 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="answer each valid command with one sensor frame and send no periodic ones (for benchmarks)",
     )
-    from hil import monitor, plot_mcap, record, router
+    from hil import monitor, plot_mcap, record, remote_command, router
 
+    rc = sub.add_parser("command", help="send one signed remote command over Zenoh and check the answer")
+    remote_command.add_arguments(rc)
     mon = sub.add_parser("monitor", help="watch rigs' telemetry over Zenoh (live table, or --json lines)")
     monitor.add_arguments(mon)
     rt = sub.add_parser("router", help="run a Zenoh router (for sites without zenohd)")
@@ -329,6 +331,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_teach(args)
         if args.command == "emulate":
             return cmd_emulate(args)
+        if args.command == "command":
+            from hil import remote_command as _rc
+
+            return _rc.run(args)
         if args.command == "monitor":
             from hil import monitor
 

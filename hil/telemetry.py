@@ -8,9 +8,11 @@ token ``hil/<rig>/alive``. A missing router, a slow subscriber or any Zenoh erro
 kills the loop: it is counted and reported in ``stats`` and the run summary.
 
 Remote commands (``hil/<rig>/cmd/{estop,clear,learning,crush}``) are queryables. Each query must
-carry the rig's token (from a 0600 file named in the config); a query without it, or malformed, is
-refused with the reason and recorded as an event. Accepted commands go to the loop, which applies
-them at its next tick and only then is the query answered, with the tick it took effect on.
+be signed with the rig's token (from a 0600 file named in the config; :mod:`hil.command_auth`: an
+HMAC over the command, rig, time and a nonce, checked against a replay window); a query that is
+not, or is malformed, is refused with the reason and recorded as an event (rate-limited).
+Accepted commands go to the loop, which applies them at its next tick; only then is the query
+answered (signed by the daemon), with the tick it took effect on.
 
 Keys (``hil/<rig_id>/...``): ``telemetry`` (every tick), ``episode`` (each failure), ``event``,
 ``stats`` (1 Hz), ``status`` (queryable), ``alive`` (liveliness), ``cmd/*`` (queryables).
@@ -18,7 +20,6 @@ Keys (``hil/<rig_id>/...``): ``telemetry`` (every tick), ``episode`` (each failu
 
 from __future__ import annotations
 
-import hmac
 import json
 import math
 import os
@@ -30,6 +31,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from hil.command_auth import CommandVerifier
 from hil.control import COMMANDS, CommandInbox
 from hil.errors import ConfigError
 from hil.jsonsafe import jsonable
@@ -37,6 +39,7 @@ from hil.jsonsafe import jsonable
 COMMAND_TIMEOUT_S = 2.0  # a command the loop has not applied by then is answered as not applied
 STATS_PERIOD_S = 1.0
 DRAIN_PERIOD_S = 0.005  # the telemetry thread wakes this often (batching: no per-tick wake-up)
+MAX_COMMAND_BYTES = 4096  # a signed command is ~200 bytes
 REFUSED_EVENTS_PER_S = 10  # command_refused events per second at most (the rest are counted)
 
 
@@ -130,6 +133,8 @@ class Telemetry:
         self.rig_id = rig_id
         self.prefix = f"hil/{rig_id}"
         self._token = token
+        self._verifier = CommandVerifier(token, rig_id) if token is not None else None
+        self._signed_nonce: str | None = None
         self._zconfig = zenoh_config
         self._ticks: deque[tuple[Any, ...]] = deque()
         self._other: deque[tuple[str, dict[str, Any]]] = deque()
@@ -447,22 +452,22 @@ class Telemetry:
             self._reply(query, {"ok": False, "reason": "the daemon is stopping"})
 
     def _answer(self, name: str, query: Any) -> None:
-        refusal = self._check(query)
+        refusal = self._check(name, query)
+        nonce = self._signed_nonce
         if refusal is not None:
             self.counters["commands_refused"] += 1
             self._refused_event(name, refusal)
-            self._reply(query, {"ok": False, "reason": refusal})
+            self._reply(query, {"ok": False, "reason": refusal}, nonce)
             return
         on = self._last_body.get("on", True)
         cmd = self.inbox.submit(name, bool(on), source="zenoh")
         self.counters["commands_accepted"] += 1
         result = cmd.result_within(COMMAND_TIMEOUT_S)
         if result is None:
-            self._reply(
-                query, {"ok": False, "reason": f"not applied within {COMMAND_TIMEOUT_S} s (loop stopped?)"}
-            )
+            reason = f"not applied within {COMMAND_TIMEOUT_S} s (loop stopped?)"
+            self._reply(query, {"ok": False, "reason": reason}, nonce)
             return
-        self._reply(query, {"command": name, **result})
+        self._reply(query, {"command": name, **result}, nonce)
 
     def _refused_event(self, name: str, reason: str) -> None:
         """At most :data:`REFUSED_EVENTS_PER_S` ``command_refused`` events per second; the ones left
@@ -496,37 +501,42 @@ class Telemetry:
             )
             self._cmd_thread.start()
 
-    def _check(self, query: Any) -> str | None:
-        """None if the query carries the token and a well-formed body, else the reason."""
+    def _check(self, name: str, query: Any) -> str | None:
+        """None if the query is a fresh command signed with the rig's token (hil.command_auth),
+        else the reason. Sets ``_signed_nonce`` once the signature checked out, so that even a
+        refusal of a signed query (stale, replayed) is answered with the daemon's MAC."""
         self._last_body = {}
-        if self._token is None:
+        self._signed_nonce = None
+        if self._verifier is None:
             return "commands are disabled: no telemetry.token_file in the rig config"
         payload = query.payload
         if payload is None:
-            return 'no payload: send {"token": ...}'
+            return "no payload: send a signed command (docs/security.md)"
+        raw = payload.to_bytes()
+        if len(raw) > MAX_COMMAND_BYTES:
+            return f"payload larger than {MAX_COMMAND_BYTES} bytes"
         try:
-            body = json.loads(payload.to_bytes())
-        except (ValueError, UnicodeDecodeError):
+            body = json.loads(raw)
+        except (ValueError, UnicodeDecodeError, RecursionError):
             return "payload is not JSON"
         if not isinstance(body, dict):
             return "payload must be a JSON object"
-        token = body.get("token")
-        if not isinstance(token, str):
-            return "bad or missing token"
-        try:
-            given = token.encode("utf-8")  # a lone surrogate (valid JSON) does not encode
-        except UnicodeEncodeError:
-            return "bad or missing token"
-        if not hmac.compare_digest(given, self._token.encode("utf-8")):
-            return "bad or missing token"
-        if "on" in body and not isinstance(body["on"], bool):
-            return '"on" must be true or false'
+        if "token" in body:
+            return "a bare token is refused: it could be captured and replayed; sign the command"
+        refusal = self._verifier.check(name, body)
+        if refusal is None or refusal.startswith(("stale", "replayed", "signed for")):
+            self._signed_nonce = body["nonce"]
+        if refusal is not None:
+            return refusal
         self._last_body = body
         return None
 
-    def _reply(self, query: Any, payload: dict[str, Any]) -> None:
+    def _reply(self, query: Any, payload: dict[str, Any], nonce: str | None = None) -> None:
         try:
-            query.reply(query.key_expr, json.dumps(jsonable(payload)))
+            body = jsonable(payload)
+            if nonce is not None and self._verifier is not None:
+                body = self._verifier.sign_reply(nonce, body)
+            query.reply(query.key_expr, json.dumps(body))
         except Exception as exc:
             self.counters["errors"] += 1
             self.last_error = f"reply: {exc}"

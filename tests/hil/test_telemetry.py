@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
@@ -20,6 +21,7 @@ import zenoh
 from support import free_port, wait_for
 
 from hil.clock import MonotonicClock
+from hil.command_auth import sign_command, verify_reply
 from hil.config import load_config
 from hil.errors import ConfigError
 from hil.rig import build_rig
@@ -86,6 +88,10 @@ def query(session: zenoh.Session, key: str, body: dict[str, Any] | None) -> dict
     return json.loads(replies[0].ok.payload.to_bytes())
 
 
+def signed(cmd: str, on: bool | None = None, key: str = TOKEN, rig: str = "rigT") -> dict[str, Any]:
+    return sign_command(key, rig, cmd, on)
+
+
 def test_every_tick_and_the_keys_arrive(tmp_path: Path, port: int) -> None:
     got: dict[str, list[dict[str, Any]]] = {}
     lock = threading.Lock()
@@ -136,15 +142,20 @@ def test_commands_need_the_token_and_estop_makes_the_next_command_safe(tmp_path:
             wait_for(lambda: daemon.session.session_ticks > 5, 5.0, "the loop")
             for body, reason in (
                 (None, "no payload"),
-                ({"token": "wrong"}, "bad or missing token"),
-                ({"on": True}, "bad or missing token"),
-                ({"token": TOKEN, "on": "yes"}, '"on" must be true or false'),
+                ({"token": TOKEN}, "a bare token is refused"),
+                ({"on": True}, 'needs "nonce" and "mac"'),
+                (signed("estop", key="another-token-of-enough-length-1234"), "bad signature"),
+                ({**signed("estop"), "on": "yes"}, '"on" must be true or false'),
+                (signed("clear"), "signed for another rig or command"),
+                (signed("estop", rig="rigX"), "signed for another rig or command"),
             ):
                 reply = query(s, "hil/rigT/cmd/estop", body)
                 assert reply["ok"] is False and reason in reply["reason"], reply
             assert not daemon.session.rig.safety.estopped
-            reply = query(s, "hil/rigT/cmd/estop", {"token": TOKEN})
-            assert reply["ok"] is True
+            body = signed("estop")
+            reply = query(s, "hil/rigT/cmd/estop", body)
+            assert reply["ok"] is True and verify_reply(TOKEN, body["nonce"], reply)
+            assert not verify_reply("another-token-of-enough-length-1234", body["nonce"], reply)
             k = reply["tick"]
             assert daemon.session.rig.safety.estopped
             wait_for(lambda: daemon.session.session_ticks > k + 3, 5.0, "three more ticks")
@@ -152,16 +163,16 @@ def test_commands_need_the_token_and_estop_makes_the_next_command_safe(tmp_path:
             assert all(c == 0.0 for c in commands[k : k + 3])
             refused = [e for e in daemon.session.events if e[1] == "command_refused"]
             assert refused == []  # refusals are telemetry events, not loop events
-            off = query(s, "hil/rigT/cmd/learning", {"token": TOKEN, "on": False})
+            off = query(s, "hil/rigT/cmd/learning", signed("learning", False))
             assert off["ok"] is True and daemon.session.learning is False
-            crush = query(s, "hil/rigT/cmd/crush", {"token": TOKEN, "on": True})
+            crush = query(s, "hil/rigT/cmd/crush", signed("crush", True))
             assert crush["ok"] is False and "no operator button" in crush["reason"]
-            clear = query(s, "hil/rigT/cmd/clear", {"token": TOKEN})
+            clear = query(s, "hil/rigT/cmd/clear", signed("clear"))
             assert clear["ok"] is True and clear["was_latched"] is True
             assert not daemon.session.rig.safety.estopped
         finally:
             s.close()
-    assert daemon.telemetry.counters["commands_refused"] == 4
+    assert daemon.telemetry.counters["commands_refused"] == 7
     assert daemon.telemetry.counters["commands_accepted"] == 4
 
 
@@ -169,7 +180,7 @@ def test_without_a_token_file_commands_are_refused(tmp_path: Path, port: int) ->
     with Daemon(tmp_path, port, 30.0, None) as daemon:
         s = client_session(port)
         try:
-            reply = query(s, "hil/rigT/cmd/estop", {"token": TOKEN})
+            reply = query(s, "hil/rigT/cmd/estop", signed("estop"))
         finally:
             s.close()
         assert reply["ok"] is False and "no telemetry.token_file" in reply["reason"]
@@ -283,10 +294,11 @@ def test_a_lone_surrogate_token_is_refused_and_commands_keep_working(tmp_path: P
         try:
             wait_for(lambda: daemon.session.session_ticks > 5, 5.0, "the loop")
             for _ in range(3):
-                reply = query_raw(s, "hil/rigT/cmd/estop", '{"token": "\\ud800"}')
-                assert reply["ok"] is False and "bad or missing token" in reply["reason"]
+                for raw in ('{"token": "\\ud800"}', '{"nonce": "\\ud800", "mac": "\\ud800", "t": 1}'):
+                    reply = query_raw(s, "hil/rigT/cmd/estop", raw)
+                    assert (reply["ok"] is False and "token" in reply["reason"]) or "nonce" in reply["reason"]
             assert daemon.telemetry.commands_alive()
-            assert query(s, "hil/rigT/cmd/estop", {"token": TOKEN})["ok"] is True
+            assert query(s, "hil/rigT/cmd/estop", signed("estop"))["ok"] is True
         finally:
             s.close()
 
@@ -310,7 +322,7 @@ def test_an_error_answering_is_replied_and_a_dead_command_thread_is_restarted(
                 raise RuntimeError("boom")
 
             monkeypatch.setattr(tel.inbox, "submit", broken)
-            reply = query(s, "hil/rigT/cmd/estop", {"token": TOKEN})
+            reply = query(s, "hil/rigT/cmd/estop", signed("estop"))
             assert reply["ok"] is False and "internal error" in reply["reason"]
             assert tel.commands_alive()
 
@@ -319,10 +331,10 @@ def test_an_error_answering_is_replied_and_a_dead_command_thread_is_restarted(
 
             monkeypatch.setattr(tel.inbox, "submit", kill)
             # The thread dies on this one (its query goes unanswered: the client times out).
-            list(s.get("hil/rigT/cmd/estop", payload=json.dumps({"token": TOKEN}), timeout=1.0))
+            list(s.get("hil/rigT/cmd/estop", payload=json.dumps(signed("estop")), timeout=1.0))
             wait_for(lambda: tel.counters["command_thread_restarts"] == 1, 5.0, "the restart")
             monkeypatch.setattr(tel.inbox, "submit", real_submit)
-            assert query(s, "hil/rigT/cmd/estop", {"token": TOKEN})["ok"] is True
+            assert query(s, "hil/rigT/cmd/estop", signed("estop"))["ok"] is True
         finally:
             s.close()
 
@@ -337,3 +349,87 @@ def test_refused_command_events_are_rate_limited() -> None:
     tel._refused_window_s -= 1.0  # the next second
     tel._refused_event("estop", "bad or missing token")
     assert tel._other[-1][1]["detail"]["suppressed"] == 90
+
+
+def test_a_captured_command_replayed_is_refused_and_an_impostor_reply_is_detected(
+    tmp_path: Path, port: int
+) -> None:
+    """An eavesdropper on the router (here: a queryable an attacker declared) learns a signed
+    e-stop; replaying it is refused, and its own answer fails the client's reply check."""
+    with Daemon(tmp_path, port, 30.0, TOKEN) as daemon:
+        s = client_session(port)
+        try:
+            wait_for(lambda: daemon.session.session_ticks > 5, 5.0, "the loop")
+            body = signed("clear")
+            first = query(s, "hil/rigT/cmd/clear", body)
+            assert first["ok"] is True and verify_reply(TOKEN, body["nonce"], first)
+            again = query(s, "hil/rigT/cmd/clear", body)  # the captured bytes, sent again
+            assert again["ok"] is False and "replayed" in again["reason"]
+            assert verify_reply(TOKEN, body["nonce"], again)  # the refusal is the daemon's
+            stale = sign_command(TOKEN, "rigT", "estop", now=time.time() - 120.0)
+            refused = query(s, "hil/rigT/cmd/estop", stale)
+            assert refused["ok"] is False and "stale" in refused["reason"]
+            assert not daemon.session.rig.safety.estopped
+            # An impostor answers with whatever it likes: the MAC gives it away.
+            fake = {"ok": True, "command": "estop", "tick": 1, "nonce": body["nonce"], "mac": "0" * 64}
+            assert not verify_reply(TOKEN, body["nonce"], fake)
+            assert not verify_reply(TOKEN, body["nonce"], {k: v for k, v in first.items() if k != "mac"})
+        finally:
+            s.close()
+    assert daemon.telemetry.counters["commands_accepted"] == 1
+
+
+def test_command_verifier_window_and_nonces_on_an_injected_clock() -> None:
+    from hil.command_auth import REPLAY_WINDOW_S, CommandVerifier
+
+    now = [1000.0]
+    v = CommandVerifier(TOKEN, "rigT", now=lambda: now[0])
+    body = sign_command(TOKEN, "rigT", "estop", now=now[0])
+    assert v.check("estop", body) is None
+    assert "replayed" in (v.check("estop", body) or "")
+    now[0] += REPLAY_WINDOW_S + 1.0
+    assert "stale" in (v.check("estop", sign_command(TOKEN, "rigT", "estop", now=1000.0)) or "")
+    assert v.check("estop", sign_command(TOKEN, "rigT", "estop", now=now[0])) is None
+    tampered = {**sign_command(TOKEN, "rigT", "learning", False, now=now[0]), "on": True}
+    assert v.check("learning", tampered) == "bad signature"
+
+
+def test_hil_command_applies_a_signed_estop_and_detects_an_impostor(
+    tmp_path: Path, port: int, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from hil.cli import main
+
+    token_file = tmp_path / "rig.token"
+    token_file.write_text(TOKEN + "\n")
+    os.chmod(token_file, 0o600)
+    connect = ["--connect", f"tcp/127.0.0.1:{port}", "--mode", "peer", "--token-file", str(token_file)]
+    with Daemon(tmp_path, port, 30.0, TOKEN) as daemon:
+        wait_for(lambda: daemon.session.session_ticks > 5, 5.0, "the loop")
+        assert main(["command", "rigT", "estop", *connect]) == 0
+        assert json.loads(capsys.readouterr().out)["ok"] is True
+        assert daemon.session.rig.safety.estopped
+    # An impostor that the operator reaches instead of the rig declares its queryable and answers
+    # "ok" (it saw the signed query, but has no token to sign an answer with).
+    fake_port = free_port()
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{fake_port}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    impostor = zenoh.open(conf)
+    try:
+        fake = impostor.declare_queryable(
+            "hil/rigT/cmd/estop", lambda q: q.reply(q.key_expr, json.dumps({"ok": True, "tick": 1}))
+        )
+        via_impostor = [
+            "--connect",
+            f"tcp/127.0.0.1:{fake_port}",
+            "--mode",
+            "peer",
+            "--token-file",
+            str(token_file),
+        ]
+        assert main(["command", "rigT", "estop", *via_impostor, "--timeout", "3"]) == 4
+        assert "none signed by the rig's token" in capsys.readouterr().err
+        fake.undeclare()
+    finally:
+        impostor.close()
