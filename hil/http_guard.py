@@ -46,8 +46,80 @@ class _BadRequestLog:
 BAD_REQUESTS = _BadRequestLog()
 
 
+MAX_CONNECTIONS = 256
+"""Open API connections at most (the unit's LimitNOFILE is 4096: descriptors stay for the rest)."""
+HEADER_TIMEOUT_S = 10.0
+"""A connection that has not sent one complete request header by then is closed, s."""
+KEEPALIVE_TIMEOUT_S = 15.0
+"""An idle keep-alive connection is closed after this, s (aiohttp's default is an hour)."""
+
+
+class _ConnectionLog:
+    """Counts evicted and refused connections; logs them at most once per 10 s."""
+
+    def __init__(self) -> None:
+        self.evicted = 0
+        self.refused = 0
+        self._last_s = -float("inf")
+
+    def note(self) -> None:
+        now = time.monotonic()
+        if now - self._last_s >= BAD_REQUEST_LOG_EVERY_S:
+            self._last_s = now
+            log.warning(
+                "api: at the %d-connection cap: %d idle connections closed, %d refused so far",
+                MAX_CONNECTIONS, self.evicted, self.refused,
+            )  # fmt: skip
+
+
+CONNECTIONS = _ConnectionLog()
+
+
 class _RedactingHandler(RequestHandler):
-    """aiohttp's request handler with an error path that quotes nothing the peer sent."""
+    """aiohttp's request handler with an error path that quotes nothing the peer sent, a cap on
+    open connections and a deadline for the first request's header (slow-header floods).
+
+    At the cap a new connection takes the place of the oldest one that has not sent a complete
+    request yet, so idle connections cannot lock ``/health`` out; only when every open connection
+    is busy with requests is the new one refused.
+    """
+
+    _header_deadline: Any = None
+
+    def connection_made(self, transport: Any) -> None:
+        manager = self._manager
+        if manager is not None and len(manager._connections) >= MAX_CONNECTIONS:
+            idle = next((h for h in manager._connections if h._request_count == 0), None)
+            if idle is not None:
+                idle.force_close()
+                manager._connections.pop(idle, None)
+                CONNECTIONS.evicted += 1
+            else:
+                CONNECTIONS.refused += 1
+                CONNECTIONS.note()
+                self._manager = None  # never registered: connection_lost has nothing to undo
+                transport.abort()
+                return
+            CONNECTIONS.note()
+        super().connection_made(transport)
+        self._header_deadline = self._loop.call_later(HEADER_TIMEOUT_S, self._header_timeout)
+
+    def data_received(self, data: bytes) -> None:
+        super().data_received(data)
+        if self._request_count and self._header_deadline is not None:
+            self._header_deadline.cancel()
+            self._header_deadline = None
+
+    def _header_timeout(self) -> None:
+        self._header_deadline = None
+        if self._request_count == 0:
+            self.force_close()
+
+    def connection_lost(self, exc: BaseException | None) -> None:
+        if self._header_deadline is not None:
+            self._header_deadline.cancel()
+            self._header_deadline = None
+        super().connection_lost(exc)
 
     def handle_error(
         self,
@@ -74,7 +146,11 @@ class _RedactingServer(Server):
 
 
 class GuardedAppRunner(web.AppRunner):
-    """``web.AppRunner`` whose connections use :class:`_RedactingHandler`."""
+    """``web.AppRunner`` whose connections use :class:`_RedactingHandler` (and a short keep-alive)."""
+
+    def __init__(self, app: web.Application, **kwargs: Any) -> None:
+        kwargs.setdefault("keepalive_timeout", KEEPALIVE_TIMEOUT_S)
+        super().__init__(app, **kwargs)
 
     async def _make_server(self) -> Server:
         server = await super()._make_server()

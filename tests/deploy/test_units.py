@@ -186,9 +186,8 @@ def test_daemon_unit_settings() -> None:
         "Group": "hil",
         "SupplementaryGroups": "dialout",
         "ConfigurationDirectory": "hil",
-        "CPUSchedulingPolicy": "fifo",
-        "CPUSchedulingPriority": "50",
         "LimitRTPRIO": "50",
+        "LimitNOFILE": "4096",
         "LimitMEMLOCK": "infinity",
         "CapabilityBoundingSet": "",
         "AmbientCapabilities": "",
@@ -206,6 +205,9 @@ def test_daemon_unit_settings() -> None:
     }
     assert {k: value(unit, k) for k in expect} == expect
     assert value(unit, "ExecStart").startswith(f"{INSTALLED_HIL} run /etc/hil/%i.toml")
+    # Real time for the loop's thread only (it sets SCHED_FIFO on itself): not the whole process.
+    assert "--sched-fifo 50" in value(unit, "ExecStart")
+    assert not values(unit, "CPUSchedulingPolicy") and not values(unit, "CPUSchedulingPriority")
     assert "hil/%i" in value(unit, "StateDirectory").split()
     assert sorted(values(unit, "DeviceAllow")) == ["char-ttyACM rw", "char-ttyUSB rw"]
     assert values(unit, "SystemCallFilter")[0] == "@system-service"

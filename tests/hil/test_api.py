@@ -7,6 +7,7 @@ poll a condition with a bounded timeout.
 
 from __future__ import annotations
 
+import contextlib
 import http.client
 import json
 import logging
@@ -758,3 +759,56 @@ def test_health_reports_an_estop_marker_that_cannot_be_written(tmp_path: Path) -
         health = call(server, "GET", "/health")
         assert health.status == 503 and "e-stop marker not written" in health.json()["reason"]
         assert session.rig.safety.estopped  # the latch in memory holds
+
+
+def test_an_idle_connection_flood_cannot_lock_health_out(
+    live: tuple[Session, ApiServer], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Slow-header connections beyond the cap make room for new ones: /health is answered."""
+    import socket
+
+    import hil.http_guard as guard
+
+    monkeypatch.setattr(guard, "MAX_CONNECTIONS", 16)
+    _, server = live
+    idle = []
+    try:
+        for _ in range(48):
+            sock = socket.create_connection(("127.0.0.1", server.port), timeout=5.0)
+            sock.sendall(b"GET /status HTTP/1.1\r\nX-Slow: 1\r\n")  # and never the end of the header
+            idle.append(sock)
+        for _ in range(5):
+            started = time.monotonic()
+            assert call(server, "GET", "/health").status in (200, 503)
+            assert time.monotonic() - started < 2.0
+        # The server closed the oldest idle ones to stay at the cap.
+        closed = 0
+        for sock in idle:
+            sock.settimeout(0.2)  # a close already sent arrives at once; an open socket times out
+            try:
+                closed += sock.recv(1) == b""
+            except ConnectionResetError:
+                closed += 1
+            except TimeoutError:
+                pass
+        assert 48 - 16 <= closed < 48
+    finally:
+        for sock in idle:
+            sock.close()
+
+
+def test_a_slow_header_is_cut_off_at_the_deadline(
+    live: tuple[Session, ApiServer], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import socket
+
+    import hil.http_guard as guard
+
+    monkeypatch.setattr(guard, "HEADER_TIMEOUT_S", 0.3)
+    _, server = live
+    with socket.create_connection(("127.0.0.1", server.port), timeout=5.0) as sock:
+        started = time.monotonic()
+        sock.sendall(b"GET /status HTTP/1.1\r\n")
+        with contextlib.suppress(ConnectionResetError):  # closed: EOF or reset
+            assert sock.recv(1) == b""  # waits on the server's close, bounded by the 5 s timeout
+        assert 0.25 <= time.monotonic() - started < 4.0
