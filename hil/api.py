@@ -54,7 +54,7 @@ from prometheus_client.metrics_core import (
 from prometheus_client.registry import Collector, CollectorRegistry
 from prometheus_client.utils import floatToGoString
 
-from hil.http_guard import AuthThrottle, GuardedAppRunner
+from hil.http_guard import AuthThrottle, GuardedAppRunner, ReadLimiter, read_limit_middleware
 from hil.jsonsafe import jsonable
 from hil.session import CONTROL_MODES, Session
 
@@ -144,6 +144,12 @@ def _json_response(description: str, schema_ref: str) -> dict[str, Any]:
         "description": description,
         "content": {"application/json": {"schema": {"$ref": f"#/components/schemas/{schema_ref}"}}},
     }
+
+
+_READ_LIMITED: dict[str, Any] = {
+    "description": "this peer (or all peers together) read faster than the API serves reads: try "
+    "again after Retry-After (a plain-text answer)"
+}
 
 
 def _command_responses(done: str) -> dict[str, dict[str, Any]]:
@@ -503,6 +509,7 @@ class _Api:
         self.closing = False
         self.document: dict[str, Any] = {}  # the OpenAPI document, made at startup
         self.throttle = AuthThrottle()
+        self.limits = True
 
     # -- life cycle (aiohttp signals) --
     async def on_startup(self, app: web.Application) -> None:
@@ -598,7 +605,7 @@ class _Api:
         if self.token is None:
             return _error(403, "no token configured: remote commands are disabled")
         peer = request.remote
-        if self.throttle.blocked(peer):
+        if self.limits and self.throttle.blocked(peer):
             return _error(429, "too many failed authentications: try again later", {"Retry-After": "60"})
         scheme, _, given = request.headers.get("Authorization", "").strip().partition(" ")
         given = given.strip()
@@ -671,7 +678,11 @@ API_KEY: web.AppKey[_Api] = web.AppKey("hil_api", _Api)
 
 
 def build_app(
-    session: Session, *, token: str | None, command_timeout_s: float = COMMAND_TIMEOUT_S
+    session: Session,
+    *,
+    token: str | None,
+    command_timeout_s: float = COMMAND_TIMEOUT_S,
+    limits: bool = True,
 ) -> web.Application:
     """The API (and the dashboard, when :mod:`hil.dashboard` is installed) for a running session.
 
@@ -680,6 +691,9 @@ def build_app(
             its inbox.
         token: the bearer token POSTs must carry; None refuses every POST with 403.
         command_timeout_s: how long a command waits for the loop before a 503, s.
+        limits: answer GETs beyond :class:`hil.http_guard.ReadLimiter`'s rates, and peers that
+            failed to authenticate too often (:class:`hil.http_guard.AuthThrottle`), with 429 (off
+            only for tests that send requests as fast as they can).
 
     Raises:
         ValueError: for a ``command_timeout_s`` that is not positive.
@@ -688,7 +702,9 @@ def build_app(
     if not command_timeout_s > 0:
         raise ValueError(f"command_timeout_s must be > 0, got {command_timeout_s}")
     api = _Api(session, token, command_timeout_s)
-    app = web.Application()
+    api.limits = limits
+    middlewares = [read_limit_middleware(ReadLimiter())] if limits else []
+    app = web.Application(middlewares=middlewares)
     app[API_KEY] = api
     for endpoint in ENDPOINTS:
         # add_route, not add_get: no implicit HEAD routes, so the router is exactly the table.
@@ -750,7 +766,8 @@ def openapi_document(app: web.Application) -> dict[str, Any]:
             "summary": e.summary,
             "description": e.description,
             "tags": ["commands" if e.command else "monitoring"],
-            "responses": {code: dict(r) for code, r in e.responses.items()},
+            "responses": {code: dict(r) for code, r in e.responses.items()}
+            | ({"429": dict(_READ_LIMITED)} if e.method == "GET" else {}),
         }
         if e.command is not None:
             op["security"] = [{"bearerAuth": []}]
@@ -822,8 +839,9 @@ class ApiServer:
         port: int = 8080,
         *,
         command_timeout_s: float = COMMAND_TIMEOUT_S,
+        limits: bool = True,
     ) -> None:
-        self.app = build_app(session, token=token, command_timeout_s=command_timeout_s)
+        self.app = build_app(session, token=token, command_timeout_s=command_timeout_s, limits=limits)
         self.host = host
         self.port = port
         self._thread: threading.Thread | None = None

@@ -10,6 +10,7 @@ counted into the next line).
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
 from http import HTTPStatus
@@ -206,3 +207,77 @@ class AuthThrottle:
         more = f" (and {self._unlogged} more since the last line)" if self._unlogged else ""
         self._last_log_s, self._unlogged = now, 0
         log.warning("api: failed authentication from %s: %s%s", key, why, more)
+
+
+READS_PER_S_PER_PEER = 20.0
+"""Sustained unauthenticated reads one peer may make per second (the dashboard needs ~1)."""
+READ_BURST_PER_PEER = 40.0
+READ_TARPIT_S = 1.0
+"""A read over the limits is answered 429 after this pause, s."""
+READS_PER_S_TOTAL = 100.0
+"""Sustained reads of all peers together per second: the handlers' work for reads is bounded
+whoever asks (the loop shares the interpreter with this server)."""
+
+
+class _Bucket:
+    __slots__ = ("level", "stamp")
+
+    def __init__(self, level: float, stamp: float) -> None:
+        self.level = level
+        self.stamp = stamp
+
+    def take(self, now: float, rate: float, burst: float) -> bool:
+        self.level = min(burst, self.level + (now - self.stamp) * rate)
+        self.stamp = now
+        if self.level >= 1.0:
+            self.level -= 1.0
+            return True
+        return False
+
+
+class ReadLimiter:
+    """Token buckets for unauthenticated reads: per peer and in total (at most
+    :data:`AUTH_PEERS_TRACKED` peers remembered).
+
+    Args:
+        now: the clock, s (injected in tests).
+    """
+
+    def __init__(self, now: Any = time.monotonic) -> None:
+        self._now = now
+        self._peers: dict[str, _Bucket] = {}
+        self._total = _Bucket(2 * READS_PER_S_TOTAL, now())
+        self.refused = 0
+
+    def allow(self, peer: str | None) -> bool:
+        now = self._now()
+        key = peer or "?"
+        bucket = self._peers.get(key)
+        if bucket is None:
+            if len(self._peers) >= AUTH_PEERS_TRACKED:
+                del self._peers[next(iter(self._peers))]
+            bucket = self._peers[key] = _Bucket(READ_BURST_PER_PEER, now)
+        ok = bucket.take(now, READS_PER_S_PER_PEER, READ_BURST_PER_PEER) and self._total.take(
+            now, READS_PER_S_TOTAL, 2 * READS_PER_S_TOTAL
+        )
+        if not ok:
+            self.refused += 1
+        return ok
+
+
+def read_limit_middleware(limiter: ReadLimiter) -> Any:
+    """aiohttp middleware: GET and HEAD requests (not the dashboard's WebSocket) beyond the
+    limiter's rates are answered 429 at once, before any handler runs; POSTs (commands, which
+    authenticate) pass."""
+
+    @web.middleware
+    async def limit(request: web.Request, handler: Any) -> web.StreamResponse:
+        if request.method in ("GET", "HEAD") and request.path != "/ws" and not limiter.allow(request.remote):
+            # Answered after a pause that costs the server nothing (the connection just waits):
+            # a flooding client is slowed to its connection count per second instead of being
+            # served refusals as fast as it can ask for them.
+            await asyncio.sleep(READ_TARPIT_S)
+            return web.Response(status=429, text="429 Too Many Requests\n", headers={"Retry-After": "1"})
+        return await handler(request)
+
+    return limit

@@ -655,7 +655,9 @@ PROPERTY_EXAMPLES = 300
 
 
 def test_requests_generated_from_the_openapi_document_never_get_a_5xx() -> None:
-    with running(make_session()) as session, serving(session) as server:
+    # Without the read and auth limits: the property sends requests far faster than any client
+    # (the 429 tests show the limits).
+    with running(make_session()) as session, serving(session, limits=False) as server:
         doc = call(server, "GET", "/openapi.json").json()
         seen: set[tuple[str, str | None, int]] = set()
 
@@ -812,3 +814,35 @@ def test_a_slow_header_is_cut_off_at_the_deadline(
         with contextlib.suppress(ConnectionResetError):  # closed: EOF or reset
             assert sock.recv(1) == b""  # waits on the server's close, bounded by the 5 s timeout
         assert 0.25 <= time.monotonic() - started < 4.0
+
+
+def test_a_read_flood_from_one_peer_is_answered_429_and_commands_still_pass(
+    live: tuple[Session, ApiServer], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import hil.http_guard as guard
+    from hil.http_guard import READ_BURST_PER_PEER
+
+    monkeypatch.setattr(guard, "READ_TARPIT_S", 0.0)  # the pause is for floods, not for this test
+    session, server = live
+    statuses = [call(server, "GET", "/status").status for _ in range(int(READ_BURST_PER_PEER) + 20)]
+    assert statuses[0] == 200 and statuses.count(429) >= 10
+    monkeypatch.setattr(guard, "READ_TARPIT_S", 0.2)
+    started = time.monotonic()
+    limited = call(server, "GET", "/metrics")
+    assert limited.status == 429 and limited.headers["Retry-After"] == "1"
+    assert time.monotonic() - started >= 0.2  # answered after the pause
+    # Authenticated commands are not reads: the e-stop gets through the flood.
+    assert call(server, "POST", "/estop", {}, token=TOKEN).status == 200
+    assert session.rig.safety.estopped
+
+
+def test_read_limiter_buckets_on_an_injected_clock() -> None:
+    from hil.http_guard import READ_BURST_PER_PEER, READS_PER_S_PER_PEER, ReadLimiter
+
+    now = [0.0]
+    limiter = ReadLimiter(now=lambda: now[0])
+    assert all(limiter.allow("a") for _ in range(int(READ_BURST_PER_PEER)))
+    assert not limiter.allow("a")
+    assert limiter.allow("b")  # another peer has its own bucket
+    now[0] += 1.0
+    assert sum(limiter.allow("a") for _ in range(100)) == int(READS_PER_S_PER_PEER)

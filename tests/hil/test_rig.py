@@ -56,7 +56,7 @@ def test_the_filter_does_not_follow_the_simulated_physics() -> None:
     nominal = kalman(rig_from(beam_table()))
     table = beam_table()
     table["backend"]["physics"].update(
-        tau_s=0.13, rate_at_full_rad_s=1.7, g_m_s2=9.0, bumper_deg=15.0, end_m=0.15
+        tau_s=0.13, rate_at_full_rad_s=1.7, g_m_s2=9.0, bumper_deg=15.0, end_m=0.21
     )
     table["backend"]["noise"].update(position_sigma_m=0.003, angle_sigma_rad=0.01)
     rig = rig_from(table)
