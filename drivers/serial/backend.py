@@ -12,6 +12,7 @@ exponential back-off until it works again or :meth:`SerialBackend.close` is call
 from __future__ import annotations
 
 import contextlib
+import errno
 import math
 import threading
 from typing import TYPE_CHECKING
@@ -60,6 +61,14 @@ _CORRUPTION = ("cobs", "crc", "overflow")
 # pyserial raises SerialException (an OSError) for I/O trouble; ValueError and TypeError come out of
 # a port whose file descriptor was closed under a pending call. None of them may reach the loop.
 _PORT_ERRORS = (OSError, ValueError, TypeError)
+
+
+def _absent(exc: BaseException) -> bool:
+    """True if opening failed because the device node is not there (an unplugged adapter, a udev
+    symlink not yet made), as opposed to a bad URL, a bad setting or a missing permission."""
+    if getattr(exc, "errno", None) in (errno.ENOENT, errno.ENODEV, errno.ENXIO):
+        return True
+    return "No such file or directory" in str(exc)
 
 
 def _one_line(exc: BaseException) -> str:
@@ -134,16 +143,27 @@ class SerialBackend(Backend):
     def open(self) -> None:
         """Open the port and start the receiver thread (no-op if already open).
 
+        A device node that is not there yet (an unplugged adapter) is not an error: the backend
+        opens with its link down and the receiver thread connects when the node appears.
+
         Raises:
-            BackendError: if the port cannot be opened at all (no such device, no permission, an
+            BackendError: if the port cannot be opened for any other reason (no permission, an
                 invalid URL or baud rate); the message is one line naming the port.
         """
         if self._opened:
             return
+        port: serial.SerialBase | None
         try:
             port = self._open_port()
         except _PORT_ERRORS as exc:
-            raise BackendError(f"serial backend: cannot open {self.config.port!r}: {_one_line(exc)}") from exc
+            if not _absent(exc):
+                why = _one_line(exc)
+                raise BackendError(f"serial backend: cannot open {self.config.port!r}: {why}") from exc
+            # Not plugged in yet (no such device node): a link fault, not a failure to start. The
+            # receiver thread opens it when it appears; until then read() reports link_down and
+            # the loop sends the safe command (to nobody).
+            port = None
+            self._note_error(f"open: {_one_line(exc)}")
         self._decoder.reset()
         self._stop.clear()
         self._cycle.clear()
@@ -151,7 +171,7 @@ class SerialBackend(Backend):
             self._port = port
             self._sync_tx = True
         with self._lock:
-            self._link_up = True
+            self._link_up = port is not None
         self._thread = threading.Thread(
             target=self._receive, args=(port,), name=f"serial-rx {self.config.port}", daemon=True
         )

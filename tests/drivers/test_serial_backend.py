@@ -155,18 +155,32 @@ def frames_rx(backend: SerialBackend, n: int) -> Callable[[], bool]:
 # -- open, spec, factory -------------------------------------------------------------------------
 
 
-def test_open_nonexistent_port_raises_backend_error(tmp_path: Path) -> None:
+def test_an_absent_device_is_a_link_fault_until_it_appears(tmp_path: Path, rig: Rig) -> None:
+    """Unplugged at start: the backend opens with link_down (the loop sends the safe command) and
+    connects when the device node appears (here: a udev-style symlink to the rig's pty)."""
     before = set(threading.enumerate())
-    backend = SerialBackend(make_config(tmp_path / "no-such-tty"), clock=MonotonicClock())
-    with pytest.raises(BackendError) as info:
-        backend.open()
-    message = str(info.value)
-    assert str(tmp_path / "no-such-tty") in message
-    assert "\n" not in message
+    path = tmp_path / "gripper-not-plugged-in"
+    backend = SerialBackend(make_config(path), clock=MonotonicClock())
+    backend.open()
+    try:
+        assert not backend.link_up
+        assert "link_down" in backend.read().faults
+        assert "No such file" in backend.stats()["last_error"]
+        path.symlink_to(rig.link)  # plugged in
+        wait_until(lambda: backend.link_up, what="the backend to connect")
+        rig.sensors(force=5.0)
+        wait_until(frames_rx(backend, 1), what="a frame from the rig")
+    finally:
+        backend.close()
     assert set(threading.enumerate()) == before
-    backend.close()  # never opened: a no-op
-    with pytest.raises(BackendError, match="cannot open"):
+
+
+def test_a_port_that_cannot_be_opened_for_another_reason_raises(tmp_path: Path) -> None:
+    before = set(threading.enumerate())
+    with pytest.raises(BackendError, match="cannot open") as info:
         SerialBackend(make_config("nonsense://x"), clock=MonotonicClock()).open()
+    assert "\n" not in str(info.value)
+    assert set(threading.enumerate()) == before
 
 
 def test_spec_matches_the_gripper_simulator() -> None:
@@ -449,8 +463,12 @@ def test_close_while_reconnecting_and_reopen(rig: Rig, backends: list[SerialBack
     assert set(threading.enumerate()) == before
     with pytest.raises(BackendError):
         backend.read()
-    with pytest.raises(BackendError, match="cannot open"):
-        backend.open()  # the device is still gone
+    backend.open()  # the device is still gone: open again, link down, reconnecting
+    try:
+        assert not backend.link_up and "link_down" in backend.read().faults
+    finally:
+        backend.close()
+    assert set(threading.enumerate()) == before
 
 
 def test_close_leaves_no_threads_and_backend_can_reopen(rig: Rig, backends: list[SerialBackend]) -> None:
