@@ -254,7 +254,9 @@ class Telemetry:
         conf.insert_json5("listen/endpoints", json.dumps(list(c.listen)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(c.multicast_scouting))
         for key, value in c.tls.items():
-            conf.insert_json5(f"transport/link/tls/{key}", json.dumps(value))
+            # Zenoh's switches (enable_mtls, verify_name_on_connect) are booleans; TOML gives strings.
+            text = value.lower() if value.lower() in ("true", "false") else json.dumps(value)
+            conf.insert_json5(f"transport/link/tls/{key}", text)
         return conf
 
     def _open(self) -> bool:
