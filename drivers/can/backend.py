@@ -17,6 +17,7 @@ staleness, heartbeat timeouts) is measured on the injected clock.
 from __future__ import annotations
 
 import copy
+import errno
 import logging
 import math
 import threading
@@ -137,6 +138,15 @@ class _RxListener(can.Listener):
     def stop(self) -> None:
         # Notifier.stop() calls this; the backend owns the lifecycle, nothing to flush here.
         pass
+
+
+def device_absent(exc: BaseException) -> bool:
+    """True if opening failed because the device is not there (an unplugged adapter, an interface
+    not yet created), as opposed to a missing driver, an unknown interface or bad options."""
+    if getattr(exc, "errno", None) in (errno.ENOENT, errno.ENODEV, errno.ENXIO):
+        return True
+    text = str(exc)
+    return "No such device" in text or "No such file or directory" in text
 
 
 class CanBackend(Backend):
@@ -343,32 +353,46 @@ class CanBackend(Backend):
     def open(self) -> None:
         """Open the bus and start receiving (a no-op if already open).
 
+        An interface that is not there yet (:func:`device_absent`) is not an error: the backend
+        opens with its link down and reopens with back-off until the interface appears.
+
         Raises:
-            BackendError: one line naming interface and channel if python-can cannot open the bus.
+            BackendError: one line naming interface and channel if python-can cannot open the bus
+                for any other reason (unknown interface, no AF_CAN in this kernel, bad options).
         """
         with self._lifecycle_lock:
             if self._is_open:
                 return
             kwargs = self._bus_kwargs()
+            bus: can.BusABC | None
             try:
                 bus = self._bus_factory(**kwargs)
             except Exception as exc:  # python-can interfaces raise CanError, OSError, ImportError, ...
-                raise BackendError(
-                    f"cannot open CAN bus interface={self.config.interface!r} "
-                    f"channel={self.config.channel!r}: {type(exc).__name__}: {exc}"
-                ) from exc
+                if not device_absent(exc):
+                    raise BackendError(
+                        f"cannot open CAN bus interface={self.config.interface!r} "
+                        f"channel={self.config.channel!r}: {type(exc).__name__}: {exc}"
+                    ) from exc
+                # The interface is not there yet (adapter unplugged, can0 not up): a link fault,
+                # not a failure to start. The supervisor below opens it when it appears; until
+                # then read() reports link_down and the loop sends the safe command (to nobody).
+                bus = None
+                self._last_error = f"open: {type(exc).__name__}: {exc}"
             self._closing.clear()
             self._trouble.clear()
             self._codec.reset_counters()
             self._open_t = self._clock.now()
-            with self._bus_lock:
-                try:
-                    self._install(bus)
-                except Exception as exc:
-                    bus.shutdown()
-                    raise BackendError(
-                        f"cannot receive on CAN bus channel={self.config.channel!r}: {exc}"
-                    ) from exc
+            if bus is not None:
+                with self._bus_lock:
+                    try:
+                        self._install(bus)
+                    except Exception as exc:
+                        bus.shutdown()
+                        raise BackendError(
+                            f"cannot receive on CAN bus channel={self.config.channel!r}: {exc}"
+                        ) from exc
+            else:
+                self._trouble.set()  # the supervisor starts its reopen attempts at once
             self._is_open = True
             self._supervisor = threading.Thread(
                 target=self._supervise, name=f"can-reopen {self.config.channel}", daemon=True

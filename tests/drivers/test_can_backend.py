@@ -680,3 +680,28 @@ def test_open_close_are_idempotent_and_reopenable(
     wait_until(received(b, 1))
     assert b.read().values[0] == pytest.approx(0.011)
     b.close()
+
+
+def test_an_absent_interface_is_a_link_fault_until_it_appears(
+    make: Callable[..., CanBackend], channel: str
+) -> None:
+    """can0 not up yet at start (ENODEV): the backend opens with link_down and reopens with
+    back-off; once the interface exists (here: the real python-can virtual bus) the link is up.
+    The factory fakes only the absence, which needs an interface this kernel cannot create."""
+    import errno
+
+    attempts: list[int] = []
+
+    def factory(**kwargs: Any) -> can.BusABC:
+        attempts.append(1)
+        if len(attempts) <= 3:
+            raise OSError(errno.ENODEV, "No such device")
+        return can.Bus(**kwargs)
+
+    b = make(bus_factory=factory, clock=MonotonicClock(), reopen_backoff_s=[0.005, 0.02])
+    b.open()
+    assert not b.link_up
+    assert "link_down" in b.read().faults
+    wait_until(lambda: b.link_up, timeout=5.0, what="the backend to open the interface")
+    assert len(attempts) == 4
+    b.close()
