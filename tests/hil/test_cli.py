@@ -258,3 +258,18 @@ def test_listen_problem_names_bad_endpoints() -> None:
     assert "not proto/host:port" in (listen_problem("tcp/127.0.0.1") or "")
     assert "cannot" in (listen_problem("tcp/203.0.113.7:7447") or "")  # not this host's address
     assert listen_problem("unixsock-stream/var/run/x") is None  # not checked here
+
+
+def test_an_api_host_that_cannot_be_bound_stops_the_daemon_with_one_line_exit_2(tmp_path: Path) -> None:
+    cfg = write_config(tmp_path, "\n[api]\nenabled = true\nhost = '203.0.113.7'\nport = 0\n"
+                       "\n[telemetry]\nenabled = false\n")  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "run", str(cfg), "--quiet", "--duration", "5"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60.0,
+    )
+    assert proc.returncode == 2, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "api.port" in lines[0] and "203.0.113.7" in lines[0], proc.stderr
