@@ -54,7 +54,7 @@ from prometheus_client.metrics_core import (
 from prometheus_client.registry import Collector, CollectorRegistry
 from prometheus_client.utils import floatToGoString
 
-from hil.http_guard import AuthThrottle, GuardedAppRunner, ReadLimiter, read_limit_middleware
+from hil.http_guard import UNLIMITED_PATHS, AuthThrottle, GuardedAppRunner, ReadLimiter, read_limit_middleware
 from hil.jsonsafe import jsonable
 from hil.session import CONTROL_MODES, Session
 
@@ -767,7 +767,7 @@ def openapi_document(app: web.Application) -> dict[str, Any]:
             "description": e.description,
             "tags": ["commands" if e.command else "monitoring"],
             "responses": {code: dict(r) for code, r in e.responses.items()}
-            | ({"429": dict(_READ_LIMITED)} if e.method == "GET" else {}),
+            | ({"429": dict(_READ_LIMITED)} if e.method == "GET" and e.path not in UNLIMITED_PATHS else {}),
         }
         if e.command is not None:
             op["security"] = [{"bearerAuth": []}]

@@ -212,6 +212,9 @@ class AuthThrottle:
 READS_PER_S_PER_PEER = 20.0
 """Sustained unauthenticated reads one peer may make per second (the dashboard needs ~1)."""
 READ_BURST_PER_PEER = 40.0
+UNLIMITED_PATHS = frozenset({"/ws", "/health"})
+"""Reads never limited: the dashboard's WebSocket (one long connection) and /health, which costs a
+few microseconds and must answer a supervisor during a flood."""
 READ_TARPIT_S = 1.0
 """A read over the limits is answered 429 after this pause, s."""
 READS_PER_S_TOTAL = 100.0
@@ -266,13 +269,17 @@ class ReadLimiter:
 
 
 def read_limit_middleware(limiter: ReadLimiter) -> Any:
-    """aiohttp middleware: GET and HEAD requests (not the dashboard's WebSocket) beyond the
+    """aiohttp middleware: GET and HEAD requests (not :data:`UNLIMITED_PATHS`) beyond the
     limiter's rates are answered 429 at once, before any handler runs; POSTs (commands, which
     authenticate) pass."""
 
     @web.middleware
     async def limit(request: web.Request, handler: Any) -> web.StreamResponse:
-        if request.method in ("GET", "HEAD") and request.path != "/ws" and not limiter.allow(request.remote):
+        if (
+            request.method in ("GET", "HEAD")
+            and request.path not in UNLIMITED_PATHS
+            and not limiter.allow(request.remote)
+        ):
             # Answered after a pause that costs the server nothing (the connection just waits):
             # a flooding client is slowed to its connection count per second instead of being
             # served refusals as fast as it can ask for them.

@@ -823,9 +823,11 @@ def test_a_read_flood_from_one_peer_is_answered_429_and_commands_still_pass(
     from hil.http_guard import READ_BURST_PER_PEER
 
     monkeypatch.setattr(guard, "READ_TARPIT_S", 0.0)  # the pause is for floods, not for this test
+    monkeypatch.setattr(guard, "READS_PER_S_PER_PEER", 1e-6)  # no refill: however slow this machine is
     session, server = live
     statuses = [call(server, "GET", "/status").status for _ in range(int(READ_BURST_PER_PEER) + 20)]
-    assert statuses[0] == 200 and statuses.count(429) >= 10
+    assert statuses.count(200) == int(READ_BURST_PER_PEER) and statuses.count(429) == 20
+    assert call(server, "GET", "/health").status in (200, 503)  # never limited
     monkeypatch.setattr(guard, "READ_TARPIT_S", 0.2)
     started = time.monotonic()
     limited = call(server, "GET", "/metrics")
