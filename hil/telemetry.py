@@ -47,7 +47,9 @@ def read_token(path: str | Path) -> str:
     """The rig's command token from ``path``, which must be readable by its owner only.
 
     Raises:
-        ConfigError: if the file is missing, empty, or readable by group or others (like ssh keys).
+        ConfigError: if the file is missing, larger than 4 KiB, readable by group or others (like
+            ssh keys), owned by another user, not UTF-8, empty, more than one printable token, or
+            weaker than :data:`MIN_TOKEN_BITS`; the message never repeats the token.
     """
     p = Path(path)
     key = "telemetry.token_file"
@@ -132,7 +134,6 @@ class Telemetry:
         self.config = config
         self.rig_id = rig_id
         self.prefix = f"hil/{rig_id}"
-        self._token = token
         self._verifier = CommandVerifier(token, rig_id) if token is not None else None
         self._signed_nonce: str | None = None
         self._zconfig = zenoh_config
