@@ -89,7 +89,8 @@ def _positive_float(text: str) -> float:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hil", description="Hardware-in-the-loop learning control service.")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser.add_argument("--version", action="version", version=f"hil {_version()}")
+    sub = parser.add_subparsers(dest="command")
 
     run = sub.add_parser("run", help="run a rig from its config file")
     run.add_argument("config", type=Path, help="rig config (TOML), e.g. deploy/beam-sim.toml")
@@ -319,9 +320,23 @@ def entry() -> NoReturn:
     sys.exit(code)
 
 
+def _version() -> str:
+    """The installed distribution's version (``unknown`` when run from a tree that is not installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("hil")
+    except PackageNotFoundError:
+        return "unknown"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """The ``hil`` command line, in-process (tests call it). Returns the process exit code."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:  # plain `hil`: what it can do, not a usage error
+        parser.print_help()
+        return EXIT_OK
     try:
         if args.command == "run":
             return cmd_run(args)

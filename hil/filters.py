@@ -25,10 +25,10 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
-from filterpy.kalman import KalmanFilter
 
 if TYPE_CHECKING:
+    from filterpy.kalman import KalmanFilter
+
     from hil.backend import Reading
     from hil.config import GripperKalmanConfig, KalmanConfig
 
@@ -134,44 +134,6 @@ def beam_model(
     return phi[:4, :4].copy(), phi[:4, 4:5].copy()
 
 
-class LeanKalmanFilter(KalmanFilter):
-    """filterpy's KalmanFilter with its per-tick bookkeeping left out of ``predict`` and ``update``.
-
-    The equations are filterpy's own (predict: x = F x + B u, P = F P F' + Q; update in Joseph
-    form: K = P H' S^-1, x += K (z - H x), P = (I - K H) P (I - K H)' + K R K'), with the same
-    results bit for bit (tested); what is skipped is what the loop never reads: the deep copy of
-    z, the prior/posterior copies of x and P, the lazily reset likelihood, the argument
-    reshaping, and ``alpha_sq`` (fading memory, always 1 here). Measured 4.8 -> 2.8 us (predict)
-    and 10.9 -> 8.3 us (update) on this project's VM: about 7 % of a lockstep beam tick.
-    Everything else (``update_sequential``, attributes, ``inv``) is filterpy's.
-    """
-
-    def predict(self, u: np.ndarray | None = None, B: None = None, F: None = None, Q: None = None) -> None:
-        """x = F x + B u, P = F P F' + Q (filterpy's names; the matrices are the filter's own)."""
-        if B is not None or F is not None or Q is not None:  # pragma: no cover - not used by hil
-            super().predict(u=u, B=B, F=F, Q=Q)
-            return
-        dot = np.dot
-        self.x = dot(self.F, self.x) if u is None else dot(self.F, self.x) + dot(self.B, u)
-        self.P = dot(dot(self.F, self.P), self.F.T) + self.Q
-
-    def update(self, z: np.ndarray, R: None = None, H: np.ndarray | None = None) -> None:
-        """Joseph-form update for a column ``z`` of ``dim_z`` values (H defaults to the filter's)."""
-        if R is not None:  # pragma: no cover - not used by hil
-            super().update(z, R=R, H=H)
-            return
-        dot = np.dot
-        h = self.H if H is None else H
-        x, p = self.x, self.P
-        pht = dot(p, h.T)
-        si = self.inv(dot(h, pht) + self.R)
-        k = dot(pht, si)
-        self.x = x + dot(k, z - dot(h, x))
-        i_kh = self._I - dot(k, h)
-        self.P = dot(dot(i_kh, p), i_kh.T) + dot(dot(k, self.R), k.T)
-        self.K, self.SI = k, si
-
-
 # What the innovation gate says of one measured component (:meth:`_GatedKalman._gate`).
 GATE_USE, GATE_REJECT, GATE_RESYNC = 0, 1, 2
 
@@ -267,6 +229,8 @@ class BeamKalmanFilter(_GatedKalman):
     def __init__(self, config: KalmanConfig, period_s: float) -> None:
         self.config = config
         self.period_s = period_s
+        from hil.kalman_lean import LeanKalmanFilter, Q_discrete_white_noise  # filterpy: scipy, ~1 s
+
         kf = LeanKalmanFilter(dim_x=4, dim_z=2, dim_u=1)
         kf.F, kf.B = beam_model(
             config.model_motor_gain_rad_s_per_V, config.model_tau_s, config.model_g_m_s2, period_s
@@ -413,6 +377,8 @@ class GripperKalmanFilter(_GatedKalman):
     def __init__(self, config: GripperKalmanConfig, period_s: float) -> None:
         self.config = config
         self.period_s = period_s
+        from hil.kalman_lean import LeanKalmanFilter, Q_discrete_white_noise
+
         kf = LeanKalmanFilter(dim_x=3, dim_z=2)
         dt = period_s
         kf.F = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])

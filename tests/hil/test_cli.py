@@ -273,3 +273,23 @@ def test_an_api_host_that_cannot_be_bound_stops_the_daemon_with_one_line_exit_2(
     assert proc.returncode == 2, proc.stderr
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "api.port" in lines[0] and "203.0.113.7" in lines[0], proc.stderr
+
+
+def test_plain_hil_prints_help_and_version_works(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main([]) == 0
+    assert "usage: hil" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0
+    assert capsys.readouterr().out.startswith("hil ")
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil", "--version"], capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode == 0 and proc.stdout.startswith("hil "), proc.stderr
+
+
+def test_help_does_not_import_filterpy() -> None:
+    """hil --help stays quick: filterpy (and scipy under it, about a second) load only with a filter."""
+    code = "import sys, hil.cli; hil.cli.build_parser(); print('filterpy' in sys.modules)"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.stdout.strip() == "False", proc.stderr

@@ -439,7 +439,8 @@ def test_lean_kalman_filter_equals_filterpy_step_for_step() -> None:
     from filterpy.kalman import KalmanFilter
 
     from hil.config import KalmanConfig
-    from hil.filters import LeanKalmanFilter, _inverse_2x2, beam_model
+    from hil.filters import _inverse_2x2, beam_model
+    from hil.kalman_lean import LeanKalmanFilter
 
     rng = np.random.default_rng(3)
     filters = [LeanKalmanFilter(dim_x=4, dim_z=2, dim_u=1), KalmanFilter(dim_x=4, dim_z=2, dim_u=1)]
