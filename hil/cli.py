@@ -164,6 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
     rules = sub.add_parser("rules", help="print a neurofuzzy rule base as seed 001's Table 1")
     rules.add_argument("checkpoint", type=Path, help="a checkpoint file, or a directory (its newest)")
     rules.add_argument("--threshold", type=float, default=0.05, help="hide confidences below this")
+    rules.add_argument(
+        "--config", type=Path, help="for a rules.npz of hil teach: the rig config whose term centres it used"
+    )
 
     exp = sub.add_parser("experiment", help="reproduce a paper's experiment")
     exp_sub = exp.add_subparsers(dest="experiment", required=True)
@@ -685,13 +688,22 @@ def cmd_teach(args: argparse.Namespace) -> int:
 def cmd_rules(args: argparse.Namespace) -> int:
     """Print the learned rule base of a GARIC or hybrid checkpoint (seed 001 Table 1)."""
     from hil.checkpoint import CheckpointStore, read_checkpoint
-    from learners.fuzzy import NeurofuzzyNetwork, rule_grid, rule_table
+    from learners.fuzzy import NeurofuzzyNetwork
 
     path: Path = args.checkpoint
+    how = (
+        "a gripper run with a GARIC or hybrid learner writes checkpoints under its [checkpoint] "
+        "directory (hil run deploy/gripper-sim.toml), and hil teach CONFIG --out DIR writes DIR/rules.npz"
+    )
+    if not path.exists():
+        print(f"hil: {path}: no such checkpoint: {how}", file=sys.stderr)
+        return EXIT_ERROR
+    if path.suffix == ".npz":
+        return _print_rules(_teach_rules(path, args.config), path, "hil teach", args.threshold)
     if path.is_dir():
         found = CheckpointStore(path).load_latest()
         if found is None:
-            print(f"hil: {path}: no usable checkpoint", file=sys.stderr)
+            print(f"hil: {path}: no usable checkpoint: {how}", file=sys.stderr)
             return EXIT_ERROR
         payload, info = found
         path = info.path
@@ -716,11 +728,55 @@ def cmd_rules(args: argparse.Namespace) -> int:
         hyper["slip_centres"], hyper["force_centres"], hyper["output_centres"],
         output_width=float(hyper["output_width"]), weights=arrays["w"],
     )  # fmt: skip
-    print(f"# {path} ({learner.get('kind')}): rule confidences >= {args.threshold}")
-    print(rule_grid(net, args.threshold))
-    print()
-    for line in rule_table(net, args.threshold):
-        print(line)
+    return _print_rules(net, path, str(learner.get("kind")), args.threshold)
+
+
+def _teach_rules(path: Path, config: Path | None) -> Any:
+    """The rule base in a ``hil teach`` rules.npz, on the term centres of ``config`` (or GARIC's
+    defaults, which ``hil teach`` uses unless the config changes them).
+
+    Raises:
+        ConfigError: the file holds no ``w`` of the grid's shape, or the config cannot be read.
+    """
+    import numpy as np
+
+    from hil.config import GARICConfig, load_config
+    from learners.fuzzy import NeurofuzzyNetwork
+
+    learner = load_config(config).learner if config is not None else GARICConfig()
+    f = learner.fuzzy if isinstance(learner, GARICConfig) else GARICConfig().fuzzy
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            w = np.asarray(data["w"], dtype=float)
+        return NeurofuzzyNetwork(
+            f.slip_centres_mm_s,
+            f.force_centres_mN,
+            f.output_centres_V,
+            output_width=f.output_width_V,
+            weights=w,
+        )
+    except (OSError, KeyError, ValueError) as exc:
+        raise ConfigError(
+            str(path), "w", f"not a rule base of hil teach for these term centres: {exc}"
+        ) from exc
+
+
+def _print_rules(net: Any, path: Path, kind: str, threshold: float) -> int:
+    """Print Table 1's grid and rule list; a reader that goes away (``| head``) ends it quietly."""
+    from learners.fuzzy import rule_grid, rule_table
+
+    try:
+        print(f"# {path} ({kind}): rule confidences >= {threshold}")
+        print(rule_grid(net, threshold))
+        print()
+        for line in rule_table(net, threshold):
+            print(line)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        # The reader closed the pipe: point stdout at nothing so the exit flush cannot fail again.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
     return EXIT_OK
 
 

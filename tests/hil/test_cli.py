@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -293,3 +294,49 @@ def test_help_does_not_import_filterpy() -> None:
     code = "import sys, hil.cli; hil.cli.build_parser(); print('filterpy' in sys.modules)"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.stdout.strip() == "False", proc.stderr
+
+
+def test_hil_rules_reads_a_teach_rule_base_says_how_to_make_one_and_survives_a_closed_pipe(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from hil.config import GARICConfig
+
+    f = GARICConfig().fuzzy
+    n_rules = len(f.slip_centres_mm_s) * len(f.force_centres_mN)
+    w = np.zeros((n_rules, len(f.output_centres_V)))
+    w[:, -1] = 1.0  # every rule: VVL
+    np.savez(tmp_path / "rules.npz", w=w)
+    assert main(["rules", str(tmp_path / "rules.npz")]) == 0
+    out = capsys.readouterr().out
+    assert "R1: if slip is Z and force is Z then voltage is VVL (1.00)" in out
+    assert main(["rules", str(tmp_path / "none")]) == 1
+    assert "hil teach CONFIG --out DIR" in capsys.readouterr().err
+    # `hil rules ... | head -1`: the reader goes away after one line; no traceback, exit 0.
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hil", "rules", str(tmp_path / "rules.npz")],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    assert proc.stdout is not None and proc.stdout.readline().startswith(b"# ")
+    proc.stdout.close()
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and b"Traceback" not in err, err
+
+
+def test_print_rules_ends_quietly_when_the_reader_has_gone(monkeypatch: pytest.MonkeyPatch) -> None:
+    from hil.cli import _print_rules
+    from hil.config import GARICConfig
+    from learners.fuzzy import NeurofuzzyNetwork
+
+    f = GARICConfig().fuzzy
+    net = NeurofuzzyNetwork(f.slip_centres_mm_s, f.force_centres_mN, f.output_centres_V)
+    read_end, write_end = os.pipe()
+    os.close(read_end)  # the reader (head) is gone before anything is written
+    stream = open(write_end, "w", buffering=1)  # noqa: SIM115 - stands in for sys.stdout
+    monkeypatch.setattr(sys, "stdout", stream)
+    try:
+        assert _print_rules(net, Path("x.npz"), "test", 0.05) == 0  # no BrokenPipeError escapes
+    finally:
+        monkeypatch.undo()
+        with contextlib.suppress(OSError):
+            stream.close()
