@@ -1,57 +1,48 @@
-"""Writing TOML: the rig-config subset (tables, arrays of tables, scalars, lists), for the configs
-the experiments and benchmarks generate (Python 3.11 reads TOML but does not write it)."""
+"""Writing TOML for the configs the experiments and benchmarks generate (Python 3.11 reads TOML
+but does not write it): ``tomli-w``, the writer that pairs with the standard library's reader, with
+the one refusal it lacks (a lone surrogate, which no TOML file can hold)."""
 
 from __future__ import annotations
 
-import json
-import math
 from typing import Any
+
+import tomli_w
+
+
+def _check_text(value: Any, where: str) -> None:
+    if isinstance(value, str):
+        try:
+            value.encode("utf-8")
+        except UnicodeEncodeError:
+            raise TypeError(f"{where}: a string with a lone surrogate cannot be written as TOML") from None
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            _check_text(k, where)
+            _check_text(v, f"{where}.{k}" if where else str(k))
+    elif isinstance(value, list | tuple):
+        for i, v in enumerate(value):
+            _check_text(v, f"{where}[{i}]")
+
+
+def dump_toml(table: dict[str, Any]) -> str:
+    """``table`` as TOML text (any nesting TOML allows: tables inside arrays of tables, keys that
+    need quoting, control characters escaped).
+
+    Raises:
+        TypeError: for a value TOML cannot hold (None, an object, a lone surrogate).
+    """
+    _check_text(table, "")
+    return tomli_w.dumps(table)
 
 
 def toml_value(value: Any) -> str:
-    """``value`` (bool, int, float incl. nan/inf, str, list or tuple of those) as a TOML value.
+    """``value`` (bool, int, float incl. nan/inf, str, list or tuple of those) as one TOML value.
 
     Raises:
-        TypeError: for anything else.
+        TypeError: for a value TOML cannot hold.
     """
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "nan"
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)
-    if isinstance(value, str):
-        return json.dumps(value)  # a JSON string is a TOML basic string for the text we write
-    if isinstance(value, list | tuple):
+    if isinstance(value, list | tuple):  # inline, on one line (tomli-w spreads arrays over lines)
         return "[" + ", ".join(toml_value(v) for v in value) + "]"
-    raise TypeError(f"cannot write {type(value).__name__} as TOML")
-
-
-def dump_toml(table: dict[str, Any], prefix: str = "") -> str:
-    """``table`` as TOML text (tables, arrays of tables, scalars and lists: what rig configs use).
-
-    Raises:
-        TypeError: for a value TOML cannot hold here.
-    """
-    lines: list[str] = []
-    plain = {k: v for k, v in table.items() if not isinstance(v, dict) and not _is_table_array(v)}
-    if prefix and (plain or not table):
-        lines.append(f"[{prefix}]")
-    lines += [f"{k} = {toml_value(v)}" for k, v in plain.items()]
-    for key, value in table.items():
-        name = f"{prefix}.{key}" if prefix else key
-        if isinstance(value, dict):
-            lines.append(dump_toml(value, name))
-        elif _is_table_array(value):
-            for item in value:
-                lines.append(f"[[{name}]]")
-                lines += [f"{k} = {toml_value(v)}" for k, v in item.items()]
-    return "\n".join(lines) + "\n"
-
-
-def _is_table_array(value: Any) -> bool:
-    return isinstance(value, list) and bool(value) and all(isinstance(v, dict) for v in value)
+    if isinstance(value, dict) or value is None:
+        raise TypeError(f"cannot write {type(value).__name__} as one TOML value")
+    return dump_toml({"v": value}).removeprefix("v = ").rstrip("\n")

@@ -29,3 +29,19 @@ def test_special_floats_and_refusals() -> None:
     assert back["a"] == math.inf and back["b"] == -math.inf and math.isnan(back["c"])
     with pytest.raises(TypeError):
         toml_value(object())
+
+
+def test_the_cases_the_hand_writer_got_wrong_round_trip() -> None:
+    """Control characters, keys that need quotes, a table inside an array of tables."""
+    table = {
+        "text": {"bell": "a\x07b", "tab and nul": "x\ty\x00z", "quote": 'say "hi"\\'},
+        "key with space": {"dotted.key": 1},
+        "rows": [{"fault": {"kind": "offset", "magnitude": 1.5}}, {"fault": {"kind": "stuck"}}],
+    }
+    assert tomllib.loads(dump_toml(table)) == table
+    assert toml_value("a  b") == '"a  b"' and toml_value([1, "x"]) == '[1, "x"]'
+
+
+def test_a_lone_surrogate_is_refused_not_written() -> None:
+    with pytest.raises(TypeError, match="surrogate"):
+        dump_toml({"rig": {"id": "\ud800"}})
