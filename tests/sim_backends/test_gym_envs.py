@@ -224,3 +224,21 @@ def test_register_envs_is_idempotent() -> None:
     register_envs()
     assert {k: v for k, v in gymnasium.registry.items() if k.startswith("hil/")} == before
     assert set(before) >= {BEAM_ID, GRIPPER_ID}
+
+
+def test_the_documented_module_prefix_makes_every_env_in_a_fresh_interpreter() -> None:
+    """gymnasium.make("sim_backends.gym_envs:hil/<Name>-v0") works without importing the module
+    first (Gymnasium's way for third-party environments; it has no plugin registry in 1.x)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import gymnasium\n"
+        "for name in ('BallBeam-v0', 'Gripper-v0', 'PegInHole-v0', 'SnakeHeadLift-v0'):\n"
+        "    env = gymnasium.make('sim_backends.gym_envs:hil/' + name)\n"
+        "    env.reset(seed=0)\n"
+        "    env.close()\n"
+        "print('ok')\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip().endswith("ok"), proc.stderr
