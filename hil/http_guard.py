@@ -26,22 +26,35 @@ BAD_REQUEST_LOG_EVERY_S = 10.0
 """At most one log line about unparsable requests per this many seconds."""
 
 
-class _BadRequestLog:
-    """Rate-limited, content-free log lines about requests aiohttp could not handle."""
+class _ThrottledLog:
+    """Warnings at most once per :data:`BAD_REQUEST_LOG_EVERY_S`; the ones left out are counted
+    into the next line, so a flood cannot fill the log and is still seen.
 
-    def __init__(self) -> None:
-        self.last_s = -float("inf")
-        self.suppressed = 0
+    Args:
+        now: the clock, s (injected in tests).
+    """
+
+    def __init__(self, now: Any = time.monotonic) -> None:
+        self._now = now
+        self._last_s = -float("inf")
+        self._suppressed = 0
+
+    def warn(self, message: str, *args: Any) -> None:
+        now = self._now()
+        if now - self._last_s < BAD_REQUEST_LOG_EVERY_S:
+            self._suppressed += 1
+            return
+        more = f" (and {self._suppressed} more since the last line)" if self._suppressed else ""
+        self._last_s, self._suppressed = now, 0
+        log.warning(message + "%s", *args, more)
+
+
+class _BadRequestLog(_ThrottledLog):
+    """Content-free log lines about requests aiohttp could not handle."""
 
     def note(self, remote: str | None, status: int, exc: BaseException | None) -> None:
-        now = time.monotonic()
-        if now - self.last_s < BAD_REQUEST_LOG_EVERY_S:
-            self.suppressed += 1
-            return
-        more = f" (and {self.suppressed} more since the last line)" if self.suppressed else ""
-        self.last_s, self.suppressed = now, 0
         kind = type(exc).__name__ if exc is not None else "error"
-        log.warning("api: %s answered %d (%s)%s", remote or "a peer", status, kind, more)
+        self.warn("api: %s answered %d (%s)", remote or "a peer", status, kind)
 
 
 BAD_REQUESTS = _BadRequestLog()
@@ -55,22 +68,19 @@ KEEPALIVE_TIMEOUT_S = 15.0
 """An idle keep-alive connection is closed after this, s (aiohttp's default is an hour)."""
 
 
-class _ConnectionLog:
-    """Counts evicted and refused connections; logs them at most once per 10 s."""
+class _ConnectionLog(_ThrottledLog):
+    """Counts evicted and refused connections; says so in a throttled log line."""
 
     def __init__(self) -> None:
+        super().__init__()
         self.evicted = 0
         self.refused = 0
-        self._last_s = -float("inf")
 
     def note(self) -> None:
-        now = time.monotonic()
-        if now - self._last_s >= BAD_REQUEST_LOG_EVERY_S:
-            self._last_s = now
-            log.warning(
-                "api: at the %d-connection cap: %d idle connections closed, %d refused so far",
-                MAX_CONNECTIONS, self.evicted, self.refused,
-            )  # fmt: skip
+        self.warn(
+            "api: at the %d-connection cap: %d idle connections closed, %d refused so far",
+            MAX_CONNECTIONS, self.evicted, self.refused,
+        )  # fmt: skip
 
 
 CONNECTIONS = _ConnectionLog()
@@ -178,8 +188,7 @@ class AuthThrottle:
     def __init__(self, now: Any = time.monotonic) -> None:
         self._now = now
         self._failures: dict[str, tuple[float, int]] = {}  # peer -> (window start s, failures)
-        self._last_log_s = -float("inf")
-        self._unlogged = 0
+        self._log = _ThrottledLog(now)
 
     def blocked(self, peer: str | None) -> bool:
         """True while ``peer`` has used up its failures in the current window."""
@@ -201,12 +210,7 @@ class AuthThrottle:
         self._failures[key] = (start, count + 1)
         if len(self._failures) > AUTH_PEERS_TRACKED:
             del self._failures[next(iter(self._failures))]
-        if now - self._last_log_s < BAD_REQUEST_LOG_EVERY_S:
-            self._unlogged += 1
-            return
-        more = f" (and {self._unlogged} more since the last line)" if self._unlogged else ""
-        self._last_log_s, self._unlogged = now, 0
-        log.warning("api: failed authentication from %s: %s%s", key, why, more)
+        self._log.warn("api: failed authentication from %s: %s", key, why)
 
 
 READS_PER_S_PER_PEER = 20.0
@@ -250,7 +254,6 @@ class ReadLimiter:
         self._now = now
         self._peers: dict[str, _Bucket] = {}
         self._total = _Bucket(2 * READS_PER_S_TOTAL, now())
-        self.refused = 0
 
     def allow(self, peer: str | None) -> bool:
         now = self._now()
@@ -260,18 +263,15 @@ class ReadLimiter:
             if len(self._peers) >= AUTH_PEERS_TRACKED:
                 del self._peers[next(iter(self._peers))]
             bucket = self._peers[key] = _Bucket(READ_BURST_PER_PEER, now)
-        ok = bucket.take(now, READS_PER_S_PER_PEER, READ_BURST_PER_PEER) and self._total.take(
+        return bucket.take(now, READS_PER_S_PER_PEER, READ_BURST_PER_PEER) and self._total.take(
             now, READS_PER_S_TOTAL, 2 * READS_PER_S_TOTAL
         )
-        if not ok:
-            self.refused += 1
-        return ok
 
 
 def read_limit_middleware(limiter: ReadLimiter) -> Any:
     """aiohttp middleware: GET and HEAD requests (not :data:`UNLIMITED_PATHS`) beyond the
-    limiter's rates are answered 429 at once, before any handler runs; POSTs (commands, which
-    authenticate) pass."""
+    limiter's rates are answered 429 after :data:`READ_TARPIT_S`, before any handler runs; POSTs
+    (commands, which authenticate) pass."""
 
     @web.middleware
     async def limit(request: web.Request, handler: Any) -> web.StreamResponse:

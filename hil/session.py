@@ -305,8 +305,7 @@ class Session:
         except CheckpointError as exc:
             self.persistence_errors["checkpoint"] = f"checkpoint not written: {exc}"
             self.event("checkpoint_failed", reason=reason, error=str(exc))
-            # Also under --quiet (systemd's unit): a daemon that cannot save must say so in its log.
-            stream = self.options.progress if self.options.progress is not None else self.options.announce
+            stream = self._warning_stream()
             if stream is not None:
                 print(f"\nhil: warning: checkpoint not written: {exc}", file=stream, flush=True)
             return
@@ -435,11 +434,16 @@ class Session:
             else:
                 self.persistence_errors.pop("estop_marker", None)
 
+    def _warning_stream(self) -> TextIO | None:
+        """Where warnings go: the progress stream, or the announce stream under --quiet (systemd's
+        unit), so that a daemon that cannot save says so in its log; None for neither."""
+        return self.options.progress if self.options.progress is not None else self.options.announce
+
     def _persistence_failed(self, what: str, message: str) -> None:
         """Remember (for /health) and say once per kind of trouble that something is not on disk."""
         first = what not in self.persistence_errors
         self.persistence_errors[what] = message
-        stream = self.options.progress if self.options.progress is not None else self.options.announce
+        stream = self._warning_stream()
         if first and stream is not None:
             print(f"\nhil: error: {message}", file=stream, flush=True)
 

@@ -144,9 +144,7 @@ class Telemetry:
         self._queries: deque[Any] = deque()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"telemetry-{rig_id}", daemon=True)
-        self._cmd_thread = threading.Thread(
-            target=self._serve_commands, name=f"commands-{rig_id}", daemon=True
-        )
+        self._cmd_thread = self._command_thread()
         self._cmd_wake = threading.Event()
         self._cmd_started = False
         self._refused_window_s = -math.inf
@@ -489,6 +487,10 @@ class Telemetry:
             self._refused_suppressed = 0
         self.publish("event", {"t": now, "kind": "command_refused", "detail": detail})
 
+    def _command_thread(self) -> threading.Thread:
+        """A new (not started) thread that answers command queries."""
+        return threading.Thread(target=self._serve_commands, name=f"commands-{self.rig_id}", daemon=True)
+
     def commands_alive(self) -> bool:
         """True while the thread that answers command queries runs (or was never started)."""
         return self._cmd_thread.is_alive() or not self._cmd_started
@@ -499,9 +501,7 @@ class Telemetry:
             self.counters["command_thread_restarts"] += 1
             self.last_error = "the command thread died: restarted"
             self.publish("event", {"t": time.monotonic(), "kind": "command_thread_restarted", "detail": {}})
-            self._cmd_thread = threading.Thread(
-                target=self._serve_commands, name=f"commands-{self.rig_id}", daemon=True
-            )
+            self._cmd_thread = self._command_thread()
             self._cmd_thread.start()
 
     def _check(self, name: str, query: Any) -> str | None:
