@@ -194,6 +194,21 @@ def test_missing_hybrid_dataset_is_a_one_line_config_error(
     assert len(err.splitlines()) == 1 and str(cfg) in err and "learner" in err and "hil teach" in err
 
 
+def refused_start(cfg: Path, *options: str) -> str:
+    """``hil run cfg`` in a subprocess that must stop at start with exit 2 and one stderr line."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "run", str(cfg), "--quiet", "--duration", "5", *options],
+        cwd=cfg.parent,
+        capture_output=True,
+        text=True,
+        timeout=60.0,
+    )
+    assert proc.returncode == 2, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, proc.stderr
+    return lines[0]
+
+
 def test_a_taken_api_port_stops_the_daemon_with_one_line_exit_2(tmp_path: Path) -> None:
     """Fail closed: a squatter on the API port would answer e-stops; the daemon must not run on."""
     import socket
@@ -204,16 +219,8 @@ def test_a_taken_api_port_stops_the_daemon_with_one_line_exit_2(tmp_path: Path) 
         port = squatter.getsockname()[1]
         cfg = write_config(tmp_path, f"\n[api]\nenabled = true\nhost = '127.0.0.1'\nport = {port}\n"
                            "\n[telemetry]\nenabled = false\n")  # fmt: skip
-        proc = subprocess.run(
-            [sys.executable, "-m", "hil.cli", "run", str(cfg), "--quiet", "--duration", "5"],
-            cwd=tmp_path,
-            capture_output=True,
-            text=True,
-            timeout=60.0,
-        )
-    assert proc.returncode == 2, proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and "api.port" in lines[0] and str(port) in lines[0], proc.stderr
+        line = refused_start(cfg)
+    assert "api.port" in line and str(port) in line, line
     assert not list((tmp_path / "ckpt").glob("*.ckpt"))  # the loop never ran
 
 
@@ -240,16 +247,8 @@ def test_a_taken_zenoh_listen_endpoint_stops_the_daemon_with_one_line_exit_2(tmp
         port = squatter.getsockname()[1]
         cfg = write_config(tmp_path, f'\n[telemetry]\nenabled = true\nmode = "peer"\n'
                            f'listen = ["tcp/127.0.0.1:{port}"]\n')  # fmt: skip
-        proc = subprocess.run(
-            [sys.executable, "-m", "hil.cli", "run", str(cfg), "--quiet", "--no-api", "--duration", "5"],
-            cwd=tmp_path,
-            capture_output=True,
-            text=True,
-            timeout=60.0,
-        )
-    assert proc.returncode == 2, proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and "telemetry.listen" in lines[0] and str(port) in lines[0], proc.stderr
+        line = refused_start(cfg, "--no-api")
+    assert "telemetry.listen" in line and str(port) in line, line
 
 
 def test_listen_problem_names_bad_endpoints() -> None:
@@ -264,16 +263,8 @@ def test_listen_problem_names_bad_endpoints() -> None:
 def test_an_api_host_that_cannot_be_bound_stops_the_daemon_with_one_line_exit_2(tmp_path: Path) -> None:
     cfg = write_config(tmp_path, "\n[api]\nenabled = true\nhost = '203.0.113.7'\nport = 0\n"
                        "\n[telemetry]\nenabled = false\n")  # fmt: skip
-    proc = subprocess.run(
-        [sys.executable, "-m", "hil.cli", "run", str(cfg), "--quiet", "--duration", "5"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=60.0,
-    )
-    assert proc.returncode == 2, proc.stderr
-    lines = [line for line in proc.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and "api.port" in lines[0] and "203.0.113.7" in lines[0], proc.stderr
+    line = refused_start(cfg)
+    assert "api.port" in line and "203.0.113.7" in line, line
 
 
 def test_plain_hil_prints_help_and_version_works(capsys: pytest.CaptureFixture[str]) -> None:
