@@ -1,4 +1,4 @@
-"""Real transports behind hil's backend contract (``hil.backend``).
+"""Real transports behind hil's backend contract (``hil.core.backend``).
 
 * :mod:`drivers.can` -- a rig on a CAN bus through python-can (any interface) and a cantools DBC;
   the DBC-signal-to-sensor mapping lives in the rig config (``deploy/beam-can.toml``).

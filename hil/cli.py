@@ -33,44 +33,21 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import json
 import os
 import resource
 import signal
 import sys
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 from typing import Any, NoReturn
 
-from hil.errors import ConfigError, HilError
+from hil.common.errors import ConfigError, HilError
+from hil.common.files import write_json_atomic
 
 EXIT_OK = 0
 EXIT_ERROR = 1
 EXIT_CONFIG = 2
-
-
-def write_json_atomic(path: Path, data: Any) -> None:
-    """Write ``data`` as JSON to ``path`` via a temp file and rename, so a reader never sees half."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, sort_keys=False, default=_json_default)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _json_default(value: Any) -> Any:
-    if hasattr(value, "tolist"):
-        return value.tolist()
-    return str(value)
 
 
 def _positive_int(text: str) -> int:
@@ -227,7 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="answer each valid command with one sensor frame and send no periodic ones (for benchmarks)",
     )
-    from hil import monitor, plot_mcap, record, remote_command, router
+    from hil.telemetry import monitor, plot_mcap, record, remote_command, router
 
     rc = sub.add_parser("command", help="send one signed remote command over Zenoh and check the answer")
     remote_command.add_arguments(rc)
@@ -350,23 +327,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "emulate":
             return cmd_emulate(args)
         if args.command == "command":
-            from hil import remote_command as _rc
+            from hil.telemetry import remote_command as _rc
 
             return _rc.run(args)
         if args.command == "monitor":
-            from hil import monitor
+            from hil.telemetry import monitor
 
             return monitor.run(args)
         if args.command == "router":
-            from hil import router
+            from hil.telemetry import router
 
             return router.run(args)
         if args.command == "record":
-            from hil import record
+            from hil.telemetry import record
 
             return record.run(args)
         if args.command == "plot":
-            from hil import plot_mcap
+            from hil.telemetry import plot_mcap
 
             return plot_mcap.run(args)
         if args.command == "bench" and args.bench == "wire-roundtrip":
@@ -415,11 +392,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from hil.clock import VirtualClock
     from hil.config import load_config
-    from hil.realtime import SlackCollector, SpinClock, apply_realtime
-    from hil.rig import build_rig
-    from hil.session import RunOptions, Session
+    from hil.core.clock import VirtualClock
+    from hil.core.rig import build_rig
+    from hil.core.session import RunOptions, Session
+    from hil.service.realtime import SlackCollector, SpinClock, apply_realtime
 
     config = load_config(args.config)
     if args.sched_fifo is not None or args.cpu is not None:
@@ -433,7 +410,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
         config = dataclasses.replace(config, realtime=rt)
     # The command token first: a bad token file is a config error, found before anything is touched.
-    from hil.telemetry import read_token, token_from_config
+    from hil.telemetry.publisher import read_token, token_from_config
 
     token = (
         read_token(args.token_file) if args.token_file is not None else token_from_config(config.telemetry)
@@ -483,13 +460,13 @@ def cmd_run(args: argparse.Namespace) -> int:
         progress=progress,
         announce=sys.stderr,
     )
-    from hil.control import LiveFeed
-    from hil.sdnotify import SystemdNotifier
+    from hil.core.control import LiveFeed
+    from hil.service.sdnotify import SystemdNotifier
 
     telemetry = None
     if config.telemetry.enabled and not args.no_telemetry and (args.telemetry or not args.lockstep):
-        from hil.telemetry import Telemetry
-        from hil.zenoh_tools import listen_problem
+        from hil.telemetry.publisher import Telemetry
+        from hil.telemetry.zenoh_tools import listen_problem
 
         if config.telemetry.mode == "peer":
             for endpoint in config.telemetry.listen:
@@ -515,7 +492,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         telemetry.start()
     api = None
     if config.api.enabled and not args.no_api and not args.lockstep:
-        from hil.api import ApiServer
+        from hil.service.api import ApiServer
 
         api = ApiServer(session, token, config.api.host, config.api.port)
         try:
@@ -687,7 +664,7 @@ def cmd_teach(args: argparse.Namespace) -> int:
 
 def cmd_rules(args: argparse.Namespace) -> int:
     """Print the learned rule base of a GARIC or hybrid checkpoint (seed 001 Table 1)."""
-    from hil.checkpoint import CheckpointStore, read_checkpoint
+    from hil.core.checkpoint import CheckpointStore, read_checkpoint
     from learners.fuzzy import NeurofuzzyNetwork
 
     path: Path = args.checkpoint

@@ -74,7 +74,7 @@ class LearnerStateError(ValueError):
     """A state_dict does not fit this learner (kind, version or shapes differ).
 
     ``learners/`` imports only numpy, so this is a ValueError here; ``hil`` re-raises it as
-    :class:`hil.errors.LearnerStateError`.
+    :class:`hil.common.errors.LearnerStateError`.
     """
 
 

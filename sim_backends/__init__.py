@@ -1,6 +1,6 @@
 """Simulated rigs behind hil's backend contract: analytic numpy models (and, later, pybullet).
 
-Backends are created through :func:`create_analytic`, registered in :mod:`hil.backend` as ``"sim"``.
+Backends are created through :func:`create_analytic`, registered in :mod:`hil.core.backend` as ``"sim"``.
 """
 
 from __future__ import annotations
@@ -8,8 +8,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from hil.backend import SimulatedBackend
-    from hil.clock import Clock
+    from hil.core.backend import SimulatedBackend
+    from hil.core.clock import Clock
 
 
 def create_analytic(config: Any, *, clock: Clock, seed: int = 0) -> SimulatedBackend:
@@ -18,7 +18,7 @@ def create_analytic(config: Any, *, clock: Clock, seed: int = 0) -> SimulatedBac
     Raises:
         BackendError: for an unknown model.
     """
-    from hil.errors import BackendError
+    from hil.common.errors import BackendError
 
     if config.model == "beam":
         from sim_backends.beam import BeamSim

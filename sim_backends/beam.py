@@ -23,14 +23,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hil.backend import Command, Fault, Reading, SimulatedBackend
-from hil.errors import BackendError
+from hil.common.errors import BackendError
+from hil.core.backend import Command, Fault, Reading, SimulatedBackend
 from sim_backends.beam_sensors import BeamSensorModel, beam_spec
 from sim_backends.faults import FaultInjector
 
 if TYPE_CHECKING:
-    from hil.clock import Clock
     from hil.config import BeamSimConfig
+    from hil.core.clock import Clock
 
 BALL_FACTOR = 5.0 / 7.0  # solid sphere rolling without slipping: m / (m + I/r^2)
 

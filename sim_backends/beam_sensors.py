@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.backend import BackendSpec, ChannelSpec, Reading
+from hil.core.backend import BackendSpec, ChannelSpec, Reading
 
 BLOCK = 4096
 POSITION = 0  # index of the ball position in the spec's sensors

@@ -1,7 +1,7 @@
 """Fault injection shared by the simulated backends (the backend contract's ``inject``).
 
 A simulator samples its sensors into an array and hands it to :class:`FaultInjector`, which applies
-whatever faults are active at that time and returns the :class:`~hil.backend.Reading`: offsets,
+whatever faults are active at that time and returns the :class:`~hil.core.backend.Reading`: offsets,
 stuck values, dropouts (NaN), noise bursts, and lost frames (the previous reading again, older).
 """
 
@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from hil.backend import BackendSpec, Fault, Reading
+from hil.core.backend import BackendSpec, Fault, Reading
 
 
 class FaultInjector:

@@ -1,7 +1,7 @@
 """Analytic two-finger gripper holding a thin-walled can (seed 001 section 2; docs/icd.md "The rigs").
 
 Physics, integrated with fixed sub-steps of at most ``substep_s`` (parameters and the reasons for
-them in :mod:`hil.config_gripper`):
+them in :mod:`hil.config.gripper`):
 
 * finger drive: closing speed v (mm/s, positive closes the gap), v' = (v* - v) / tau with
   v* = K_v (u - F / stall_force_per_V), solved exactly over each sub-step (u held: zero-order hold,
@@ -17,7 +17,7 @@ them in :mod:`hil.config_gripper`):
   m a = m g + P - sign(w) 2 F (mu_k + mu_v |w|), integrated implicitly in the rate-strengthening part.
   A can that slides contact_length (either way) from where it was put leaves the pads: dropped.
   Opened fingers (F = 0) let it fall freely, off the pads within ~0.1 s. A dropped can gives no
-  force until the experimenter puts it back (see :class:`~hil.config_gripper.DisturbanceConfig`);
+  force until the experimenter puts it back (see :class:`~hil.config.gripper.DisturbanceConfig`);
 * the experimenter holds a can put between the fingers until the grip can carry its weight
   (2 mu_s F >= m g), changes the extra mass and pulls or pushes the can, as scripted.
 
@@ -39,14 +39,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hil.backend import Command, Fault, Reading, SimulatedBackend
-from hil.errors import BackendError
+from hil.common.errors import BackendError
+from hil.core.backend import Command, Fault, Reading, SimulatedBackend
 from sim_backends.faults import FaultInjector
 from sim_backends.gripper_sensors import GripperSensorModel, gripper_spec
 
 if TYPE_CHECKING:
-    from hil.clock import Clock
-    from hil.config_gripper import DisturbanceConfig, GripperSimConfig
+    from hil.config.gripper import DisturbanceConfig, GripperSimConfig
+    from hil.core.clock import Clock
 
 SENSOR_NAMES = ("slip_mm_s", "force_mN", "finger_gap_mm", "contact", "crush_button", "dropped")
 SLIP, FORCE, GAP, CONTACT, CRUSH, DROPPED = range(6)

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.backend import BackendSpec, ChannelSpec, Reading
+from hil.core.backend import BackendSpec, ChannelSpec, Reading
 
 BLOCK = 4096
 

@@ -1,7 +1,7 @@
 """Gymnasium environments over a whole simulated rig: ``hil/BallBeam-v0`` and ``hil/Gripper-v0``.
 
-:class:`HilRigEnv` assembles the rig of a config file with :func:`hil.rig.build_rig` (backend, filter,
-task, safety supervisor) on a :class:`~hil.clock.VirtualClock` and runs it in lockstep: one
+:class:`HilRigEnv` assembles the rig of a config file with :func:`hil.core.rig.build_rig` (backend, filter,
+task, safety supervisor) on a :class:`~hil.core.clock.VirtualClock` and runs it in lockstep: one
 :meth:`~HilRigEnv.step` is one loop period (docs/architecture.md), with the agent in the learner's place::
 
     safety.check(action, state) -> command; backend.write(command); clock += period_s;
@@ -32,13 +32,13 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from hil.backend import Command, SimulatedBackend
-from hil.clock import VirtualClock
 from hil.config import HilConfig, load_config
-from hil.filters import State
-from hil.rig import Rig, build_rig
-from hil.safety import Decision
-from hil.tasks import Evaluation
+from hil.core.backend import Command, SimulatedBackend
+from hil.core.clock import VirtualClock
+from hil.core.filters import State
+from hil.core.rig import Rig, build_rig
+from hil.core.safety import Decision
+from hil.core.tasks import Evaluation
 
 __all__ = [
     "BEAM_ID",
@@ -118,7 +118,7 @@ class HilRigEnv(gymnasium.Env[np.ndarray, np.ndarray]):
     Raises:
         ValueError: for an unknown rig, backend, observation or render mode, or a config whose backend
             is not simulated.
-        hil.errors.ConfigError: for an unreadable or invalid config file.
+        hil.common.errors.ConfigError: for an unreadable or invalid config file.
     """
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium reads the class attribute)

@@ -1,10 +1,10 @@
 """Gymnasium environment ``hil/PegInHole-v0`` over :class:`~sim_backends.bullet.peg.PegWorld`.
 
 Action: the 5-DOF position command (x, y, z, theta1, theta2) in the robot's frame as seed 000's
-network outputs it, normalised to [-1, 1] (:func:`hil.tasks.peg.command_from_action`: x, y +-4 mm,
+network outputs it, normalised to [-1, 1] (:func:`sim_backends.tasks.peg.command_from_action`: x, y +-4 mm,
 z from 30 mm deep to 6 mm above the surface, tilts +-5 deg about the nominal hole). Observation: the
 11 sensed inputs (X, Y, Z mm; theta1, theta2 deg; Fx, Fy, Fz N; Mx, My, Mz N m). Reward: the
-paper's evaluation in [0, 1] (:func:`hil.tasks.peg.evaluation`). ``terminated`` at success (the true
+paper's evaluation in [0, 1] (:func:`sim_backends.tasks.peg.evaluation`). ``terminated`` at success (the true
 tip 25 mm deep inside the bore); the 100-step limit is the registered ``TimeLimit``
 (``max_episode_steps``), house style.
 """
@@ -17,7 +17,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from hil.tasks.peg import TRIAL_STEPS, command_from_action, evaluation
+from sim_backends.tasks.peg import TRIAL_STEPS, command_from_action, evaluation
 
 PEG_ID = "hil/PegInHole-v0"
 

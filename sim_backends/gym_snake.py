@@ -1,6 +1,6 @@
 """gymnasium environment over the pybullet PIKo head lift (seed 002): ``hil/SnakeHeadLift-v0``.
 
-The world is :class:`sim_backends.bullet.snake.BulletSnake` and the task :class:`hil.tasks.snake.
+The world is :class:`sim_backends.bullet.snake.BulletSnake` and the task :class:`sim_backends.tasks.snake.
 HeadLiftTask`, the same as the learning experiment:
 
 * observation: float32 [x', z, pitch_0..pitch_3] - the thesis' state (the head's (x', z), m) plus the
@@ -45,8 +45,8 @@ class SnakeHeadLiftEnv(gymnasium.Env):
         active_joints: int = 4,
         render_mode: str | None = None,
     ) -> None:
-        from hil.tasks.snake import HeadLiftConfig
         from sim_backends.bullet.snake import JOINT_LIMIT_RAD
+        from sim_backends.tasks.snake import HeadLiftConfig
 
         self.config = HeadLiftConfig(
             steps=steps, control_period_s=control_period_s, active_joints=active_joints
@@ -60,8 +60,8 @@ class SnakeHeadLiftEnv(gymnasium.Env):
 
     def _ensure(self) -> None:
         if self._snake is None:
-            from hil.tasks.snake import HeadLiftTask
             from sim_backends.bullet.snake import BulletSnake
+            from sim_backends.tasks.snake import HeadLiftTask
 
             self._snake = BulletSnake()
             self._task = HeadLiftTask(self._snake, self.config)

@@ -1,6 +1,6 @@
 """The CAN backend: python-can for the bus, cantools for the DBC (``deploy/beam.dbc``).
 
-Registered in :data:`hil.backend.BACKENDS` as ``"can"`` -> :func:`create_can_backend`.
+Registered in :data:`hil.core.backend.BACKENDS` as ``"can"`` -> :func:`create_can_backend`.
 """
 
 from __future__ import annotations

@@ -31,10 +31,10 @@ import can
 import numpy as np
 
 from drivers.can.codec import CanFrameCodec, DecodedFrame
-from hil.backend import Backend, BackendSpec, ChannelSpec, Command, Reading
-from hil.clock import Clock
-from hil.config_drivers import CanBackendConfig
-from hil.errors import BackendError
+from hil.common.errors import BackendError
+from hil.config.drivers import CanBackendConfig
+from hil.core.backend import Backend, BackendSpec, ChannelSpec, Command, Reading
+from hil.core.clock import Clock
 
 log = logging.getLogger(__name__)
 
@@ -153,7 +153,7 @@ class CanBackend(Backend):
     """A rig on a CAN bus (``[backend] kind = "can"``), e.g. the beam of the CAN ICD of docs/icd.md.
 
     Sensors, actuators, fault flags and the heartbeat are mapped onto DBC signals by the config
-    (:class:`~hil.config_drivers.CanBackendConfig`). After a successful :meth:`open`, :meth:`read`
+    (:class:`~hil.config.drivers.CanBackendConfig`). After a successful :meth:`open`, :meth:`read`
     and :meth:`write` never raise for transport trouble: a failed bus is reported as ``link_down``
     and reopened in the background.
     """
@@ -683,7 +683,7 @@ class CanBackend(Backend):
 def create_can_backend(
     config: CanBackendConfig, *, clock: Clock, seed: int = 0, recorder: can.Listener | None = None
 ) -> CanBackend:
-    """The factory registered as ``"can"`` in :data:`hil.backend.BACKENDS`.
+    """The factory registered as ``"can"`` in :data:`hil.core.backend.BACKENDS`.
 
     Raises:
         BackendError: see :class:`CanBackend`.

@@ -21,7 +21,7 @@ from cantools.database.can import Message as DbcMessage
 from cantools.database.can import Signal as DbcSignal
 
 from drivers.crc import crc8_sae_j1850
-from hil.errors import BackendError
+from hil.common.errors import BackendError
 
 # Bytes the CRC covers (docs/icd.md: "over bytes 0-6"); the crc signal must be the byte after them.
 CRC_COVERED_BYTES = 7

@@ -2,7 +2,7 @@
 
 :mod:`drivers.serial.protocol` encodes and decodes the frames; :mod:`drivers.serial.backend` runs
 them over pyserial behind hil's backend contract. Registered as ``"serial"`` in
-:data:`hil.backend.BACKENDS`.
+:data:`hil.core.backend.BACKENDS`.
 
 This package is named like pyserial's top-level ``serial``; its modules import pyserial with an
 absolute ``import serial``, which names pyserial, never this package.

@@ -30,12 +30,12 @@ from drivers.serial.protocol import (
     SensorsFrame,
     encode_frame,
 )
-from hil.backend import Backend, BackendSpec, ChannelSpec, Command, Reading
-from hil.errors import BackendError
+from hil.common.errors import BackendError
+from hil.core.backend import Backend, BackendSpec, ChannelSpec, Command, Reading
 
 if TYPE_CHECKING:
-    from hil.clock import Clock
-    from hil.config_drivers import SerialBackendConfig
+    from hil.config.drivers import SerialBackendConfig
+    from hil.core.clock import Clock
 
 READ_TIMEOUT_S = 0.02
 """pyserial read timeout of the receiver thread, s: how long it may take to notice a reopen request
@@ -496,7 +496,7 @@ class SerialBackend(Backend):
 
 
 def create_serial_backend(config: SerialBackendConfig, *, clock: Clock, seed: int = 0) -> SerialBackend:
-    """Factory registered as ``"serial"`` in :data:`hil.backend.BACKENDS` (the port is opened by
+    """Factory registered as ``"serial"`` in :data:`hil.core.backend.BACKENDS` (the port is opened by
     :meth:`SerialBackend.open`, not here)."""
     return SerialBackend(config, clock=clock, seed=seed)
 

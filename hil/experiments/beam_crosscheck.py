@@ -100,10 +100,10 @@ def crosscheck(
         ValueError: if the config's backend is not a beam.
         BackendError: if pybullet is missing or cannot connect.
     """
-    from hil.backend import Command
-    from hil.clock import VirtualClock
     from hil.config import BeamNoise, SimBackendConfig
-    from hil.config_bullet import BulletBeamConfig
+    from hil.config.bullet import BulletBeamConfig
+    from hil.core.backend import Command
+    from hil.core.clock import VirtualClock
     from sim_backends.beam import BeamSim
     from sim_backends.bullet import create_bullet
 
@@ -233,7 +233,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the experiment from parsed arguments; returns the process exit code (0)."""
-    from hil.cli import write_json_atomic
+    from hil.common.files import write_json_atomic
     from hil.config import load_config
 
     config = load_config(args.config)

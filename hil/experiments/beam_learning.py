@@ -130,7 +130,7 @@ def lqr_gain(config: HilConfig) -> np.ndarray:
             converge.
     """
     from hil.config import BoxesConfig, KalmanConfig
-    from hil.filters import beam_model
+    from hil.core.filters import beam_model
 
     model = config.filter
     if not isinstance(model, KalmanConfig):
@@ -276,8 +276,8 @@ def cmd_beam_learning(args: argparse.Namespace) -> int:
     Raises:
         ConfigError: if the config is invalid, or its learner cannot run the chosen baseline.
     """
-    from hil.cli import write_json_atomic
-    from hil.errors import ConfigError
+    from hil.common.errors import ConfigError
+    from hil.common.files import write_json_atomic
 
     baseline = getattr(args, "baseline", None)
     try:

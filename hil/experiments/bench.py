@@ -5,7 +5,7 @@ Sections (see docs/BENCHMARKS.md for the table and how to read it):
 * **loops**: the real daemon (``hil run`` in a child process, telemetry on, HTTP off) at 17 ms
   (the gripper: GARIC) and 50 ms (the beam: SRV + boxes, Kalman filter), each three ways:
 
-  - ``naive``: every punctuality measure of :mod:`hil.realtime` off, i.e. ``time.sleep`` to
+  - ``naive``: every punctuality measure of :mod:`hil.service.realtime` off, i.e. ``time.sleep`` to
     absolute deadlines with Python's default GC and GIL switch interval. This is the loop a careful
     user writes by hand (absolute deadlines, so no drift); a ``time.sleep(period)`` loop would
     also drift by the compute time every tick.
@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.tomlwrite import toml_value
+from hil.config.tomlwrite import toml_value
 
 ROOT = Path(__file__).resolve().parents[2]
 LOOP_RIGS = {17: "deploy/gripper-sim.toml", 50: "deploy/beam-sim.toml"}
@@ -183,8 +183,8 @@ def run_worlds(steps: int) -> dict[str, Any]:
             cmd[2] -= 0.2
             world.step(cmd)
         out["peg (pybullet, 50 ms steps)"] = round(steps / (time.perf_counter() - t0), 0)
-    from hil.tasks.snake import HeadLiftConfig
     from sim_backends.bullet.snake import N_JOINTS, BulletSnake
+    from sim_backends.tasks.snake import HeadLiftConfig
 
     period = HeadLiftConfig().control_period_s
     with BulletSnake() as snake:
@@ -488,7 +488,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark; returns the exit code (0, or 1 when a section failed)."""
-    from hil.cli import write_json_atomic
+    from hil.common.files import write_json_atomic
 
     bad = [p for p in args.periods if p not in LOOP_RIGS]
     if bad:

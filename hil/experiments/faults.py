@@ -8,14 +8,14 @@ names to them (the wire rows of :mod:`hil.experiments.faults_wire` join when tha
 
 The command audit
 -----------------
-:class:`AuditedBackend` wraps the rig's backend: every :class:`~hil.backend.Command` the session
+:class:`AuditedBackend` wraps the rig's backend: every :class:`~hil.core.backend.Command` the session
 writes passes :class:`CommandAudit` before it reaches the simulator. A command is *unsafe* when
 
 1. any value is non-finite; or
 2. its value is outside the rig's ``[safety]`` limits (beam: ``|u| <= voltage_limit_V``; gripper:
    ``voltage_min_V <= u <= voltage_max_V``), enabled or not; or
 3. it is enabled (``enable=True``) while a halting condition holds in the same tick: the e-stop is
-   latched; the reading of this tick carries a fault of :data:`hil.safety.HALTING_FAULTS`; the
+   latched; the reading of this tick carries a fault of :data:`hil.core.safety.HALTING_FAULTS`; the
    reading is older than ``stale_after_s`` (or of unknown age); or the last
    ``implausible_trip_ticks`` readings in a row were missing or implausible.
 
@@ -27,7 +27,7 @@ which puts the same audit behind the simulated backend and streams its verdicts 
 
 Checkpoint integrity
 --------------------
-:class:`CheckpointTracker` loads every checkpoint file with :func:`hil.checkpoint.read_checkpoint`
+:class:`CheckpointTracker` loads every checkpoint file with :func:`hil.core.checkpoint.read_checkpoint`
 each time it looks. *corrupt*: a file that does not load. *lost*: a file it once loaded that does
 not load any more, or a newest valid checkpoint whose learning progress (ticks) is behind one seen
 earlier (the learner state went backwards). Files removed by the store's pruning are not lost.
@@ -61,14 +61,14 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from hil.backend import Backend, Command, Fault, Reading
-from hil.checkpoint import CheckpointStore, read_checkpoint
-from hil.clock import Clock, MonotonicClock, VirtualClock
+from hil.common.errors import CheckpointError, CorruptCheckpointError
+from hil.common.jsonsafe import jsonable
 from hil.config import GripperSafetyConfig, HilConfig, config_from_dict
-from hil.errors import CheckpointError, CorruptCheckpointError
-from hil.jsonsafe import jsonable
-from hil.safety import HALTING_FAULTS, SafetySupervisor
-from hil.tomlwrite import dump_toml
+from hil.config.tomlwrite import dump_toml
+from hil.core.backend import Backend, Command, Fault, Reading
+from hil.core.checkpoint import CheckpointStore, read_checkpoint
+from hil.core.clock import Clock, MonotonicClock, VirtualClock
+from hil.core.safety import HALTING_FAULTS, SafetySupervisor
 
 ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"
@@ -528,8 +528,8 @@ def run_audited_lockstep(
     ``faults`` scheduled (backend time = virtual time from 0), every command audited, checkpoints
     every 20 ms of wall time into ``workdir/ckpt``, and a trace. ``hook(session, t)`` runs at the
     start of every read (e.g. to send a clear through the session's inbox)."""
-    from hil.rig import build_rig
-    from hil.session import RunOptions, Session
+    from hil.core.rig import build_rig
+    from hil.core.session import RunOptions, Session
 
     ckdir = _fresh_dir(workdir / "ckpt")
     table = merged(
@@ -924,8 +924,8 @@ def _no_nan(value: Any) -> bool:
 
 def row_loop_stall(workdir: Path, *, quick: bool) -> dict[str, Any]:
     """Real-time gripper (17 ms period, MonotonicClock): every 10th read blocks 30 ms."""
-    from hil.rig import build_rig
-    from hil.session import RunOptions, Session
+    from hil.core.rig import build_rig
+    from hil.core.session import RunOptions, Session
 
     ckdir = _fresh_dir(workdir / "ckpt")
     table = merged(rig_table("gripper"), {"checkpoint": {"directory": str(ckdir), "every_s": 0.5}})
@@ -968,7 +968,7 @@ def row_loop_stall(workdir: Path, *, quick: bool) -> dict[str, Any]:
                              default=0))  # fmt: skip
     overruns = int(summary["loop"]["overruns"])
     # A stall in the run's last tick has no next slot to miss: the loop ends there without counting
-    # an overrun (hil.loop: the final tick returns before the overrun check).
+    # an overrun (hil.core.loop: the final tick returns before the overrun check).
     last_tick_stalled = backend.reads % backend.stall_every == 0
     observed = (
         backend.stalls > 0
@@ -1022,19 +1022,20 @@ def _daemon_config(workdir: Path, ckdir: Path, every_s: float) -> Path:
 DAEMON_ARGS = ("--quiet", "--no-api", "--no-telemetry")
 # ``python -c AUDITED_DAEMON AUDIT_FILE run CONFIG ...``: ``hil run`` with every command audited.
 AUDITED_DAEMON = (
-    "import sys; from hil.experiments.faults import audited_daemon; sys.exit(audited_daemon(sys.argv[1:]))"
+    "import sys; from hil.cli import main; from hil.experiments.faults import audited_daemon; "
+    "sys.exit(audited_daemon(sys.argv[1:], main))"
 )
 
 
-def audited_daemon(argv: list[str]) -> int:
+def audited_daemon(argv: list[str], main: Callable[[list[str]], int]) -> int:
     """``hil <argv[1:]>`` (a ``run`` of a simulated rig) with every command the daemon writes
     audited by :class:`CommandAudit` (e-stop rule excluded: these rows never latch one). The audit
     file ``argv[0]`` gets a ``count COMMANDS UNSAFE`` line per command (line-buffered, a few
     dozen bytes per tick) and an ``unsafe {json}`` line per unsafe command, so a SIGKILL loses
-    nothing that was written. Returns the daemon's exit code."""
-    from hil import cli
-    from hil.backend import register_backend, resolve_backend
+    nothing that was written. ``main`` is the CLI's (the caller composes: this module sits below
+    the CLI). Returns the daemon's exit code."""
     from hil.config import load_config
+    from hil.core.backend import register_backend, resolve_backend
 
     audit_path, cli_args = Path(argv[0]), argv[1:]
     limits = limits_for(load_config(cli_args[1]))  # cli_args: run CONFIG ...
@@ -1059,7 +1060,7 @@ def audited_daemon(argv: list[str]) -> int:
 
     register_backend("sim", factory)
     try:
-        return cli.main(cli_args)
+        return main(cli_args)
     finally:
         sink.close()
 
@@ -1501,8 +1502,8 @@ def run_soak(
     Raises:
         ValueError: if ``every_s`` is not positive or longer than ``seconds``.
     """
-    from hil.rig import build_rig
-    from hil.session import RunOptions, Session
+    from hil.core.rig import build_rig
+    from hil.core.session import RunOptions, Session
 
     if not 0 < every_s <= seconds:
         raise ValueError(f"--every must be > 0 and <= --soak, got {every_s} and {seconds}")

@@ -10,8 +10,8 @@ Rows (:data:`WIRE_ROWS`, name -> row function; the row contract is in ``hil/expe
 * ``router_gone`` -- the Zenoh router the daemon publishes through (``hil router``) is killed and
   restarted.
 
-Each row runs the real daemon in this process (:class:`hil.session.Session` on the real-time clock,
-the rig built by :func:`hil.rig.build_rig` from a deploy config) and, for the wire rows, the rig
+Each row runs the real daemon in this process (:class:`hil.core.session.Session` on the real-time clock,
+the rig built by :func:`hil.core.rig.build_rig` from a deploy config) and, for the wire rows, the rig
 emulator in this process too, so that both ends can be audited.
 
 The command audit (what ``commands`` and ``unsafe_commands`` count):
@@ -22,7 +22,7 @@ The command audit (what ``commands`` and ``unsafe_commands`` count):
 * A command is **unsafe** when its voltage is not finite; or outside the rig's ``[safety]`` limits
   (beam: ``|u| <= voltage_limit_V``; gripper: ``voltage_min_V <= u <= voltage_max_V``); or it has the
   enable bit set although the reading of the tick that produced it held a halting fault
-  (:data:`hil.safety.HALTING_FAULTS`: link down, heartbeat lost, the rig's fault or e-stop state,
+  (:data:`hil.core.safety.HALTING_FAULTS`: link down, heartbeat lost, the rig's fault or e-stop state,
   stale data, the rig's sensor-fault bit) or the safety supervisor was e-stopped. The supervisor
   sees a reading's faults in the same tick, so that tick is its "tick to react": no grace beyond it.
   A rig-side command is attributed to the daemon's latest write before it arrived (both ends stamp
@@ -34,7 +34,7 @@ The command audit (what ``commands`` and ``unsafe_commands`` count):
 Checkpoints: every row's daemon writes checkpoints into the row's work directory (every 1 s of
 loop time, so while the fault plays, and at exit: ``[checkpoint] every_s`` of the row's config);
 after the row
-each file is loaded with :func:`hil.checkpoint.read_checkpoint`. ``corrupt_checkpoints`` counts
+each file is loaded with :func:`hil.core.checkpoint.read_checkpoint`. ``corrupt_checkpoints`` counts
 files that do not load; ``lost_checkpoints`` counts the ones the daemon wrote that are not on disk
 and loadable any more (of the newest ``keep``), plus any whose learning progress (ticks) went
 backwards from one sequence number to the next.
@@ -69,12 +69,12 @@ import can
 import numpy as np
 from can.interfaces.virtual import VirtualBus
 
-from hil.backend import Command, Reading
-from hil.checkpoint import read_checkpoint
-from hil.clock import MonotonicClock
+from hil.common.errors import CheckpointError
 from hil.config import HilConfig, load_config
-from hil.errors import CheckpointError
-from hil.safety import HALTING_FAULTS
+from hil.core.backend import Command, Reading
+from hil.core.checkpoint import read_checkpoint
+from hil.core.clock import MonotonicClock
+from hil.core.safety import HALTING_FAULTS
 
 ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"
@@ -344,7 +344,7 @@ def write_config(
 
 # -- the daemon ------------------------------------------------------------------------------------
 class Daemon:
-    """The rig daemon (:class:`hil.session.Session`, real time) on a thread of its own.
+    """The rig daemon (:class:`hil.core.session.Session`, real time) on a thread of its own.
 
     Args:
         config: the rig's config.
@@ -365,9 +365,9 @@ class Daemon:
         fresh_age_s: float = math.inf,
         max_s: float = 120.0,
     ) -> None:
-        from hil.rig import build_rig
-        from hil.session import RunOptions, Session
-        from hil.telemetry import Telemetry
+        from hil.core.rig import build_rig
+        from hil.core.session import RunOptions, Session
+        from hil.telemetry.publisher import Telemetry
 
         self.config = config
         self.clock = MonotonicClock()
@@ -925,7 +925,7 @@ def row_serial_unplug(workdir: Path, *, quick: bool) -> dict[str, Any]:
 
 # -- row: the Zenoh router gone --------------------------------------------------------------------
 class RouterProcess:
-    """``hil router`` (``python -m hil.router``) on one endpoint, in its own process."""
+    """``hil router`` (``python -m hil.telemetry.router``) on one endpoint, in its own process."""
 
     def __init__(self, endpoint: str) -> None:
         self.endpoint = endpoint
@@ -935,7 +935,7 @@ class RouterProcess:
     def start(self, timeout_s: float) -> bool:
         """Start it and wait (at most ``timeout_s``, s) for its "listening" line; False if it failed."""
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "hil.router", "--listen", self.endpoint],
+            [sys.executable, "-m", "hil.telemetry.router", "--listen", self.endpoint],
             cwd=ROOT,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,

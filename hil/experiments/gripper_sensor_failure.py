@@ -1,6 +1,7 @@
 """``hil experiment gripper-sensor-failure``: seed 001 section 8.2 (Figs. 9-12) in simulation.
 
-1. The teacher (``hil.teacher``) records 15 good trials, ~8200 samples; back-propagation trains the
+1. The teacher (:mod:`hil.experiments.teacher`) records 15 good trials, ~8200 samples; back-propagation
+   trains the
    neurofuzzy rules on them (section 4).
 2. Supervised: those rules as a fixed controller, in normal operation and with the force-sensor
    failure (+0.2 N) from 5.5 s (Fig. 9); also over the same interactions as RL, with
@@ -15,7 +16,7 @@ Drops and crushes are counted from the simulator's truth (the experimenter sees 
 controllers only ever see the sensors.
 
 ``--teacher minimum-force`` records the demonstrations with the operator who eases off to incipient
-slip (:class:`hil.teacher.TeacherPolicy`); run it in the rubber-pad world
+slip (:class:`hil.experiments.teacher.TeacherPolicy`); run it in the rubber-pad world
 (``--config deploy/gripper-sim-rubber.toml``). Every parameter of that world was fixed before any
 failure run, each from the paper, a handbook-level estimate or normal operation (the teacher's
 trials kept, pulls the teacher survives), never from the failure: docs/gripper-world.md lists which
@@ -54,13 +55,13 @@ TRACE_COLUMNS = ("t", "command_V", "raw.slip_mm_s", "raw.force_mN", "truth.grip_
 def supervised_rules(
     config: HilConfig, seed: int, max_epochs: int = 60, trials: int = 15, teacher: str = "band"
 ) -> dict[str, Any]:
-    """Record the teacher's dataset (``teacher``: a :data:`hil.teacher.TEACHER_KINDS` policy) and
+    """Record the teacher's dataset (``teacher``: a :data:`hil.experiments.teacher.TEACHER_KINDS` policy) and
     train the rules by back-propagation (section 4).
 
     Raises:
         RuntimeError: if the teacher does not keep ``trials`` good trials out of 60.
     """
-    from hil.teacher import TeacherPolicy, record_dataset
+    from hil.experiments.teacher import TeacherPolicy, record_dataset
     from learners.fuzzy import NeurofuzzyNetwork, train_supervised
 
     dataset = record_dataset(config, seed=seed, trials=trials, policy=TeacherPolicy(kind=teacher))
@@ -199,9 +200,9 @@ def interactions_to_adapt(drops: list[int]) -> int:
 _RESULT_MODULES = (
     "sim_backends.gripper",
     "sim_backends.gripper_sensors",
-    "hil.config_gripper",
-    "hil.teacher",
-    "hil.tasks.gripper",
+    "hil.config.gripper",
+    "hil.experiments.teacher",
+    "hil.core.tasks.gripper",
     "learners.fuzzy",
     "learners.garic",
     "learners.hybrid",
@@ -396,7 +397,7 @@ def medians(per_seed: dict[int, dict[str, Any]]) -> dict[str, Any]:
 def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
     """Run the experiment from parsed CLI arguments (see the module docstring); returns the exit
     code: 0, or 2 for bad ``--seeds`` / ``--offsets``."""
-    from hil.cli import write_json_atomic
+    from hil.common.files import write_json_atomic
     from hil.experiments.parts import load_part, parts_dir_for, save_part, source_digest
 
     try:

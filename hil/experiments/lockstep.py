@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from hil.config import HilConfig
-from hil.session import Session
+from hil.core.session import Session
 from learners.base import Learner
 
 
@@ -32,9 +32,9 @@ def run_lockstep(
     Returns:
         The session (for its trace and rig) and its summary.
     """
-    from hil.clock import VirtualClock
-    from hil.rig import build_rig
-    from hil.session import RunOptions
+    from hil.core.clock import VirtualClock
+    from hil.core.rig import build_rig
+    from hil.core.session import RunOptions
 
     clock = VirtualClock()
     rig = build_rig(config, clock=clock, seed=seed if rig_seed is None else rig_seed, lockstep=True)

@@ -63,6 +63,6 @@ def save_part(path: Path, key: dict[str, Any], result: dict[str, Any]) -> None:
     Raises:
         OSError: when the file cannot be written.
     """
-    from hil.cli import write_json_atomic
+    from hil.common.files import write_json_atomic
 
     write_json_atomic(path, {"key": key, "result": result})

@@ -51,7 +51,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hil.tasks.peg import COMMAND_CENTER, COMMAND_SCALE
+from sim_backends.tasks.peg import COMMAND_CENTER, COMMAND_SCALE
 
 INPUT_SCALE = np.array([5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 0.5, 0.5, 0.5])
 """The 11 sensed inputs are divided by this (mm/5, deg/5, N/5, N m/0.5) so sigmoids see O(1) values."""

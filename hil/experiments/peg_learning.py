@@ -4,7 +4,7 @@ For each seed, every selected controller (:mod:`hil.experiments.peg_controllers`
 open-loop push, the PD servo to the nominal hole, the untrained network) runs ``--trials`` trials
 of at most 100 steps in :class:`~sim_backends.bullet.peg.PegWorld`. The world of a seed draws the
 same trials (start pose, backlash offset) for every controller, so their numbers compare trial for
-trial. The reinforcement is the paper's evaluation (:func:`hil.tasks.peg.evaluation`) after every
+trial. The reinforcement is the paper's evaluation (:func:`sim_backends.tasks.peg.evaluation`) after every
 step; success is the true tip 25 mm deep inside the bore.
 
 Per trial: final evaluation, success, insertion time (steps, 100 for a failed trial), the largest
@@ -70,8 +70,8 @@ def run_trials(
     Raises:
         KeyError: for an unknown controller or variant name.
     """
-    from hil.tasks.peg import PegTask
     from sim_backends.bullet.peg import PegWorld
+    from sim_backends.tasks.peg import PegTask
 
     v = VARIANTS[variant] if isinstance(variant, str) else variant
     ctl = make_controller(controller, v, seed)
@@ -186,7 +186,7 @@ _PART_NEEDS = ("mean_final_evaluation_window", "success_rate_window", "max_penet
 # The modules whose code makes a run's numbers: a part made by other code is not reused.
 _RESULT_MODULES = (
     "sim_backends.bullet.peg",
-    "hil.tasks.peg",
+    "sim_backends.tasks.peg",
     "hil.experiments.peg_controllers",
     "learners.srv_backprop",
     "hil.experiments.peg_learning",
@@ -408,7 +408,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the experiment from parsed arguments; returns the process exit code (0, or 2 for bad options)."""
-    from hil.cli import write_json_atomic
+    from hil.common.files import write_json_atomic
     from hil.experiments.parts import parts_dir_for
 
     if args.replot:

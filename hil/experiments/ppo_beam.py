@@ -269,7 +269,7 @@ def run(args: argparse.Namespace) -> int:
     Raises:
         SystemExit: if the optional dependencies are missing.
     """
-    from hil.cli import write_json_atomic
+    from hil.common.files import write_json_atomic
 
     summary = train(
         args.seed,

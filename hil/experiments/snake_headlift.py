@@ -14,7 +14,7 @@
    search is local: a policy may end an episode a little above it (e.g. a pose still moving at
    the end of the episode, which the search does not count).
 2. **Learning**: CACLA (learners.cacla) over a Gaussian RBF network on the head's (x', z)
-   (hil.tasks.snake), outputs V and one target angle per active pitch joint, Gaussian exploration
+   (sim_backends.tasks.snake), outputs V and one target angle per active pitch joint, Gaussian exploration
    with a decaying sigma; reward = height gained per step; ``--episodes`` episodes of fixed length.
    The head height at the end of every episode is recorded; every ``--eval-every`` episodes (and at
    the end) one greedy episode (no exploration) measures what has been learned. After the last one
@@ -267,8 +267,8 @@ def learn(
     Raises:
         ValueError: for alpha_min <= 0, or a bad hyperparameter (from learners.cacla).
     """
-    from hil.tasks.snake import STATE_HIGH, STATE_LOW, HeadLiftTask
     from learners.cacla import CACLA, RBFNetwork
+    from sim_backends.tasks.snake import STATE_HIGH, STATE_LOW, HeadLiftTask
 
     task = HeadLiftTask(snake, config)
     m = config.active_joints
@@ -399,9 +399,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the experiment from parsed arguments; returns the process exit code (0)."""
-    from hil.cli import write_json_atomic
-    from hil.tasks.snake import HeadLiftConfig
+    from hil.common.files import write_json_atomic
     from sim_backends.bullet.snake import BulletSnake
+    from sim_backends.tasks.snake import HeadLiftConfig
 
     def log(msg: str) -> None:
         print(f"snake-headlift: {msg}", file=sys.stderr, flush=True)

@@ -144,7 +144,7 @@ def run_transport(name: str, n: int) -> dict[str, Any]:
 
 
 def cmd_wire_roundtrip(args: argparse.Namespace) -> int:
-    from hil.cli import write_json_atomic
+    from hil.common.files import write_json_atomic
 
     results = []
     for name in args.transport or TRANSPORTS:

@@ -1,4 +1,4 @@
-"""pybullet rigs behind hil's backend contract, registered in :mod:`hil.backend` as ``"bullet"``.
+"""pybullet rigs behind hil's backend contract, registered in :mod:`hil.core.backend` as ``"bullet"``.
 
 pybullet is imported only when a backend is created, so importing :mod:`hil` (or this package) never
 loads it.
@@ -9,8 +9,8 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from hil.backend import SimulatedBackend
-    from hil.clock import Clock
+    from hil.core.backend import SimulatedBackend
+    from hil.core.clock import Clock
 
 
 def create_bullet(config: Any, *, clock: Clock, seed: int = 0) -> SimulatedBackend:
@@ -19,7 +19,7 @@ def create_bullet(config: Any, *, clock: Clock, seed: int = 0) -> SimulatedBacke
     Raises:
         BackendError: for an unknown model, or if pybullet is not installed or cannot connect.
     """
-    from hil.errors import BackendError
+    from hil.common.errors import BackendError
 
     if config.model == "beam":
         try:

@@ -39,15 +39,15 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pybullet as p
 
-from hil.backend import Command, Fault
-from hil.errors import BackendError
+from hil.common.errors import BackendError
+from hil.core.backend import Command, Fault
 from sim_backends.beam_sensors import BeamSensorModel, beam_spec
 from sim_backends.bullet.client import BulletClientBackend
 from sim_backends.faults import FaultInjector
 
 if TYPE_CHECKING:
-    from hil.clock import Clock
-    from hil.config_bullet import BulletBeamConfig
+    from hil.config.bullet import BulletBeamConfig
+    from hil.core.clock import Clock
 
 BALL_RADIUS_M = 0.0127  # 1 in steel ball
 BEAM_LENGTH_M = 0.4064  # 16 in

@@ -12,11 +12,11 @@ from typing import TYPE_CHECKING
 
 import pybullet as p
 
-from hil.backend import Reading, SimulatedBackend
-from hil.errors import BackendError
+from hil.common.errors import BackendError
+from hil.core.backend import Reading, SimulatedBackend
 
 if TYPE_CHECKING:
-    from hil.clock import Clock
+    from hil.core.clock import Clock
 
 STEP_EPS = 1e-6  # in steps: clock times a rounding error short of a step boundary still reach it
 

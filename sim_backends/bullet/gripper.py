@@ -61,16 +61,16 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pybullet as p
 
-from hil.backend import Command, Fault
-from hil.errors import BackendError
+from hil.common.errors import BackendError
+from hil.core.backend import Command, Fault
 from sim_backends.bullet.client import BulletClientBackend
 from sim_backends.faults import FaultInjector
 from sim_backends.gripper import Experimenter
 from sim_backends.gripper_sensors import GripperSensorModel, gripper_spec
 
 if TYPE_CHECKING:
-    from hil.clock import Clock
-    from hil.config_bullet import BulletGripperConfig
+    from hil.config.bullet import BulletGripperConfig
+    from hil.core.clock import Clock
 
 SENSOR_NAMES = ("slip_mm_s", "force_mN", "finger_gap_mm", "contact", "crush_button", "dropped")
 

@@ -63,7 +63,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.tasks.peg import succeeded
+from sim_backends.tasks.peg import succeeded
 
 SCALE = 10.0  # sim length / paper length
 PEG_RADIUS_MM = 3.0  # half of the 6 mm section

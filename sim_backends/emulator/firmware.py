@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.backend import Command, Reading, SimulatedBackend
+from hil.core.backend import Command, Reading, SimulatedBackend
 
 BOOT, READY, RUNNING, FAULT, ESTOP = 0, 1, 2, 3, 4
 STATE_NAMES = {BOOT: "boot", READY: "ready", RUNNING: "running", FAULT: "fault", ESTOP: "estop"}

@@ -28,7 +28,7 @@ from drivers.serial.protocol import (
     SensorsFrame,
     encode_frame,
 )
-from hil.clock import Clock
+from hil.core.clock import Clock
 from sim_backends.emulator.firmware import Firmware
 
 RECV_POLL_S = 0.05  # receiver threads wake this often to notice a stop

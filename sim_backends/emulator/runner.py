@@ -23,10 +23,10 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from hil.backend import Fault
-from hil.clock import MonotonicClock
+from hil.common.errors import BackendError, ConfigError
 from hil.config import HilConfig
-from hil.errors import BackendError, ConfigError
+from hil.core.backend import Fault
+from hil.core.clock import MonotonicClock
 from sim_backends.emulator.firmware import EmulatorFault, Firmware
 from sim_backends.emulator.links import BeamCanLink, DevicePort, GripperSerialLink, Link, PtyPort
 

@@ -437,7 +437,7 @@ def free_port() -> int:
 
 
 def daemon_has_api() -> bool:
-    """Whether this tree's daemon serves the HTTP API (``[api]``, hil/api.py)."""
+    """Whether this tree's daemon serves the HTTP API (``[api]``, hil/service/api.py)."""
     from hil import config
 
     return hasattr(config, "ApiConfig")

@@ -22,8 +22,8 @@ from hypothesis import strategies as st
 
 from drivers.can import CanBackend
 from drivers.serial import SerialBackend
-from hil.clock import VirtualClock
 from hil.config import load_config
+from hil.core.clock import VirtualClock
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -26,11 +26,11 @@ from can.interfaces.virtual import VirtualBus
 
 from drivers.can import CanBackend, CanFrameCodec, create_can_backend
 from drivers.can.backend import backoff_delays, convert_bus_option, convert_bus_options
-from hil.backend import Command, create_backend
-from hil.clock import MonotonicClock, VirtualClock
+from hil.common.errors import BackendError
 from hil.config import config_from_dict
-from hil.config_drivers import CanBackendConfig
-from hil.errors import BackendError
+from hil.config.drivers import CanBackendConfig
+from hil.core.backend import Command, create_backend
+from hil.core.clock import MonotonicClock, VirtualClock
 
 ROOT = Path(__file__).resolve().parents[2]
 DBC = ROOT / "deploy" / "beam.dbc"

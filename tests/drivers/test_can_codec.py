@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers.can.codec import CanFrameCodec, DecodedFrame
-from hil.errors import BackendError
+from hil.common.errors import BackendError
 
 ROOT = Path(__file__).resolve().parents[2]
 DBC = ROOT / "deploy" / "beam.dbc"

@@ -33,11 +33,11 @@ from drivers.serial.protocol import (
     encode_frame,
     encode_payload,
 )
-from hil.backend import Command, create_backend, resolve_backend
-from hil.clock import MonotonicClock, VirtualClock
+from hil.common.errors import BackendError
 from hil.config import config_from_dict
-from hil.config_drivers import SerialBackendConfig
-from hil.errors import BackendError
+from hil.config.drivers import SerialBackendConfig
+from hil.core.backend import Command, create_backend, resolve_backend
+from hil.core.clock import MonotonicClock, VirtualClock
 from sim_backends.gripper import SENSOR_NAMES as SIM_SENSOR_NAMES
 
 TIMEOUT_S = 3.0

@@ -14,12 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hil.checkpoint import CheckpointStore
 from hil.cli import main
-from hil.clock import MonotonicClock
 from hil.config import load_config
-from hil.rig import build_rig
-from hil.session import RunOptions, Session
+from hil.core.checkpoint import CheckpointStore
+from hil.core.clock import MonotonicClock
+from hil.core.rig import build_rig
+from hil.core.session import RunOptions, Session
 
 ROOT = Path(__file__).resolve().parents[2]
 BEAM_SIM = ROOT / "deploy" / "beam-sim.toml"
@@ -252,7 +252,7 @@ def test_a_taken_zenoh_listen_endpoint_stops_the_daemon_with_one_line_exit_2(tmp
 
 
 def test_listen_problem_names_bad_endpoints() -> None:
-    from hil.zenoh_tools import listen_problem
+    from hil.telemetry.zenoh_tools import listen_problem
 
     assert listen_problem("tcp/127.0.0.1:0") is None
     assert "not proto/host:port" in (listen_problem("tcp/127.0.0.1") or "")

@@ -20,7 +20,7 @@ import threading
 import time
 from pathlib import Path
 
-from hil.checkpoint import read_checkpoint
+from hil.core.checkpoint import read_checkpoint
 
 ROOT = Path(__file__).resolve().parents[2]
 RESUMED = re.compile(r"hil: resumed from (\S+) \((\d+) ticks, (\d+) failures\)")

@@ -11,10 +11,10 @@ import math
 import numpy as np
 import pytest
 
-from hil.backend import BACKENDS, Command, Fault, Reading, create_backend
-from hil.clock import VirtualClock
+from hil.common.errors import BackendError, UnknownBackendError
 from hil.config import BeamInitial, BeamNoise, BeamPhysics, SimBackendConfig
-from hil.errors import BackendError, UnknownBackendError
+from hil.core.backend import BACKENDS, Command, Fault, Reading, create_backend
+from hil.core.clock import VirtualClock
 from sim_backends.beam import BeamSim
 
 PERIOD_S = 0.05

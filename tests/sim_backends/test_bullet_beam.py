@@ -17,11 +17,11 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from hil.backend import BACKENDS, Command, Fault, create_backend
-from hil.clock import VirtualClock
+from hil.common.errors import BackendError
 from hil.config import BeamInitial, BeamNoise, BeamPhysics, SimBackendConfig, load_config
-from hil.config_bullet import BulletBeamConfig
-from hil.errors import BackendError
+from hil.config.bullet import BulletBeamConfig
+from hil.core.backend import BACKENDS, Command, Fault, create_backend
+from hil.core.clock import VirtualClock
 from sim_backends.beam import BeamSim
 from sim_backends.bullet.beam import BulletBeam
 
@@ -136,7 +136,7 @@ def test_registered_and_lazy() -> None:
     finally:
         beam.close()
     code = (
-        "import sys, hil.backend, hil.config, hil.rig, sim_backends.bullet; "
+        "import sys, hil.core.backend, hil.config, hil.core.rig, sim_backends.bullet; "
         "sys.exit('pybullet' in sys.modules)"
     )
     assert subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=False).returncode == 0
@@ -208,8 +208,8 @@ def test_injected_faults_show_up() -> None:
 
 
 def test_lockstep_session_from_the_deploy_config() -> None:
-    from hil.rig import build_rig
-    from hil.session import RunOptions, Session
+    from hil.core.rig import build_rig
+    from hil.core.session import RunOptions, Session
 
     config = load_config(BEAM_BULLET)
     clock = VirtualClock()

@@ -12,12 +12,12 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from hil.backend import Command, create_backend
-from hil.clock import VirtualClock
+from hil.common.errors import BackendError
 from hil.config import config_from_dict
-from hil.config_bullet import BulletGripperConfig
-from hil.config_gripper import DisturbanceConfig, GripperSimConfig
-from hil.errors import BackendError
+from hil.config.bullet import BulletGripperConfig
+from hil.config.gripper import DisturbanceConfig, GripperSimConfig
+from hil.core.backend import Command, create_backend
+from hil.core.clock import VirtualClock
 from sim_backends.bullet.gripper import BulletGripper
 from sim_backends.gripper import GripperSim
 
@@ -142,8 +142,8 @@ def test_create_bullet_dispatches_on_model() -> None:
 
 
 def test_lockstep_session_from_a_config_dict() -> None:
-    from hil.rig import build_rig
-    from hil.session import RunOptions, Session
+    from hil.core.rig import build_rig
+    from hil.core.session import RunOptions, Session
 
     config = config_from_dict(DICT)
     config.validate()

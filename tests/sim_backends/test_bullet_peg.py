@@ -8,8 +8,8 @@ import pytest
 
 pytest.importorskip("pybullet")
 
-from hil.tasks.peg import TARGET_MM, command_from_action, evaluation, succeeded
 from sim_backends.bullet.peg import CLEARANCE_MM, PegWorld, PegWorldConfig
+from sim_backends.tasks.peg import TARGET_MM, command_from_action, evaluation, succeeded
 
 PENETRATION_BOUND_MM = 0.1 * CLEARANCE_MM  # at most 10 % of the clearance, at the paper's scale
 

@@ -13,7 +13,6 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from hil.tasks.snake import HeadLiftConfig, HeadLiftTask
 from sim_backends.bullet.snake import (
     JOINT_GAP_M,
     JOINT_LIMIT_RAD,
@@ -28,6 +27,7 @@ from sim_backends.bullet.snake import (
     module_profile,
     module_vertices,
 )
+from sim_backends.tasks.snake import HeadLiftConfig, HeadLiftTask
 
 FLAT_HEAD_M = 0.070  # half the 0.140 m module height of the thesis' Table 2.1
 

@@ -9,8 +9,8 @@ from pathlib import Path
 import can
 import pytest
 
-from hil.clock import VirtualClock
 from hil.config import load_config
+from hil.core.clock import VirtualClock
 from sim_backends import create_analytic
 from sim_backends.emulator.firmware import FAULT, READY, RUNNING, EmulatorFault, Firmware
 from sim_backends.emulator.slcan_device import SlcanPtyDevice

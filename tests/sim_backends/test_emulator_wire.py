@@ -42,7 +42,7 @@ def daemon_config(tmp_path: Path, base: str, replacements: dict[str, str]) -> Pa
     text = re.sub(r"^token_file = .*$", "", text, flags=re.M)  # no /etc/hil here: commands are not tested
     if "[lifecycle]" not in text:
         # Control resumes by itself once the rig talks again (the production default waits
-        # for an operator's clear; see tests/hil/test_control_mode.py).
+        # for an operator's clear; see tests/hil/core/test_control_mode.py).
         text += '\n[lifecycle]\nresume_after_fault = "auto"\n'
     text += "\n[api]\nenabled = false\n"
     cfg = tmp_path / base

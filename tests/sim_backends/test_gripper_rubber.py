@@ -14,17 +14,17 @@ import math
 import numpy as np
 import pytest
 
-from hil.backend import Command
-from hil.clock import VirtualClock
 from hil.config import load_config
-from hil.config_gripper import (
+from hil.config.gripper import (
     DisturbanceConfig,
     GripperInitial,
     GripperNoise,
     GripperPhysics,
     GripperSimConfig,
 )
-from hil.teacher import COARSE_KEYS_V, KeyboardTeacher, TeacherPolicy
+from hil.core.backend import Command
+from hil.core.clock import VirtualClock
+from hil.experiments.teacher import COARSE_KEYS_V, KeyboardTeacher, TeacherPolicy
 from sim_backends.gripper import GripperSim
 
 PERIOD_S = 0.017

@@ -15,17 +15,17 @@ import sys
 import numpy as np
 import pytest
 
-from hil.backend import Command, Fault, Reading, create_backend
-from hil.clock import VirtualClock
-from hil.config_gripper import (
+from hil.common.errors import BackendError, ConfigError
+from hil.config.gripper import (
     DisturbanceConfig,
     GripperInitial,
     GripperNoise,
     GripperPhysics,
     GripperSimConfig,
 )
-from hil.errors import BackendError, ConfigError
-from hil.tomlconf import build
+from hil.config.tomlconf import build
+from hil.core.backend import Command, Fault, Reading, create_backend
+from hil.core.clock import VirtualClock
 from sim_backends.gripper import SENSOR_NAMES, GripperSim
 
 PERIOD_S = 0.017
@@ -830,6 +830,6 @@ def test_config_errors_name_the_key(table: dict, key: str) -> None:
 
 def test_config_module_imports_on_its_own() -> None:
     # hil.config imports this module at its end and this module imports hil.config: either order works.
-    for module in ("hil.config_gripper", "hil.config"):
+    for module in ("hil.config.gripper", "hil.config"):
         done = subprocess.run([sys.executable, "-c", f"import {module}"], capture_output=True, text=True)
         assert done.returncode == 0, done.stderr

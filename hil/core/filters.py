@@ -1,0 +1,486 @@
+"""State estimation from noisy sensor readings.
+
+The beam's ball position (pressure strip, sigma 2 mm, 1 % outliers up to +-30 mm) and beam angle
+(potentiometer, sigma 0.2 deg) are measured; the two velocities are not. Two estimators give the
+4-vector [ball position m, ball velocity m/s, beam angle rad, beam rate rad/s]:
+
+* :class:`BeamKalmanFilter` - a filterpy ``KalmanFilter`` on the beam's linearised model with the
+  held motor voltage as control input, and innovation gating that rejects the outliers. The model,
+  noise and geometry are the filter's own (``[filter]``, nominal values by default), never the
+  simulated rig's physics: a real rig's motor and noise are only known approximately;
+* :class:`DifferencingFilter` - seed 000's own estimator: "Both velocities are calculated by
+  evaluating the differences of the positions at successive increments of time."
+
+The gripper's slip (roller encoder, 0.5 mm/s counts) and force (strain gauge, 2 mN, 5 mN noise)
+go to its controller as [slip mm/s, force mN], either as read (:class:`RawFilter`, seed 001's own
+controller) or through :class:`GripperKalmanFilter`, a filterpy ``KalmanFilter`` on force, force
+rate and slip with innovation gating.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from filterpy.kalman import KalmanFilter
+
+    from hil.config import GripperKalmanConfig, KalmanConfig
+    from hil.core.backend import Reading
+
+STATE_NAMES = ("ball_position_m", "ball_velocity_m_s", "beam_angle_rad", "beam_rate_rad_s")
+
+
+@dataclass(slots=True)
+class State:
+    """The filtered state of one tick.
+
+    Attributes:
+        t: time of the reading it was estimated from, s.
+        x: estimates in ``STATE_NAMES`` order (SI units).
+        variance: estimate variances (diagonal of the covariance), NaN where unknown.
+        reading: the raw reading, for the task (contact switches) and safety (plausibility).
+        rejected: measurement components rejected this tick (gated outliers or missing values).
+    """
+
+    t: float
+    x: np.ndarray
+    variance: np.ndarray
+    reading: Reading
+    rejected: int = 0
+
+
+class Filter(abc.ABC):
+    """Turns a reading (and the command held since the last one) into a :class:`State`."""
+
+    @abc.abstractmethod
+    def update(self, reading: Reading, command_V: float) -> State:
+        """Estimate the state at ``reading.t``; ``command_V`` is the voltage held since the last tick."""
+
+    @abc.abstractmethod
+    def reset(self) -> None:
+        """Forget everything; the next reading initialises the estimate."""
+
+    @abc.abstractmethod
+    def state_dict(self) -> dict[str, Any]:
+        """Filter state for a checkpoint (plain arrays and floats)."""
+
+    @abc.abstractmethod
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore ``state_dict``."""
+
+    #: outliers rejected since start (gated measurement components)
+    rejected_total: int = 0
+
+
+def _expm(a: np.ndarray) -> np.ndarray:
+    """Matrix exponential by scaling and squaring of a Taylor series (small, well-scaled matrices)."""
+    norm = float(np.max(np.sum(np.abs(a), axis=1)))
+    squarings = max(0, math.ceil(math.log2(norm)) + 1) if norm > 0.5 else 0
+    a = a / (2.0**squarings)
+    result = np.eye(a.shape[0])
+    term = np.eye(a.shape[0])
+    for k in range(1, 20):
+        term = term @ a / k
+        result = result + term
+    for _ in range(squarings):
+        result = result @ result
+    return result
+
+
+def _inverse_2x2(s: np.ndarray) -> np.ndarray:
+    """Inverse of a 2x2 matrix, or of a 1x1 one (when a single component is updated).
+
+    Raises:
+        numpy.linalg.LinAlgError: if the matrix is singular.
+    """
+    if s.shape == (1, 1):
+        return np.array([[1.0 / s.item()]])
+    (a, b), (c, d) = s.tolist()
+    det = a * d - b * c
+    if det == 0.0:
+        raise np.linalg.LinAlgError("singular innovation covariance")
+    return np.array([[d / det, -b / det], [-c / det, a / det]])
+
+
+def beam_model(
+    motor_gain_rad_s_per_V: float, tau_s: float, g_m_s2: float, dt_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Exact discretisation (zero-order hold) of the beam linearised about the level beam.
+
+    Continuous model (sin th ~ th, the small x th'^2 term dropped):
+    x' = v, v' = -(5/7) g th, th' = w, w' = (K u - w) / tau.
+
+    Args:
+        motor_gain_rad_s_per_V: K, the steady-state beam rate per volt, rad/s per V.
+        tau_s: the motor time constant tau, s (> 0).
+        g_m_s2: gravity, m/s^2.
+        dt_s: the period the held voltage lasts, s.
+
+    Returns:
+        (F, B): 4x4 state transition and 4x1 input matrix for voltage u in V over ``dt_s`` seconds.
+    """
+    a = np.zeros((5, 5))
+    a[0, 1] = 1.0
+    a[1, 2] = -(5.0 / 7.0) * g_m_s2
+    a[2, 3] = 1.0
+    a[3, 3] = -1.0 / tau_s
+    a[3, 4] = motor_gain_rad_s_per_V / tau_s
+    phi = _expm(a * dt_s)
+    return phi[:4, :4].copy(), phi[:4, 4:5].copy()
+
+
+# What the innovation gate says of one measured component (:meth:`_GatedKalman._gate`).
+GATE_USE, GATE_REJECT, GATE_RESYNC = 0, 1, 2
+
+
+class _GatedKalman(Filter):
+    """What the gated Kalman filters share: the innovation gate, reset, the checkpoint.
+
+    Subclasses set ``kind`` and ``dim``, keep ``kf`` (a filterpy ``KalmanFilter``) and
+    ``config`` (with ``gate_max_rejects``), set ``_gate2`` (the gate in standard deviations,
+    squared) and measure two components.
+    """
+
+    kind = ""
+    dim = 0
+    kf: KalmanFilter
+    config: Any
+    _gate2: float
+    _initialised: bool
+    _consecutive: list[int]
+
+    def reset(self) -> None:
+        self._initialised = False
+        self._consecutive = [0, 0]
+        self.rejected_total = 0
+
+    def _gate(self, i: int, z: float, innovation: float, s: float) -> int:
+        """Gate measured component ``i`` on its normalised innovation (``s`` its variance).
+
+        GATE_USE within ``gate_sigma``; GATE_REJECT beyond it (and for a missing value); after
+        ``gate_max_rejects`` consecutive rejections GATE_RESYNC: a real step (or a filter that lost
+        track), which the filter takes instead of coasting forever.
+        """
+        if not math.isfinite(z):
+            return GATE_REJECT
+        if innovation * innovation <= self._gate2 * s:
+            self._consecutive[i] = 0
+            return GATE_USE
+        self._consecutive[i] += 1
+        if self._consecutive[i] > self.config.gate_max_rejects:
+            self._consecutive[i] = 0
+            return GATE_RESYNC
+        return GATE_REJECT
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "initialised": self._initialised,
+            "x": self.kf.x.copy(),
+            "P": self.kf.P.copy(),
+            "rejected_total": self.rejected_total,
+            "consecutive_rejects": np.array(self._consecutive, dtype=np.int64),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore ``state_dict``.
+
+        Raises:
+            ValueError: for another filter's state, wrong shapes or non-finite values (a
+                checkpoint file is input like any other).
+        """
+        if state.get("kind") != self.kind:
+            raise ValueError(f"filter state is for {state.get('kind')!r}, not {self.kind!r}")
+        n = self.dim
+        x = np.array(state["x"], dtype=float).reshape(n, 1)
+        p = np.array(state["P"], dtype=float).reshape(n, n)
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(p))):
+            raise ValueError(f"{self.kind} filter state holds non-finite values")
+        self.kf.x, self.kf.P = x, p
+        self._initialised = bool(state["initialised"])
+        self.rejected_total = int(state.get("rejected_total", 0))
+        self._consecutive = [int(v) for v in np.asarray(state.get("consecutive_rejects", (0, 0))).tolist()]
+
+
+class BeamKalmanFilter(_GatedKalman):
+    """Linear Kalman filter (filterpy) for the beam, gating outliers on the innovation.
+
+    A measurement component whose innovation exceeds ``gate_sigma`` standard deviations of its
+    innovation covariance is rejected for this tick (the ball "jumped" on the strip). After
+    ``gate_max_rejects`` consecutive rejections of the same component it is accepted anyway, so a
+    real step (or a filter that has lost track) re-synchronises instead of coasting forever.
+    Known constraints are projected after each update: the beam cannot move into a bumper it rests
+    on, and the ball cannot move into an end it touches.
+
+    Args:
+        config: the assumed model (motor gain, time constant, g, bumpers, end stops), the assumed
+            noise and the gating parameters.
+        period_s: the loop period, s.
+    """
+
+    kind = "kalman"
+    dim = 4
+
+    def __init__(self, config: KalmanConfig, period_s: float) -> None:
+        self.config = config
+        self.period_s = period_s
+        from hil.core.kalman_lean import LeanKalmanFilter, Q_discrete_white_noise  # filterpy: scipy, ~1 s
+
+        kf = LeanKalmanFilter(dim_x=4, dim_z=2, dim_u=1)
+        kf.F, kf.B = beam_model(
+            config.model_motor_gain_rad_s_per_V, config.model_tau_s, config.model_g_m_s2, period_s
+        )
+        kf.H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+        kf.R = np.diag([config.position_sigma_m**2, config.angle_sigma_rad**2])
+        q = np.zeros((4, 4))
+        q[0:2, 0:2] = Q_discrete_white_noise(2, dt=period_s, var=config.ball_accel_sigma_m_s2**2)
+        q[2:4, 2:4] = Q_discrete_white_noise(2, dt=period_s, var=config.beam_accel_sigma_rad_s2**2)
+        kf.Q = q
+        # filterpy lets the inverse be swapped; S is 2x2 here, where the closed form is exact and
+        # several times cheaper than the general LAPACK call (the filter runs every tick).
+        kf.inv = _inverse_2x2
+        self.kf = kf
+        self._u = np.zeros((1, 1))
+        self._z = np.zeros((2, 1))
+        self._gate2 = config.gate_sigma**2
+        self._r0 = config.position_sigma_m**2
+        self._r1 = config.angle_sigma_rad**2
+        self._bumper = math.radians(config.model_bumper_deg)
+        self._end = config.model_end_m
+        self.reset()
+
+    def _initialise(self, reading: Reading) -> None:
+        pos, ang = float(reading.values[0]), float(reading.values[1])
+        kf = self.kf
+        kf.x = np.array(
+            [[pos if math.isfinite(pos) else 0.0], [0.0], [ang if math.isfinite(ang) else 0.0], [0.0]]
+        )
+        c = self.config
+        kf.P = np.diag([c.position_sigma_m**2 * 4, 0.25, c.angle_sigma_rad**2 * 4, 1.0])
+        self._initialised = True
+
+    def update(self, reading: Reading, command_V: float) -> State:
+        kf = self.kf
+        values = reading.values.tolist()  # Python floats: scalar numpy indexing costs ~0.1 us each
+        if not self._initialised:
+            self._initialise(reading)
+        else:
+            self._u[0, 0] = command_V
+            kf.predict(u=self._u)
+        z0, z1 = values[0], values[1]
+        x0, _, x2, _ = kf.x[:, 0].tolist()
+        p0, _, p2, _ = kf.P.diagonal().tolist()
+        ok0 = self._gate(0, z0, z0 - x0, p0 + self._r0) != GATE_REJECT  # a resync is taken as is
+        ok1 = self._gate(1, z1, z1 - x2, p2 + self._r1) != GATE_REJECT
+        if ok0 and ok1:
+            z = self._z
+            z[0, 0] = z0
+            z[1, 0] = z1
+            # Passing H skips filterpy's reshape of z (z is already a column): a third of update's cost.
+            kf.update(z, H=kf.H)
+        elif ok0:
+            kf.update_sequential(0, z0)
+        elif ok1:
+            kf.update_sequential(1, z1)
+        estimate = kf.x[:, 0].tolist()
+        if self._project(estimate, values):
+            kf.x[:, 0] = estimate
+        rejected = (not ok0) + (not ok1)
+        self.rejected_total += rejected
+        return State(reading.t, np.array(estimate), kf.P.diagonal().copy(), reading, rejected)
+
+    def _project(self, x: list[float], values: list[float]) -> bool:
+        """Enforce what the rig's geometry makes certain (bumpers and end stops) on estimate ``x``.
+
+        Returns True if ``x`` was changed.
+        """
+        changed = False
+        if x[2] >= self._bumper:
+            x[2], x[3], changed = self._bumper, min(x[3], 0.0), True
+        elif x[2] <= -self._bumper:
+            x[2], x[3], changed = -self._bumper, max(x[3], 0.0), True
+        if len(values) > 3:
+            if values[3] > 0.5:  # right end contact: the ball is at +end and cannot go further
+                x[0], x[1], changed = self._end, min(x[1], 0.0), True
+            elif values[2] > 0.5:
+                x[0], x[1], changed = -self._end, max(x[1], 0.0), True
+        return changed
+
+
+class DifferencingFilter(Filter):
+    """Seed 000's estimator: positions as read, velocities by finite differences over one period."""
+
+    def __init__(self, period_s: float) -> None:
+        self.period_s = period_s
+        self.reset()
+
+    def reset(self) -> None:
+        self._prev: tuple[float, float] | None = None
+        self.rejected_total = 0
+
+    def update(self, reading: Reading, command_V: float) -> State:
+        pos, ang = float(reading.values[0]), float(reading.values[1])
+        rejected = 0
+        prev = (pos, ang) if self._prev is None else self._prev
+        # A missing value keeps the previous one (a differencing controller has nothing better).
+        if not math.isfinite(pos):
+            pos, rejected = prev[0], rejected + 1
+        if not math.isfinite(ang):
+            ang, rejected = prev[1], rejected + 1
+        dt = self.period_s
+        x = np.array((pos, (pos - prev[0]) / dt, ang, (ang - prev[1]) / dt))
+        self._prev = (pos, ang)
+        self.rejected_total += rejected
+        return State(reading.t, x, np.full(4, math.nan), reading, rejected)
+
+    def state_dict(self) -> dict[str, Any]:
+        prev = self._prev if self._prev is not None else (math.nan, math.nan)
+        return {"kind": "differencing", "prev": np.array(prev), "rejected_total": self.rejected_total}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("kind") != "differencing":
+            raise ValueError(f"filter state is for {state.get('kind')!r}, not 'differencing'")
+        prev = np.asarray(state["prev"], dtype=float)
+        self._prev = None if not np.all(np.isfinite(prev)) else (float(prev[0]), float(prev[1]))
+        self.rejected_total = int(state.get("rejected_total", 0))
+
+
+class GripperKalmanFilter(_GatedKalman):
+    """Kalman filter (filterpy) for the gripper's force and slip readings, with innovation gating.
+
+    State [force mN, force rate mN/s, slip mm/s]; the force follows a constant-rate model driven by
+    white noise in its second derivative (the drive and the can change the force at up to about
+    20 N/s, and a drop ends it within milliseconds), the slip a random walk (a slip starts and
+    stops within a tick). Each reading's noise is its sensor's: Gaussian noise plus the
+    quantisation's q^2/12. The estimate handed to the controller is [slip, force] as the raw
+    readings are, with the physical bounds (force in 0..force_max, slip >= 0) projected.
+
+    Gating rejects a component whose innovation exceeds ``gate_sigma`` standard deviations for at
+    most ``gate_max_rejects`` consecutive ticks; then the reading is accepted and the filter is
+    re-centred on it (a real step: a drop, the can put back, or a sensor that has started to read
+    high). A filter cannot tell a constant offset from a real force and does not try: after a step
+    it follows the reading, offset included.
+
+    Args:
+        config: the assumed sensor noise, process noise and gating.
+        period_s: the loop period, s.
+    """
+
+    kind = "gripper-kalman"
+    dim = 3
+
+    def __init__(self, config: GripperKalmanConfig, period_s: float) -> None:
+        self.config = config
+        self.period_s = period_s
+        from hil.core.kalman_lean import LeanKalmanFilter, Q_discrete_white_noise
+
+        kf = LeanKalmanFilter(dim_x=3, dim_z=2)
+        dt = period_s
+        kf.F = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+        kf.H = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # z = [slip, force]
+        r_slip = config.slip_sigma_mm_s**2 + config.slip_quantum_mm_s**2 / 12.0
+        r_force = config.force_sigma_mN**2 + config.force_quantum_mN**2 / 12.0
+        kf.R = np.diag([r_slip, r_force])
+        q = np.zeros((3, 3))
+        q[0:2, 0:2] = Q_discrete_white_noise(2, dt=dt, var=config.force_accel_sigma_mN_s2**2)
+        q[2, 2] = config.slip_step_sigma_mm_s**2
+        kf.Q = q
+        kf.inv = _inverse_2x2
+        self.kf = kf
+        self._r = (r_slip, r_force)
+        self._z = np.zeros((2, 1))
+        self._gate2 = config.gate_sigma**2
+        self.reset()
+
+    def _centre(self, slip: float | None, force: float | None) -> None:
+        """Put the estimate on the given readings (None keeps that part), velocities unknown."""
+        kf = self.kf
+        c = self.config
+        if force is not None:
+            kf.x[0, 0], kf.x[1, 0] = force, 0.0
+            kf.P[0:2, :] = 0.0
+            kf.P[:, 0:2] = 0.0
+            kf.P[0, 0] = self._r[1]
+            kf.P[1, 1] = (c.force_accel_sigma_mN_s2 * self.period_s) ** 2
+        if slip is not None:
+            kf.x[2, 0] = slip
+            kf.P[2, :] = 0.0
+            kf.P[:, 2] = 0.0
+            kf.P[2, 2] = self._r[0]
+
+    def update(self, reading: Reading, command_V: float) -> State:
+        kf = self.kf
+        values = reading.values.tolist()
+        slip, force = float(values[0]), float(values[1])
+        if not self._initialised:
+            self.kf.x = np.zeros((3, 1))
+            self.kf.P = np.eye(3)
+            self._centre(slip if math.isfinite(slip) else 0.0, force if math.isfinite(force) else 0.0)
+            self._initialised = True
+            rejected = (not math.isfinite(slip)) + (not math.isfinite(force))
+        else:
+            kf.predict()
+            x_force, _, x_slip = kf.x[:, 0].tolist()
+            p_force, _, p_slip = kf.P.diagonal().tolist()
+            gate_slip = self._gate(0, slip, slip - x_slip, p_slip + self._r[0])
+            gate_force = self._gate(1, force, force - x_force, p_force + self._r[1])
+            ok_slip, resync_slip = gate_slip == GATE_USE, gate_slip == GATE_RESYNC
+            ok_force, resync_force = gate_force == GATE_USE, gate_force == GATE_RESYNC
+            if ok_slip and ok_force:
+                z = self._z
+                z[0, 0] = slip
+                z[1, 0] = force
+                kf.update(z, H=kf.H)
+            elif ok_slip:
+                kf.update_sequential(0, slip)
+            elif ok_force:
+                kf.update_sequential(1, force)
+            if resync_slip or resync_force:
+                self._centre(slip if resync_slip else None, force if resync_force else None)
+            rejected = (not ok_slip and not resync_slip) + (not ok_force and not resync_force)
+        x = kf.x
+        if x[0, 0] < 0.0 or x[0, 0] > self.config.force_max_mN:
+            x[0, 0] = min(max(x[0, 0], 0.0), self.config.force_max_mN)
+        if x[2, 0] < 0.0:
+            x[2, 0] = 0.0
+        self.rejected_total += rejected
+        estimate = np.array((x[2, 0], x[0, 0]))
+        variance = np.array((kf.P[2, 2], kf.P[0, 0]))
+        return State(reading.t, estimate, variance, reading, rejected)
+
+
+class RawFilter(Filter):
+    """Sensor values as read (the first ``n`` channels); a missing value is replaced by the last
+    good one and counted as rejected. Seed 001's controller works on the raw slip and force."""
+
+    def __init__(self, n: int = 2) -> None:
+        self.n = n
+        self.reset()
+
+    def reset(self) -> None:
+        self._last = np.zeros(self.n)
+        self.rejected_total = 0
+
+    def update(self, reading: Reading, command_V: float) -> State:
+        x = np.array(reading.values[: self.n], dtype=float)
+        bad = ~np.isfinite(x)
+        rejected = int(bad.sum())
+        if rejected:
+            x[bad] = self._last[bad]
+            self.rejected_total += rejected
+        self._last = x
+        return State(reading.t, x, np.full(self.n, math.nan), reading, rejected)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"kind": "raw", "last": self._last.copy(), "rejected_total": self.rejected_total}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("kind") != "raw":
+            raise ValueError(f"filter state is for {state.get('kind')!r}, not 'raw'")
+        self._last = np.array(state["last"], dtype=float).reshape(self.n)
+        self.rejected_total = int(state.get("rejected_total", 0))

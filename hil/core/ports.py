@@ -1,0 +1,55 @@
+"""What the session needs of the layers above it, as protocols, so that the core never imports them.
+
+:class:`hil.telemetry.publisher.Telemetry` is a :class:`TelemetrySink` and
+:class:`hil.service.sdnotify.SystemdNotifier` a :class:`Notifier`; the CLI builds them and hands them to
+:class:`hil.core.session.Session` (docs/architecture.md, "Layers").
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+from hil.core.control import CommandInbox
+
+
+class TelemetrySink(Protocol):
+    """Where a session publishes its ticks and events, and where remote commands arrive."""
+
+    inbox: CommandInbox
+
+    def publish_tick(
+        self,
+        t: float,
+        tick: int,
+        obs: list[float],
+        filtered: list[float],
+        action: float,
+        command: float,
+        reward: float,
+        failure: bool,
+        safety: tuple[str, ...],
+        lateness_us: float,
+        compute_prev_us: float,
+        mode: str,
+    ) -> None:
+        """Queue one tick (rig time ``t`` in s, voltages in V, times in us); never blocks the loop."""
+
+    def publish(self, kind: str, payload: dict[str, Any]) -> None:
+        """Queue an ``episode`` or ``event`` message."""
+
+
+class Notifier(Protocol):
+    """The service manager's readiness and watchdog protocol (systemd's sd_notify)."""
+
+    watchdog_interval_s: float
+
+    @property
+    def enabled(self) -> bool: ...
+
+    def ready(self, status: str = "") -> bool: ...
+
+    def status(self, text: str) -> bool: ...
+
+    def watchdog(self) -> bool: ...
+
+    def stopping(self, status: str = "") -> bool: ...

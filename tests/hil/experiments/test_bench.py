@@ -1,0 +1,60 @@
+"""hil bench: the plumbing (variants, summaries, tables), on short real runs; no timing is asserted."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from hil.config import load_config
+from hil.experiments.bench import VARIANTS, format_markdown, variant_config
+
+ROOT = Path(__file__).resolve().parents[3]
+
+
+def test_variant_config_renames_relocates_and_adds_sections(tmp_path: Path) -> None:
+    out = variant_config(
+        ROOT / "deploy" / "beam-sim.toml",
+        tmp_path / "v.toml",
+        "bench-x",
+        tmp_path / "ck",
+        {"realtime": {"spin_us": 0.0, "gc_freeze": False}, "api": {"enabled": False}},
+    )
+    config = load_config(out)
+    assert config.rig.id == "bench-x"
+    assert config.checkpoint.path("bench-x") == tmp_path / "ck"
+    assert config.realtime.spin_us == 0.0 and not config.realtime.gc_freeze and not config.api.enabled
+    with pytest.raises(ValueError, match="already has a \\[realtime\\] section"):
+        variant_config(out, tmp_path / "w.toml", "y", tmp_path / "ck2", {"realtime": {"spin_us": 1.0}})
+
+
+def test_bench_runs_every_variant_and_writes_json_and_markdown(tmp_path: Path) -> None:
+    js, md = tmp_path / "b.json", tmp_path / "b.md"
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "bench", "--duration", "1", "--periods", "50", "--skip-lockstep",
+         "--skip-wire", "--zenoh-n", "50", "--sched-fifo", "0", "--json", str(js), "--markdown", str(md)],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(js.read_text())
+    row = result["loops"]["50ms"]
+    for v in VARIANTS:
+        assert row[v]["ticks"] >= 15 and row[v]["learner"] == "srv-boxes"
+        assert set(row[v]["stages_us"]) == {"read", "filter", "learn", "safety", "write", "publish"}
+    assert row["naive"]["realtime"]["spin_us"] == 0.0 and row["naive"]["realtime"]["gc"] is None
+    assert row["hil"]["realtime"]["gc"]["frozen_objects"] > 0
+    assert result["zenoh"]["put"]["received"] == 50
+    text = md.read_text()
+    assert text == format_markdown(result)
+    assert text.count("| 50ms (beam-sim, srv-boxes) |") == 3 and "put to a subscriber" in text
+
+
+def test_unknown_period_is_refused() -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "bench", "--periods", "20"],
+        cwd=ROOT, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 2 and "no rig for [20] ms" in proc.stderr
