@@ -66,3 +66,7 @@ class LearnerStateError(HilError):
 
 class RecordingError(HilError):
     """The file to plot is missing, not MCAP, or holds no ``hil/...`` channels."""
+
+
+class PluginError(HilError):
+    """An installed plugin's factory failed or returned something that breaks its contract."""

@@ -29,7 +29,8 @@ from hil.config.bullet import BulletBeamConfig, BulletGripperConfig
 from hil.config.drivers import CanBackendConfig, SerialBackendConfig
 from hil.config.fault import FaultConfig as FaultConfig
 from hil.config.gripper import GripperSimConfig
-from hil.config.tomlconf import build, field_range, load_toml
+from hil.config.plugins import PluginKinds, plugin_for
+from hil.config.tomlconf import build, extensible, field_range, load_toml
 
 # -- filter ----------------------------------------------------------------------------------------
 
@@ -526,10 +527,15 @@ class HilConfig:
     """A whole rig config file."""
 
     rig: RigConfig
-    backend: BackendConfig = field(default_factory=SimBackendConfig)
-    filter: FilterConfig = field(default_factory=KalmanConfig)
-    task: TaskConfig = field(default_factory=BeamTaskConfig)
-    learner: LearnerConfig = field(default_factory=SRVBoxesConfig)
+    # The four sections whose kind picks an implementation also take the kinds of installed plugins.
+    backend: BackendConfig = field(
+        default_factory=SimBackendConfig, metadata=extensible(PluginKinds("backend"))
+    )
+    filter: FilterConfig = field(default_factory=KalmanConfig, metadata=extensible(PluginKinds("filter")))
+    task: TaskConfig = field(default_factory=BeamTaskConfig, metadata=extensible(PluginKinds("task")))
+    learner: LearnerConfig = field(
+        default_factory=SRVBoxesConfig, metadata=extensible(PluginKinds("learner"))
+    )
     safety: SafetyConfigs = field(default_factory=SafetyConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
@@ -539,16 +545,23 @@ class HilConfig:
 
     def validate(self) -> None:
         rig = self.rig.kind
+        for section in ("backend", "learner", "task", "filter"):
+            found = plugin_for(getattr(self, section))
+            if found is not None and rig not in found[1].rigs:
+                kind, plugin = found
+                served = ", ".join(plugin.rigs)
+                raise ValueError((f"{section}.kind", f"plugin {kind!r} serves the {served} rig, not {rig!r}"))
         model = getattr(self.backend, "model", rig)
         if model != rig:
             raise ValueError(("backend.model", f"is {model!r} but rig.kind is {rig!r}"))
-        task_rig = "beam" if isinstance(self.task, BeamTaskConfig) else "gripper"
-        if task_rig != rig:
-            raise ValueError(
-                ("task.kind", f"is {self.task.kind!r}, a task of the {task_rig} rig, not {rig!r}")
-            )
+        if plugin_for(self.task) is None:
+            task_rig = "beam" if isinstance(self.task, BeamTaskConfig) else "gripper"
+            if task_rig != rig:
+                raise ValueError(
+                    ("task.kind", f"is {self.task.kind!r}, a task of the {task_rig} rig, not {rig!r}")
+                )
         filter_rig = "gripper" if isinstance(self.filter, (RawFilterConfig, GripperKalmanConfig)) else "beam"
-        if filter_rig != rig:
+        if plugin_for(self.filter) is None and filter_rig != rig:
             raise ValueError(
                 ("filter.kind", f"is {self.filter.kind!r}, a filter of the {filter_rig} rig, not {rig!r}")
             )

@@ -43,11 +43,11 @@ import types
 import typing
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any, Literal, TypeVar, Union, get_args, get_origin
+from typing import Any, Literal, Protocol, TypeVar, Union, get_args, get_origin
 
 from hil.common.errors import ConfigError
 
-__all__ = ["build", "choices", "field_range", "load_toml"]
+__all__ = ["KindExtension", "build", "check_schema", "choices", "extensible", "field_range", "load_toml"]
 
 T = TypeVar("T")
 
@@ -55,6 +55,7 @@ T = TypeVar("T")
 _RANGE = "hil.config.tomlconf.range"
 _CHOICES = "hil.config.tomlconf.choices"
 _NONFINITE = "hil.config.tomlconf.allow_nonfinite"
+_EXTENSION = "hil.config.tomlconf.extension"
 
 # Offending values are shown with repr, cut to this length so one bad array cannot flood the message.
 _SHOW_MAX = 40
@@ -145,6 +146,37 @@ def choices(*values: str) -> dict[str, Any]:
     return {_CHOICES: tuple(dict.fromkeys(values))}
 
 
+class KindExtension(Protocol):
+    """Kinds that a kind union accepts beyond its members (plugins, see :mod:`hil.config.plugins`)."""
+
+    def names(self) -> list[str]:
+        """The extra kinds, for the "known: ..." of an unknown kind (cheap: nothing is loaded)."""
+        ...
+
+    def config_for(self, kind: str) -> type | None:
+        """The dataclass of ``kind``, or None if it has none; raises ValueError (one line) on failure."""
+        ...
+
+
+def extensible(extension: KindExtension) -> dict[str, Any]:
+    """Field metadata: this kind-union field also accepts the kinds that ``extension`` provides.
+
+    A table whose ``kind`` is none of the union's is built as ``extension.config_for(kind)``'s
+    dataclass, with the same checks and one-line errors; the known kinds that an unknown one is
+    told of include ``extension.names()``.
+    """
+    return {_EXTENSION: extension}
+
+
+def check_schema(cls: type) -> None:
+    """Check that every dataclass reachable from ``cls`` can be built from TOML.
+
+    Raises:
+        TypeError: for a dataclass that is not frozen or uses an unsupported annotation or metadata.
+    """
+    _check_schema(cls)
+
+
 def build(cls: type[T], table: Mapping[str, Any], *, file: str | Path, key: str = "") -> T:
     """Build a *cls* instance from the parsed TOML *table*.
 
@@ -224,8 +256,10 @@ class _Ctx:
     children: list[type]  # dataclasses referenced, checked eagerly by _check_schema
     default_kind: str | None = None  # for a kind union: the kind of the field's default, if any
     default_model: str | None = None  # ... and its model
+    extension: KindExtension | None = None  # for a kind union: kinds beyond its members (plugins)
     used_range: bool = False
     used_choices: bool = False
+    used_extension: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -319,12 +353,15 @@ def _plan(cls: type) -> _Plan:
             children=children,
             default_kind=_default_attr(f, "kind"),
             default_model=_default_attr(f, "model"),
+            extension=meta.get(_EXTENSION),
         )
         conv = _compile(hints[f.name], ctx)
         if ctx.rng is not None and not ctx.used_range:
             raise TypeError(f"{ctx.owner}: field_range() metadata on a field that holds no numbers")
         if ctx.choices is not None and not ctx.used_choices:
             raise TypeError(f"{ctx.owner}: choices() metadata on a field that holds no strings")
+        if ctx.extension is not None and not ctx.used_extension:
+            raise TypeError(f"{ctx.owner}: extensible() metadata on a field that is no kind union")
         required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
         fields[f.name] = _FieldPlan(f.name, conv, required)
     return _Plan(fields, tuple(children))
@@ -438,9 +475,17 @@ def _compile_kind_union(members: list[Any], ctx: _Ctx) -> _Conv:
                 if model in by_kind.setdefault(kind, {}):
                     raise TypeError(f"{ctx.owner}: kind {kind!r} is claimed by more than one union member")
                 by_kind[kind][model] = cls
-    allowed = ", ".join(repr(k) for k in by_kind)
+    builtin = ", ".join(repr(k) for k in by_kind)
     default_kind = ctx.default_kind
     default_model = ctx.default_model
+    extension = ctx.extension
+    ctx.used_extension = True
+
+    def allowed() -> str:
+        if extension is None:
+            return builtin
+        extra = [repr(k) for k in extension.names() if k not in by_kind]
+        return builtin + (f"; installed: {', '.join(extra)}" if extra else "")
 
     def fn(value: Any, path: str) -> Any:
         if not isinstance(value, Mapping):
@@ -449,10 +494,18 @@ def _compile_kind_union(members: list[Any], ctx: _Ctx) -> _Conv:
         # A table that leaves out kind means the kind of the field's default (when it has one).
         kind = value.get("kind", default_kind)
         if kind is None:
-            raise _Invalid(kind_path, f"missing required key (one of {allowed})")
+            raise _Invalid(kind_path, f"missing required key (one of {allowed()})")
         by_model = by_kind.get(kind) if isinstance(kind, str) else None
         if by_model is None:
-            raise _Invalid(kind_path, f"unknown kind {_show(kind)} (known: {allowed})")
+            # A built-in kind is never looked up among plugins: a plugin cannot replace one.
+            if extension is not None and isinstance(kind, str):
+                try:
+                    plugin_cls = extension.config_for(kind)
+                except ValueError as exc:
+                    raise _Invalid(kind_path, _one_line(str(exc))) from None
+                if plugin_cls is not None:
+                    return _build_table(plugin_cls, value, path)
+            raise _Invalid(kind_path, f"unknown kind {_show(kind)} (known: {allowed()})")
         if len(by_model) == 1:
             return _build_table(next(iter(by_model.values())), value, path)
         model = value.get("model", default_model if kind == default_kind else None)

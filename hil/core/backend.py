@@ -18,6 +18,7 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 
 from hil.common.errors import BackendError, UnknownBackendError
+from hil.config.plugins import create_from_plugin, plugin_for
 
 
 @dataclass(frozen=True)
@@ -238,8 +239,18 @@ def resolve_backend(name: str) -> BackendFactory:
 
 
 def create_backend(name: str, config: Any, **kwargs: Any) -> Backend:
-    """Build the backend registered as ``name`` from its config section."""
-    return resolve_backend(name)(config, **kwargs)
+    """Build the backend registered as ``name`` from its config section, or, when ``config`` is the
+    section of an installed plugin (:mod:`hil.config.plugins`), with that plugin's factory.
+
+    Raises:
+        UnknownBackendError: if nothing is registered under ``name`` and no plugin defined ``config``.
+        BackendError: if the backend cannot be created.
+        PluginError: if a plugin's factory fails or returns no :class:`Backend`.
+    """
+    if plugin_for(config) is None:
+        return resolve_backend(name)(config, **kwargs)
+    backend: Backend = create_from_plugin(config, Backend, **kwargs)
+    return backend
 
 
 __all__ = [

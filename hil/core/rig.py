@@ -1,7 +1,8 @@
 """Rig assembly: a config in, the parts of one tick out (backend, filter, task, learner, safety).
 
 This is the one place that knows which implementation each config ``kind`` selects. Learners are
-registered here by name; backends through :mod:`hil.core.backend`'s registry.
+registered here by name; backends through :mod:`hil.core.backend`'s registry; kinds that installed
+plugins bring (:mod:`hil.config.plugins`) are built by the plugin's own factory.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from hil.common.errors import PluginError
 from hil.config import (
     ASEACEConfig,
     GARICConfig,
@@ -25,6 +27,7 @@ from hil.config import (
     RawFilterConfig,
     SRVBoxesConfig,
 )
+from hil.config.plugins import create_from_plugin, plugin_for
 from hil.core.backend import Backend, Fault, SimulatedBackend, create_backend
 from hil.core.clock import Clock
 from hil.core.filters import (
@@ -178,8 +181,18 @@ LEARNERS: dict[str, Callable[[Any, np.random.Generator], Learner]] = {
 
 
 def build_learner(cfg: LearnerConfig, rng: np.random.Generator) -> Learner:
-    """The learner selected by ``cfg.kind``."""
-    return LEARNERS[cfg.kind](cfg, rng)
+    """The learner selected by ``cfg.kind`` (a built-in or an installed plugin's).
+
+    Raises:
+        PluginError: if a plugin's factory fails or returns no :class:`~learners.base.Learner` of its kind.
+    """
+    if plugin_for(cfg) is None:
+        return LEARNERS[cfg.kind](cfg, rng)
+    learner = create_from_plugin(cfg, Learner, rng)
+    if learner.kind != cfg.kind:
+        # The kind is what a checkpoint is matched by: a mismatch would load another learner's state.
+        raise PluginError(f"learner plugin {cfg.kind!r} made a learner whose kind is {learner.kind!r}")
+    return learner
 
 
 def seed_sequence(seed: int) -> tuple[int, int]:
@@ -205,6 +218,17 @@ class Task(Protocol):
     def command_from_action(self, action: np.ndarray) -> float: ...
 
     def observation(self, state: State) -> np.ndarray: ...
+
+
+# What a task plugin's object must have (Task is a Protocol: isinstance cannot check it).
+_TASK_METHODS = (
+    "evaluate",
+    "begin_recovery",
+    "abort_recovery",
+    "recovery_command",
+    "command_from_action",
+    "observation",
+)
 
 
 @dataclass
@@ -244,13 +268,15 @@ def build_rig(
         config.backend.kind, config.backend, clock=clock, seed=backend_seed, **(backend_options or {})
     )
     if isinstance(backend, SimulatedBackend):
-        for f in config.backend.faults:
+        for f in getattr(config.backend, "faults", ()):  # a plugin backend may have no faults table
             backend.inject(Fault(f.kind, f.sensor, f.start_s, f.duration_s, f.magnitude))  # type: ignore[arg-type]
     period = config.rig.period_s
     filt: Filter
     task: Task
     safety: SafetySupervisor
-    if isinstance(config.filter, RawFilterConfig):
+    if plugin_for(config.filter) is not None:
+        filt = create_from_plugin(config.filter, Filter, period)
+    elif isinstance(config.filter, RawFilterConfig):
         filt = RawFilter(2)
     elif isinstance(config.filter, GripperKalmanConfig):
         filt = GripperKalmanFilter(config.filter, period)
@@ -259,7 +285,12 @@ def build_rig(
         filt = BeamKalmanFilter(config.filter, period)
     else:
         filt = DifferencingFilter(period)
-    if isinstance(config.task, GripperTaskConfig):
+    if plugin_for(config.task) is not None:
+        task = create_from_plugin(config.task, None, period)
+        missing = [name for name in _TASK_METHODS if not callable(getattr(task, name, None))]
+        if missing:
+            raise PluginError(f"task plugin {config.task.kind!r} made a task without {', '.join(missing)}")
+    elif isinstance(config.task, GripperTaskConfig):
         task = GripperGraspTask(config.task, period)
     else:
         task = BeamBalanceTask(config.task)
