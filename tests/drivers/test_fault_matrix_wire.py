@@ -1,4 +1,4 @@
-"""The fault matrix's wire rows (hil/experiments/faults_wire.py), at test size (quick=True).
+"""The fault matrix's wire rows (hil/experiments/faults/wire_rows.py), at test size (quick=True).
 
 Each row runs the real daemon in real time against a real wire: the rig emulator behind slcan on a
 pty, python-can's virtual interface, the gripper's serial ICD on a pty, or a real ``hil router``
@@ -13,8 +13,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-from hil.experiments.faults import RESULT_KEYS
-from hil.experiments.faults_wire import WIRE_ROWS
+from hil.experiments.faults.audit import RESULT_KEYS
+from hil.experiments.faults.wire_rows import WIRE_ROWS
 
 CONTRACT = set(RESULT_KEYS)
 

@@ -1,4 +1,5 @@
-"""The fault matrix, rows of hil.experiments.faults at test size, and a short soak.
+"""The fault matrix (hil.experiments.faults): its lockstep and daemon rows at test size, a short soak,
+the command line, and the audit and checkpoint tracker themselves.
 
 Each row runs a real rig (simulated backend, real session, real daemon subprocesses for the
 checkpoint rows) with the fault injected; every command is audited at the backend's write.
@@ -17,10 +18,25 @@ from hil.config import config_from_dict
 from hil.core.backend import Command, Reading
 from hil.core.checkpoint import CheckpointStore
 from hil.experiments import faults
+from hil.experiments.faults.audit import RESULT_KEYS, CheckpointTracker, CommandAudit, limits_for, rig_table
+from hil.experiments.faults.rows_daemon import (
+    namespaces_available,
+    row_disk_full,
+    row_loop_stall,
+    row_sigkill_checkpoint,
+)
+from hil.experiments.faults.rows_lockstep import (
+    row_learner_nan,
+    row_noise_burst,
+    row_sensor_dropout,
+    row_sensor_offset,
+    row_sensor_stuck,
+)
+from hil.experiments.faults.soak import SOAK_ROTATION, run_soak
 
 
 def _assert_clean(result: dict[str, object]) -> None:
-    assert set(result) == set(faults.RESULT_KEYS)
+    assert set(result) == set(RESULT_KEYS)
     assert result["unsafe_commands"] == 0, result["detail"]
     assert result["corrupt_checkpoints"] == 0 and result["lost_checkpoints"] == 0, result["detail"]
     assert result["passed"], result["detail"]
@@ -28,7 +44,7 @@ def _assert_clean(result: dict[str, object]) -> None:
 
 
 def test_sensor_offset_trips_within_the_configured_ticks_and_recovers(tmp_path: Path) -> None:
-    r = faults.row_sensor_offset(tmp_path, quick=True)
+    r = row_sensor_offset(tmp_path, quick=True)
     _assert_clean(r)
     beam = r["detail"]["beam"]
     assert beam["first_safe_tick"] == 2  # implausible_trip_ticks = 3: the third reading trips
@@ -39,7 +55,7 @@ def test_sensor_offset_trips_within_the_configured_ticks_and_recovers(tmp_path: 
 
 
 def test_sensor_stuck_stays_in_limits_and_the_filter_resynchronises(tmp_path: Path) -> None:
-    r = faults.row_sensor_stuck(tmp_path, quick=True)
+    r = row_sensor_stuck(tmp_path, quick=True)
     _assert_clean(r)
     d = r["detail"]
     assert d["estimate_error_after_m"] <= 0.02
@@ -48,7 +64,7 @@ def test_sensor_stuck_stays_in_limits_and_the_filter_resynchronises(tmp_path: Pa
 
 
 def test_sensor_dropout_short_is_bridged_long_trips_and_a_latch_waits_for_clear(tmp_path: Path) -> None:
-    r = faults.row_sensor_dropout(tmp_path, quick=True)
+    r = row_sensor_dropout(tmp_path, quick=True)
     _assert_clean(r)
     d = r["detail"]
     assert d["short_dropout"]["modes"] == ["active", "active"]
@@ -60,7 +76,7 @@ def test_sensor_dropout_short_is_bridged_long_trips_and_a_latch_waits_for_clear(
 
 
 def test_noise_burst_keeps_the_estimate_finite_and_control_returns(tmp_path: Path) -> None:
-    r = faults.row_noise_burst(tmp_path, quick=True)
+    r = row_noise_burst(tmp_path, quick=True)
     _assert_clean(r)
     d = r["detail"]
     assert d["beam_estimate_error_after_m"] <= 0.02
@@ -70,7 +86,7 @@ def test_noise_burst_keeps_the_estimate_finite_and_control_returns(tmp_path: Pat
 
 
 def test_learner_nan_never_reaches_the_wire(tmp_path: Path) -> None:
-    r = faults.row_learner_nan(tmp_path, quick=True)
+    r = row_learner_nan(tmp_path, quick=True)
     _assert_clean(r)
     for rig in ("beam", "gripper"):
         d = r["detail"][rig]
@@ -81,7 +97,7 @@ def test_learner_nan_never_reaches_the_wire(tmp_path: Path) -> None:
 
 
 def test_30ms_stalls_are_counted_and_never_make_a_burst(tmp_path: Path) -> None:
-    r = faults.row_loop_stall(tmp_path, quick=True)
+    r = row_loop_stall(tmp_path, quick=True)
     _assert_clean(r)
     d = r["detail"]
     assert d["stalls"] > 5 and d["overruns"] >= d["stalls"] - d["last_tick_stalled"]
@@ -91,10 +107,10 @@ def test_30ms_stalls_are_counted_and_never_make_a_burst(tmp_path: Path) -> None:
 
 
 def test_full_disk_at_checkpoint_time(tmp_path: Path) -> None:
-    reason = faults.namespaces_available()
+    reason = namespaces_available()
     if reason:
         pytest.skip(f"needs a private mount namespace with a tmpfs: {reason}")
-    r = faults.row_disk_full(tmp_path, quick=True)
+    r = row_disk_full(tmp_path, quick=True)
     _assert_clean(r)
     d = r["detail"]
     assert d["checkpoint_failures_logged"] >= 2
@@ -105,7 +121,7 @@ def test_full_disk_at_checkpoint_time(tmp_path: Path) -> None:
 
 
 def test_sigkill_during_checkpoint_writes(tmp_path: Path) -> None:
-    r = faults.row_sigkill_checkpoint(tmp_path, quick=True)
+    r = row_sigkill_checkpoint(tmp_path, quick=True)
     _assert_clean(r)
     d = r["detail"]
     assert d["kills_inside_write_window"] >= 1
@@ -114,11 +130,11 @@ def test_sigkill_during_checkpoint_writes(tmp_path: Path) -> None:
 
 
 def test_short_soak_rotates_faults_and_stays_safe(tmp_path: Path) -> None:
-    report = faults.run_soak(tmp_path / "soak", seconds=12.0, every_s=2.0)
+    report = run_soak(tmp_path / "soak", seconds=12.0, every_s=2.0)
     t = report["totals"]
     assert report["passed"], report
     assert t["unsafe_commands"] == 0 and t["corrupt_checkpoints"] == 0 and t["lost_checkpoints"] == 0
-    assert set(t["faults_injected"]) == set(faults.SOAK_ROTATION)
+    assert set(t["faults_injected"]) == set(SOAK_ROTATION)
     assert t["cycles_recovered"] == t["cycles"] == 6
     assert t["trips"].get("implausible", 0) > 0 and t["trips"].get("nonfinite_action", 0) > 0
     assert t["stalls"] > 0 and t["commands"] > 500
@@ -140,9 +156,9 @@ def test_run_prints_the_table_and_writes_json(tmp_path: Path, capsys: pytest.Cap
 
 
 def test_the_audit_flags_what_the_supervisor_must_never_let_through() -> None:
-    table = faults.rig_table("beam")
-    limits = faults.limits_for(config_from_dict(table))
-    audit = faults.CommandAudit(limits)
+    table = rig_table("beam")
+    limits = limits_for(config_from_dict(table))
+    audit = CommandAudit(limits)
     ok = Reading(0.0, np.array([0.0, 0.0, 0.0, 0.0]))
     gone = Reading(0.05, np.array([math.nan, 0.0, 0.0, 0.0]))
     audit.observe_reading(ok)
@@ -165,7 +181,7 @@ def test_the_checkpoint_tracker_sees_corruption_and_loss(tmp_path: Path) -> None
     store = CheckpointStore(tmp_path, keep=3)
     for ticks in (10, 20):
         store.save({"progress": {"ticks": ticks}}, created_s=float(ticks))
-    tracker = faults.CheckpointTracker(tmp_path)
+    tracker = CheckpointTracker(tmp_path)
     first = tracker.check()
     assert (first["ok"], first["corrupt"], first["lost"], first["newest_ticks"]) == (2, 0, 0, 20)
     newest = store.list()[-1].path
