@@ -120,7 +120,7 @@ def _clip(text: str, n: int) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of ``hil experiment faults``."""
-    parser.add_argument("--rows", help="comma-separated row names (default: all)")
+    parser.add_argument("--rows", help=f"comma-separated row names (default: all): {', '.join(all_rows())}")
     parser.add_argument("--json", type=Path, help="write the results (or the soak report) here")
     parser.add_argument("--quick", action="store_true", help="test-suite sizes (each row a few seconds)")
     parser.add_argument("--soak", type=float, metavar="SECONDS", help="run the real-time gripper soak")

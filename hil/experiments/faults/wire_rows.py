@@ -12,7 +12,8 @@ Rows (:data:`WIRE_ROWS`, name -> row function; the row contract is in :mod:`hil.
 
 The daemon, the emulator and the two-ended command audit they run on are in
 :mod:`~hil.experiments.faults.wire_harness`; the bus-off controller, the router and the
-subscriber in :mod:`~hil.experiments.faults.wire_links`.
+subscriber in :mod:`~hil.experiments.faults.wire_links` (imported by the rows that use them: it
+imports python-can, which listing the rows for ``hil experiment faults --help`` does not need).
 
 Every row is bounded in time: it waits on conditions with timeouts (a missed condition fails the
 row with a reason in ``detail["timeouts"]``), never on a fixed delay; the outage lengths are part of
@@ -32,7 +33,6 @@ import numpy as np
 
 from hil.core.clock import MonotonicClock
 from hil.experiments.faults.wire_harness import Daemon, EmulatorThread, Limits, RigAudit, Waits, write_config
-from hil.experiments.faults.wire_links import BusOffController, RouterProcess, Subscriber, free_port
 
 
 # -- the row contract ------------------------------------------------------------------------------
@@ -194,6 +194,7 @@ def row_can_bus_off(workdir: Path, *, quick: bool) -> dict[str, Any]:
     reconnect per outage); control resumes after the restart (``recovered``).
     """
     from drivers.can import CanBackend
+    from hil.experiments.faults.wire_links import BusOffController
 
     workdir.mkdir(parents=True, exist_ok=True)
     outages = 1 if quick else 3
@@ -415,6 +416,8 @@ def row_router_gone(workdir: Path, *, quick: bool) -> dict[str, Any]:
     counted not raised, commands stay in the limits, and telemetry reaches the subscriber again
     after each restart (``recovered``).
     """
+    from hil.experiments.faults.wire_links import RouterProcess, Subscriber, free_port
+
     workdir.mkdir(parents=True, exist_ok=True)
     outages = 1 if quick else 2
     outage_s = 1.0 if quick else 5.0

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.cli import main
 from hil.config import config_from_dict
 from hil.core.backend import Command, Reading
 from hil.core.checkpoint import CheckpointStore
@@ -33,6 +34,7 @@ from hil.experiments.faults.rows_lockstep import (
     row_sensor_stuck,
 )
 from hil.experiments.faults.soak import SOAK_ROTATION, run_soak
+from hil.experiments.faults.wire_rows import WIRE_ROWS
 
 
 def _assert_clean(result: dict[str, object]) -> None:
@@ -150,6 +152,16 @@ def test_run_prints_the_table_and_writes_json(tmp_path: Path, capsys: pytest.Cap
     data = json.loads(out.read_text())
     assert [r["row"] for r in data["rows"]] == ["sensor_stuck", "learner_nan"]
     assert faults.main(["--rows", "no_such_row", "--workdir", str(tmp_path / "w")]) == 2
+
+
+def test_help_names_every_row(capsys: pytest.CaptureFixture[str]) -> None:
+    rows = faults.all_rows()
+    assert set(WIRE_ROWS) <= set(rows) and set(faults.ROWS) <= set(rows)
+    with pytest.raises(SystemExit) as done:
+        main(["experiment", "faults", "--help"])
+    assert done.value.code == 0
+    out = capsys.readouterr().out
+    assert [name for name in rows if name not in out] == [], out
 
 
 # -- the audit and the checkpoint check themselves: they must see what they are there to see -------
