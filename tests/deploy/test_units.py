@@ -173,7 +173,7 @@ def test_security_exposure_is_at_most_what_was_measured(tmp_path: Path, unit: st
     )
 
 
-# --- what the issue asks of the units ------------------------------------------------------------------
+# --- what the units must do ----------------------------------------------------------------------------
 def test_daemon_unit_settings() -> None:
     unit = UNITS / "hil@.service"
     expect = {

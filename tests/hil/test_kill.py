@@ -4,7 +4,7 @@ Every start resumes from a valid checkpoint (it says so on stderr; the first sta
 none reports a corrupt one, every checkpoint file left on disk verifies, and learning progress never
 goes backwards. Each run is killed a random 0-1.5 s after it resumed, wherever it happens to be
 (mid-tick, mid-checkpoint-write: a checkpoint is written every other tick here). CI runs
-``HIL_KILL_TEST_N`` kills (default 10); the issue's 50 are ``HIL_KILL_TEST_N=50 pytest -s
+``HIL_KILL_TEST_N`` kills (default 10); the 50-kill acceptance run is ``HIL_KILL_TEST_N=50 pytest -s
 tests/hil/test_kill.py``. The random delay is the experiment's variable, not a wait for something.
 """
 
