@@ -37,7 +37,7 @@ import math
 import re
 import threading
 import time
-from collections.abc import Awaitable, Callable, Iterator, Mapping
+from collections.abc import Awaitable, Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from importlib import metadata
@@ -45,14 +45,6 @@ from typing import Any
 
 from aiohttp import web
 from prometheus_client.exposition import choose_encoder
-from prometheus_client.metrics_core import (
-    CounterMetricFamily,
-    GaugeMetricFamily,
-    HistogramMetricFamily,
-    Metric,
-)
-from prometheus_client.registry import Collector, CollectorRegistry
-from prometheus_client.utils import floatToGoString
 
 from hil.common.jsonsafe import jsonable
 from hil.core.session import CONTROL_MODES, Session
@@ -63,13 +55,14 @@ from hil.service.http_guard import (
     ReadLimiter,
     read_limit_middleware,
 )
+from hil.service.metrics import OPENAPI_DESCRIPTION as _METRICS_DESCRIPTION
+from hil.service.metrics import registry_for
+from hil.service.metrics import snapshot as _snapshot
 
 COMMAND_TIMEOUT_S = 2.0
 """How long a command request waits for the loop to apply it before it is answered 503, s."""
 HEALTHY_PERIODS = 3
 """The loop is healthy while its last tick ended less than this many periods ago."""
-LATENCY_EDGES_US: tuple[float, ...] = (50, 100, 200, 500, 1000, 2000, 5000, 10000, 20000, 50000)
-"""Prometheus histogram bucket edges for loop lateness and compute time, us."""
 SECRET_PARTS = ("token", "key", "password", "secret")
 """A config key containing one of these (or ending in ``certificate``) is shown as :data:`REDACTED`."""
 REDACTED = "***"
@@ -208,10 +201,7 @@ ENDPOINTS: tuple[Endpoint, ...] = (
         "/metrics",
         "metrics",
         "Prometheus metrics",
-        "Text exposition format, or OpenMetrics when the Accept header asks for it. Read from the "
-        "session at each scrape: hil_loop_lateness_us and hil_loop_compute_us histograms, "
-        "hil_loop_overruns_total, hil_ticks_total, hil_failures_total, hil_safety_trips_total{kind}, "
-        "hil_frames_rejected_total, hil_mode{mode} (1 for the current mode), hil_learning.",
+        _METRICS_DESCRIPTION,
         {"200": {"description": "the metrics", "content": {"text/plain": {"schema": {"type": "string"}}}}},
     ),
     Endpoint(
@@ -371,20 +361,6 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 # -- helpers --------------------------------------------------------------------------------------
 
 
-def _snapshot(counter: Mapping[str, int]) -> dict[str, int]:
-    """A copy of a dict the loop thread may be adding a key to right now.
-
-    Copying races with an insertion ("dictionary changed size during iteration"); insertions are
-    rare (a trip kind seen for the first time), so a retry succeeds.
-    """
-    for _ in range(10):
-        try:
-            return {str(k): int(v) for k, v in dict(counter).items()}
-        except RuntimeError:
-            continue
-    return {}
-
-
 def _is_secret(key: str) -> bool:
     k = key.lower()
     return any(part in k for part in SECRET_PARTS) or k.endswith("certificate")
@@ -407,58 +383,6 @@ def redact(value: Any) -> Any:
     if value is None or isinstance(value, (bool, int, float, str)):
         return value
     return str(value)  # paths and the like
-
-
-def frames_rejected(session: Session) -> int:
-    """Frames the backend rejected (the sum of its ``rejected_*`` counters; 0 without stats)."""
-    backend = session.rig.backend
-    stats = backend.stats() if hasattr(backend, "stats") else {}
-    return sum(v for k, v in stats.items() if k.startswith("rejected_") and isinstance(v, int))
-
-
-class SessionCollector(Collector):
-    """Prometheus collector that reads the session at each scrape (nothing is copied per tick)."""
-
-    def __init__(self, session: Session) -> None:
-        self.session = session
-
-    def describe(self) -> Iterator[Metric]:
-        # Names only, so the registry can check for clashes without reading the session.
-        yield HistogramMetricFamily("hil_loop_lateness_us", "")
-        yield HistogramMetricFamily("hil_loop_compute_us", "")
-        for name in ("hil_loop_overruns", "hil_ticks", "hil_failures", "hil_safety_trips"):
-            yield CounterMetricFamily(name, "")
-        yield CounterMetricFamily("hil_frames_rejected", "")
-        yield GaugeMetricFamily("hil_mode", "")
-        yield GaugeMetricFamily("hil_learning", "")
-
-    def collect(self) -> Iterator[Metric]:
-        s = self.session
-        stats = s.loop.stats
-        for name, hist, doc in (
-            ("hil_loop_lateness_us", stats.lateness, "Tick start after its deadline, us"),
-            ("hil_loop_compute_us", stats.compute, "Tick compute time, us"),
-        ):
-            cumulative, count, total_us = hist.cumulative(LATENCY_EDGES_US)
-            buckets: list[tuple[str, float]] = [
-                (floatToGoString(edge), n) for edge, n in zip(LATENCY_EDGES_US, cumulative, strict=True)
-            ]
-            buckets.append(("+Inf", count))
-            yield HistogramMetricFamily(name, doc, buckets=buckets, sum_value=total_us)
-        yield CounterMetricFamily("hil_loop_overruns", "Missed loop slots", value=stats.overruns)
-        yield CounterMetricFamily("hil_ticks", "Learning ticks (across restarts)", value=s.progress.ticks)
-        yield CounterMetricFamily("hil_failures", "Failures (across restarts)", value=s.progress.failures)
-        trips = CounterMetricFamily("hil_safety_trips", "Safety trips by kind", labels=["kind"])
-        for kind, n in sorted(_snapshot(s.rig.safety.trips).items()):
-            trips.add_metric([kind], n)
-        yield trips
-        yield CounterMetricFamily("hil_frames_rejected", "Frames the backend rejected", frames_rejected(s))
-        mode = GaugeMetricFamily("hil_mode", "1 for the current control mode", labels=["mode"])
-        current = s.mode
-        for m in (*CONTROL_MODES, *(() if current in CONTROL_MODES else (current,))):
-            mode.add_metric([m], 1.0 if m == current else 0.0)
-        yield mode
-        yield GaugeMetricFamily("hil_learning", "1 while learning is on", value=1.0 if s.learning else 0.0)
 
 
 def _error(status: int, message: str, headers: Mapping[str, str] | None = None) -> web.Response:
@@ -509,8 +433,7 @@ class _Api:
         self.token = token
         self.command_timeout_s = command_timeout_s
         self.started_s = getattr(session, "started_s", time.monotonic())
-        self.registry = CollectorRegistry()
-        self.registry.register(SessionCollector(session))
+        self.registry = registry_for(session)  # hil.service.metrics
         self.executor: ThreadPoolExecutor | None = None  # made at startup (threads only while serving)
         self.closing = False
         self.document: dict[str, Any] = {}  # the OpenAPI document, made at startup

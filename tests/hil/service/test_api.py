@@ -8,9 +8,11 @@ poll a condition with a bounded timeout.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import http.client
 import json
 import logging
+import platform
 import threading
 import time
 import urllib.parse
@@ -23,6 +25,7 @@ from typing import Any
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from prometheus_client import generate_latest
 from prometheus_client.openmetrics.parser import text_string_to_metric_families as openmetrics_families
 from prometheus_client.parser import text_string_to_metric_families
 
@@ -32,6 +35,7 @@ from hil.core.control import LiveFeed
 from hil.core.rig import build_rig
 from hil.core.session import RunOptions, Session
 from hil.service.api import ApiServer, build_app, openapi_document, redact
+from hil.service.metrics import LATENCY_EDGES_US, registry_for
 
 ROOT = Path(__file__).resolve().parents[3]
 BEAM_SIM = ROOT / "deploy" / "beam-sim.toml"
@@ -258,15 +262,31 @@ def test_metrics_parse_as_prometheus_text(live: tuple[Session, ApiServer]) -> No
     reply = call(server, "GET", "/metrics")
     assert reply.status == 200 and reply.headers.get_content_type() == "text/plain"
     families = {f.name: f for f in text_string_to_metric_families(reply.body.decode())}
-    for name in ("hil_loop_lateness_us", "hil_loop_compute_us"):
+    rig = session.rig.config.rig.id
+    # Every series says which rig it is, so that one Prometheus can scrape a fleet.
+    unlabelled = [s for f in families.values() for s in f.samples if s.labels.get("rig") != rig]
+    assert not unlabelled
+    assert not any(name.endswith(("_us", "_ms")) for name in families), sorted(families)
+    (info,) = families["hil_build_info"].samples
+    assert families["hil_build_info"].type == "gauge" and info.value == 1.0
+    assert set(info.labels) == {"rig", "version", "python", "rig_kind"}
+    assert info.labels["python"] == platform.python_version() and info.labels["rig_kind"] == "beam"
+    assert info.labels["version"]
+    for name in ("hil_loop_lateness_seconds", "hil_loop_compute_seconds"):
         assert families[name].type == "histogram"
         samples = families[name].samples
         buckets = [s for s in samples if s.name == f"{name}_bucket"]
-        assert [s.labels["le"] for s in buckets][-1] == "+Inf" and len(buckets) == 11
+        edges = [s.labels["le"] for s in buckets]
+        assert edges[-1] == "+Inf" and len(buckets) == 11
+        assert [float(e) for e in edges[:-1]] == [e / 1e6 for e in LATENCY_EDGES_US]  # seconds
+        assert edges[0] == "5e-05" and edges[-2] == "0.05"
         counts = [s.value for s in buckets]
         assert counts == sorted(counts), "cumulative bucket counts never decrease"
         count = next(s.value for s in samples if s.name == f"{name}_count")
         assert counts[-1] == count >= 3
+    compute = {s.name: s.value for s in families["hil_loop_compute_seconds"].samples if "le" not in s.labels}
+    mean_s = compute["hil_loop_compute_seconds_sum"] / compute["hil_loop_compute_seconds_count"]
+    assert 0 < mean_s < session.loop.period_s, "the sum is in seconds: a tick computes within its period"
     for name in ("hil_loop_overruns", "hil_ticks", "hil_failures", "hil_frames_rejected"):
         assert families[name].type == "counter", name
     ticks = next(s.value for s in families["hil_ticks"].samples if s.name == "hil_ticks_total")
@@ -279,7 +299,24 @@ def test_metrics_parse_as_prometheus_text(live: tuple[Session, ApiServer]) -> No
     # A scraper asking for OpenMetrics gets it (and it parses too).
     om = call(server, "GET", "/metrics", headers={"Accept": "application/openmetrics-text; version=1.0.0"})
     assert om.status == 200 and om.headers.get_content_type() == "application/openmetrics-text"
-    assert "hil_ticks" in {f.name for f in openmetrics_families(om.body.decode())}
+    om_families = {f.name: f for f in openmetrics_families(om.body.decode())}
+    assert {"hil_ticks", "hil_build_info", "hil_loop_lateness_seconds"} <= set(om_families)
+    assert all(s.labels["rig"] == rig for f in om_families.values() for s in f.samples)
+
+
+def test_metrics_name_the_rig_of_the_config() -> None:
+    """Two daemons of a fleet scrape apart: the rig label is each config's rig id (no server needed)."""
+    cfg = load_config(ROOT / "deploy" / "gripper-sim.toml")
+    cfg = dataclasses.replace(cfg, rig=dataclasses.replace(cfg.rig, id="gripper-7"))
+    clock = MonotonicClock()
+    rig = build_rig(cfg, clock=clock, seed=0)
+    session = Session(rig, clock, RunOptions(seed=0, max_ticks=1, checkpoints=False, resume=False))
+    text = generate_latest(registry_for(session)).decode()
+    families = {f.name: f for f in text_string_to_metric_families(text)}
+    assert {s.labels["rig"] for f in families.values() for s in f.samples} == {"gripper-7"}
+    assert families["hil_build_info"].samples[0].labels["rig_kind"] == "gripper"
+    lateness = {s.name: s.value for s in families["hil_loop_lateness_seconds"].samples}
+    assert lateness["hil_loop_lateness_seconds_count"] == 0.0  # no ticks yet: empty, not absent
 
 
 def test_config_is_redacted(tmp_path: Path) -> None:
@@ -388,8 +425,9 @@ def test_estop_then_clear(live: tuple[Session, ApiServer]) -> None:
     health = call(server, "GET", "/health")
     assert health.status == 503 and health.json()["mode"] == "estop"
     assert "estop" in health.json()["reason"]
-    metrics = call(server, "GET", "/metrics").body.decode()
-    assert 'hil_mode{mode="estop"} 1.0' in metrics
+    metrics = text_string_to_metric_families(call(server, "GET", "/metrics").body.decode())
+    modes = next(f for f in metrics if f.name == "hil_mode").samples
+    assert {s.labels["mode"]: s.value for s in modes}["estop"] == 1.0
     assert call(server, "GET", "/status").json()["estopped"] is True
 
     clear = call(server, "POST", "/clear", {}, token=TOKEN)
