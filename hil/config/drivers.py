@@ -24,6 +24,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
+from hil.common.tick_fields import channel_name_problem
 from hil.config.tomlconf import field_range
 
 
@@ -140,6 +141,10 @@ class CanBackendConfig:
         dup = {n for n in names if names.count(n) > 1}
         if dup:
             raise ValueError(("sensors", f"duplicate sensor names {sorted(dup)}"))
+        for name in names:
+            problem = channel_name_problem(name)  # each reading is a named field of the telemetry tick
+            if problem is not None:
+                raise ValueError(("sensors", f"sensor name {problem}"))
         messages = {a.message for a in self.actuators}
         if len(messages) > 1:
             raise ValueError(

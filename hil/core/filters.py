@@ -27,12 +27,23 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
     from filterpy.kalman import KalmanFilter
 
     from hil.config import GripperKalmanConfig, KalmanConfig
-    from hil.core.backend import Reading
+    from hil.core.backend import ChannelSpec, Reading
 
 STATE_NAMES = ("ball_position_m", "ball_velocity_m_s", "beam_angle_rad", "beam_rate_rad_s")
+BEAM_STATE_CHANNELS: tuple[tuple[str, str], ...] = (
+    ("ball_position_m", "m"),
+    ("ball_velocity_m_s", "m/s"),
+    ("beam_angle_rad", "rad"),
+    ("beam_rate_rad_s", "rad/s"),
+)
+"""(name, unit) of the beam's estimate, in ``State.x`` order (the names are :data:`STATE_NAMES`)."""
+GRIPPER_STATE_CHANNELS: tuple[tuple[str, str], ...] = (("slip_mm_s", "mm/s"), ("force_mN", "mN"))
+"""(name, unit) of the gripper's estimate handed to its controller, in ``State.x`` order."""
 
 
 @dataclass(slots=True)
@@ -75,6 +86,13 @@ class Filter(abc.ABC):
 
     #: outliers rejected since start (gated measurement components)
     rejected_total: int = 0
+
+    #: (name, unit) of each entry of ``State.x``, in order (telemetry names its ``filtered`` by them)
+    STATE_CHANNELS: tuple[tuple[str, str], ...] = ()
+
+    def state_channels(self, sensors: Sequence[ChannelSpec]) -> tuple[tuple[str, str], ...]:
+        """(name, unit) of each entry of the estimate ``State.x``, given the backend's ``sensors``."""
+        return self.STATE_CHANNELS
 
 
 def _expm(a: np.ndarray) -> np.ndarray:
@@ -224,6 +242,7 @@ class BeamKalmanFilter(_GatedKalman):
     """
 
     kind = "kalman"
+    STATE_CHANNELS = BEAM_STATE_CHANNELS
     dim = 4
 
     def __init__(self, config: KalmanConfig, period_s: float) -> None:
@@ -315,6 +334,8 @@ class BeamKalmanFilter(_GatedKalman):
 class DifferencingFilter(Filter):
     """Seed 000's estimator: positions as read, velocities by finite differences over one period."""
 
+    STATE_CHANNELS = BEAM_STATE_CHANNELS
+
     def __init__(self, period_s: float) -> None:
         self.period_s = period_s
         self.reset()
@@ -372,6 +393,7 @@ class GripperKalmanFilter(_GatedKalman):
     """
 
     kind = "gripper-kalman"
+    STATE_CHANNELS = GRIPPER_STATE_CHANNELS
     dim = 3
 
     def __init__(self, config: GripperKalmanConfig, period_s: float) -> None:
@@ -461,6 +483,10 @@ class RawFilter(Filter):
     def __init__(self, n: int = 2) -> None:
         self.n = n
         self.reset()
+
+    def state_channels(self, sensors: Sequence[ChannelSpec]) -> tuple[tuple[str, str], ...]:
+        """The first ``n`` sensors' names and units: the estimate is those readings."""
+        return tuple((c.name, c.unit) for c in sensors[: self.n])
 
     def reset(self) -> None:
         self._last = np.zeros(self.n)

@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, Protocol
 
 from hil.core.control import CommandInbox
@@ -16,6 +17,10 @@ class TelemetrySink(Protocol):
     """Where a session publishes its ticks and events, and where remote commands arrive."""
 
     inbox: CommandInbox
+
+    def describe(self, sensors: Sequence[tuple[str, str]], state: Sequence[tuple[str, str]]) -> None:
+        """Name the entries of every later tick's ``obs`` (the backend's sensors) and ``filtered``
+        (the estimate), each as (name, unit) in the lists' order; called once, before the first tick."""
 
     def publish_tick(
         self,

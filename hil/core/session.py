@@ -161,6 +161,12 @@ class Session:
         self._fault_latched = False
         self.telemetry = telemetry
         self.feed = feed
+        spec = rig.backend.spec
+        # (name, unit) of the reading's values and of the estimate: telemetry names each by them.
+        self.sensor_channels: tuple[tuple[str, str], ...] = tuple((c.name, c.unit) for c in spec.sensors)
+        self.state_channels: tuple[tuple[str, str], ...] = rig.filter.state_channels(spec.sensors)
+        if telemetry is not None:
+            telemetry.describe(self.sensor_channels, self.state_channels)
         self.last_tick_s = math.nan  # time.monotonic() at the end of the last tick (health checks)
         self.inbox = telemetry.inbox if telemetry is not None else CommandInbox()
         self.learning = True  # remote command "learning off" freezes the learner's weights
@@ -488,12 +494,14 @@ class Session:
         }
 
     def telemetry_status(self) -> dict[str, Any]:
+        """What the ``status`` query answers besides the rig id, uptime and last stats (docs/icd.md)."""
         return {
             "mode": self.mode,
             "config_digest": self.rig.config.digest(),
             "learning": self.learning,
-            # The names and units of telemetry's "obs" entries, in order (the payload carries numbers only).
-            "sensors": [{"name": c.name, "unit": c.unit} for c in self.rig.backend.spec.sensors],
+            # The names and units of the tick's sensor fields and of its "filtered" entries, in order.
+            "sensors": [{"name": name, "unit": unit} for name, unit in self.sensor_channels],
+            "state": [{"name": name, "unit": unit} for name, unit in self.state_channels],
         }
 
     def _lifecycle(self, k: int, reading: Reading, decision: Decision) -> Decision:

@@ -7,8 +7,11 @@ For each rig ``<rig>`` found in the channels ``hil/<rig>/<kind>``, whichever of 
 ``<rig>-episodes.png``
     the learning curve: ticks per episode against the episode index, with a running median.
 ``<rig>-telemetry.png``
-    the raw observations, the command (and the learner's request), the reward, against time since the
-    recording started; spans where the mode is not ``active`` are shaded by mode.
+    the sensor readings, one axis per unit (labelled with it, the sensors named in its legend), the
+    command (and the learner's request), the reward, against time since the recording started; spans
+    where the mode is not ``active`` are shaded by mode. The names are the ticks' sensor fields, the
+    units those of the rig's ``status`` replies in the recording (``hil record`` asks each daemon it
+    sees); a recording of the older ticks with an unnamed ``obs`` array shows ``obs[i]``.
 ``<rig>-loop.png``
     loop lateness and compute time p99 (and p50) from the 1 Hz stats, against time.
 
@@ -37,6 +40,7 @@ from mcap.reader import NonSeekingReader, make_reader
 from mcap.records import Channel, Message
 
 from hil.common.errors import RecordingError
+from hil.common.tick_fields import TICK_FIELDS
 
 EXIT_OK = 0
 EXIT_USAGE = 2
@@ -45,6 +49,9 @@ MAX_POINTS = 20_000  # per plotted series; more only thickens the line and slows
 MEDIAN_WINDOW = 11  # episodes in the learning curve's running median
 MODE_COLOURS = {"inactive": "0.6", "fault": "tab:orange", "estop": "tab:red"}
 UNKNOWN_MODE_COLOUR = "tab:purple"
+MAX_UNIT_AXES = 6  # sensor axes in the telemetry plot; sensors of further units share the last one
+UNIT_LABELS = {"1": "flag (0/1)", "": "unit not recorded"}  # y labels other than the unit itself
+OTHER_UNITS = "other units"  # the y label of the axis sensors beyond MAX_UNIT_AXES units share
 
 
 @dataclass
@@ -52,7 +59,11 @@ class RigSeries:
     """What one rig's channels hold, in log-time order (times in s since the recording's start)."""
 
     telemetry_s: list[float] = field(default_factory=list)
-    obs: list[list[float]] = field(default_factory=list)
+    sensors: dict[str, list[float]] = field(default_factory=dict)
+    """Each sensor's readings by name, in the order first seen, one per ``telemetry_s`` (NaN where
+    a tick did not carry it)."""
+    units: dict[str, str] = field(default_factory=dict)
+    """Unit of each sensor, from the rig's status replies."""
     action: list[float] = field(default_factory=list)
     command: list[float] = field(default_factory=list)
     reward: list[float] = field(default_factory=list)
@@ -159,7 +170,7 @@ def load(path: Path) -> Recording:
             if parts[0] != "hil" or len(parts) < 2:
                 continue
             topics.add(channel.topic)
-            if len(parts) != 3 or parts[2] not in ("telemetry", "episode", "stats"):
+            if len(parts) != 3 or parts[2] not in ("telemetry", "episode", "stats", "status"):
                 continue
             if channel.message_encoding != "json":
                 skipped += 1
@@ -184,12 +195,41 @@ def load(path: Path) -> Recording:
     return Recording(rigs=rigs, hil_channels=sorted(topics), skipped=skipped, truncated=truncated)
 
 
+def readings(tick: dict[str, Any]) -> dict[str, float]:
+    """The sensor readings of a telemetry tick by name: its fields other than the tick's own
+    (:data:`hil.common.tick_fields.TICK_FIELDS`) that hold a number or null (NaN); the entries of an
+    older tick's unnamed ``obs`` array as ``obs[i]``."""
+    obs = tick.get("obs")
+    if isinstance(obs, list):
+        return {f"obs[{i}]": _number(v) for i, v in enumerate(obs)}
+    return {
+        name: _number(value) for name, value in tick.items() if name not in TICK_FIELDS and _is_reading(value)
+    }
+
+
+def _is_reading(value: Any) -> bool:
+    """A number, or null (a NaN reading)."""
+    return value is None or (isinstance(value, int | float) and not isinstance(value, bool))
+
+
 def _add(series: RigSeries, kind: str, payload: dict[str, Any], time_s: float) -> bool:
     """Append one decoded message to ``series``; False if it lacks what the plots need."""
+    if kind == "status":
+        sensors = payload.get("sensors")
+        if not isinstance(sensors, list):
+            return True  # a status of an older daemon: no units, nothing wrong
+        for channel in sensors:
+            if isinstance(channel, dict) and isinstance(channel.get("name"), str):
+                series.units[channel["name"]] = str(channel.get("unit", ""))
+        return True
     if kind == "telemetry":
-        obs = payload.get("obs")
+        n = len(series.telemetry_s)
         series.telemetry_s.append(time_s)
-        series.obs.append([_number(v) for v in obs] if isinstance(obs, list) else [])
+        for name, value in readings(payload).items():
+            series.sensors.setdefault(name, [math.nan] * n).append(value)
+        for values in series.sensors.values():
+            if len(values) == n:  # a sensor this tick did not carry
+                values.append(math.nan)
         series.action.append(_number(payload.get("action")))
         series.command.append(_number(payload.get("command")))
         series.reward.append(_number(payload.get("reward")))
@@ -272,24 +312,40 @@ def plot_episodes(rig: str, series: RigSeries, path: Path) -> PlotFile:
     return _save(fig, plt, path)
 
 
-def plot_telemetry(rig: str, series: RigSeries, path: Path) -> PlotFile:
-    """Observations, command, reward of ``rig`` against time; non-active modes shaded."""
+def unit_axes(series: RigSeries) -> list[tuple[str, list[str]]]:
+    """The telemetry plot's sensor axes: (y label, sensor names) per unit, in the order the
+    sensors were first seen; beyond :data:`MAX_UNIT_AXES` units the rest share one axis."""
+    by_unit: dict[str, list[str]] = {}
+    for name in series.sensors:
+        by_unit.setdefault(series.units.get(name, ""), []).append(name)
+    axes = [(UNIT_LABELS.get(unit, unit), names) for unit, names in by_unit.items()]
+    if len(axes) > MAX_UNIT_AXES:
+        rest = [name for _, names in axes[MAX_UNIT_AXES - 1 :] for name in names]
+        axes = [*axes[: MAX_UNIT_AXES - 1], (OTHER_UNITS, rest)]
+    return axes
+
+
+def telemetry_figure(rig: str, series: RigSeries) -> Any:
+    """The figure of :func:`plot_telemetry`: one axis per sensor unit, command, reward."""
     import numpy as np
     from matplotlib.patches import Patch
 
     plt = _pyplot()
     step = _stride(len(series.telemetry_s))
     t = np.asarray(series.telemetry_s)[::step]
-    fig, (ax_obs, ax_cmd, ax_rew) = plt.subplots(3, 1, figsize=(10, 7), dpi=110, sharex=True)
-    width = max((len(o) for o in series.obs), default=0)
-    obs = np.full((len(series.obs), width), np.nan)
-    for i, row in enumerate(series.obs):
-        obs[i, : len(row)] = row
-    for j in range(width):
-        ax_obs.plot(t, obs[::step, j], lw=0.8, label=f"obs[{j}]")
-    ax_obs.set_ylabel("observation (raw)")
-    if 0 < width <= 10:
-        ax_obs.legend(fontsize=7, loc="upper right")
+    sensor_axes = unit_axes(series)
+    rows = len(sensor_axes) + 2
+    fig, axes = plt.subplots(rows, 1, figsize=(10, 1.9 * rows + 1.2), dpi=110, sharex=True, squeeze=False)
+    axes = list(axes[:, 0])
+    for ax, (label, names) in zip(axes, sensor_axes, strict=False):
+        for name in names:
+            unit = series.units.get(name, "")
+            shown = f"{name} ({unit})" if label == OTHER_UNITS and unit else name
+            ax.plot(t, np.asarray(series.sensors[name])[::step], lw=0.8, label=shown)
+        ax.set_ylabel(label)
+        if len(names) <= 10:
+            ax.legend(fontsize=7, loc="upper right")
+    ax_cmd, ax_rew = axes[-2], axes[-1]
     ax_cmd.plot(t, np.asarray(series.command)[::step], lw=0.9, label="command (V)")
     ax_cmd.plot(t, np.asarray(series.action)[::step], lw=0.6, ls="--", alpha=0.8, label="request (V)")
     ax_cmd.set_ylabel("voltage (V)")
@@ -299,16 +355,24 @@ def plot_telemetry(rig: str, series: RigSeries, path: Path) -> PlotFile:
     ax_rew.set_xlabel("time since recording start (s)")
     spans = mode_spans(series.telemetry_s, series.mode)
     for start, end, mode in spans:
-        for ax in (ax_obs, ax_cmd, ax_rew):
+        for ax in axes:
             ax.axvspan(start, end, color=MODE_COLOURS.get(mode, UNKNOWN_MODE_COLOUR), alpha=0.2, lw=0)
     if spans:
-        shown = sorted({mode for _, _, mode in spans})
-        handles = [Patch(color=MODE_COLOURS.get(m, UNKNOWN_MODE_COLOUR), alpha=0.3, label=m) for m in shown]
+        shown_modes = sorted({mode for _, _, mode in spans})
+        handles = [
+            Patch(color=MODE_COLOURS.get(m, UNKNOWN_MODE_COLOUR), alpha=0.3, label=m) for m in shown_modes
+        ]
         ax_rew.legend(handles=handles, fontsize=7, loc="upper right", title="not active", title_fontsize=7)
-    for ax in (ax_obs, ax_cmd, ax_rew):
+    for ax in axes:
         ax.grid(True, alpha=0.3)
-    ax_obs.set_title(f"{rig}: telemetry ({len(series.telemetry_s)} ticks, every {step} drawn)")
-    return _save(fig, plt, path)
+    axes[0].set_title(f"{rig}: telemetry ({len(series.telemetry_s)} ticks, every {step} drawn)")
+    return fig
+
+
+def plot_telemetry(rig: str, series: RigSeries, path: Path) -> PlotFile:
+    """Sensor readings (one axis per unit), command, reward of ``rig`` against time; non-active
+    modes shaded."""
+    return _save(telemetry_figure(rig, series), _pyplot(), path)
 
 
 def plot_loop(rig: str, series: RigSeries, path: Path) -> PlotFile:
@@ -321,7 +385,7 @@ def plot_loop(rig: str, series: RigSeries, path: Path) -> PlotFile:
     (comp,) = ax.plot(t, series.compute_p99_us, lw=1.2, label="compute p99")
     ax.plot(t, series.compute_p50_us, lw=0.8, ls="--", color=comp.get_color(), label="compute p50")
     ax.set_xlabel("time since recording start (s)")
-    ax.set_ylabel("us")
+    ax.set_ylabel("lateness, compute (us)")
     ax.set_title(f"{rig}: loop timing (stats, {len(t)} samples)")
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)

@@ -15,7 +15,10 @@ Accepted commands go to the loop, which applies them at its next tick; only then
 answered (signed by the daemon), with the tick it took effect on.
 
 Keys (``hil/<rig_id>/...``): ``telemetry`` (every tick), ``episode`` (each failure), ``event``,
-``stats`` (1 Hz), ``status`` (queryable), ``alive`` (liveliness), ``cmd/*`` (queryables).
+``stats`` (1 Hz), ``status`` (queryable), ``alive`` (liveliness), ``cmd/*`` (queryables). A tick
+names its values (:meth:`Telemetry.describe`): each sensor reading is a field named by its sensor
+(``ball_position_m``), the estimate an object ``filtered`` keyed by the estimate's names; ``status``
+lists both with their units.
 """
 
 from __future__ import annotations
@@ -27,12 +30,13 @@ import stat
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 from hil.common.errors import ConfigError
 from hil.common.jsonsafe import jsonable
+from hil.common.tick_fields import channel_name_problem
 from hil.core.control import COMMANDS, CommandInbox
 from hil.telemetry.command_auth import CommandVerifier
 
@@ -106,9 +110,24 @@ def token_bits(token: str) -> float:
     return min(len(token), 4 * distinct) * math.log2(max(alphabet, 2))
 
 
-def _finite(values: Any) -> list[float | None]:
-    """JSON has no NaN: missing values go out as null."""
-    return [v if math.isfinite(v) else None for v in values]
+def _named(names: tuple[str, ...], values: list[float], spare: str) -> dict[str, float | None]:
+    """``values`` by name (JSON has no NaN: a missing value goes out as null). Values beyond the
+    names (a backend or filter that did not say what they are) are named ``<spare>_<index>``."""
+    if len(values) != len(names):
+        names = names[: len(values)] + tuple(f"{spare}_{i}" for i in range(len(names), len(values)))
+    return {name: v if math.isfinite(v) else None for name, v in zip(names, values, strict=True)}
+
+
+def _checked_names(channels: Sequence[tuple[str, str]], what: str) -> tuple[str, ...]:
+    """The names of ``channels``, refused (ValueError) unless each can be a field of the tick."""
+    names = tuple(name for name, _unit in channels)
+    for name in names:
+        problem = channel_name_problem(name)
+        if problem is not None:
+            raise ValueError(f"telemetry: {what} name {problem}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"telemetry: duplicate {what} names in {list(names)}")
+    return names
 
 
 class Telemetry:
@@ -138,6 +157,8 @@ class Telemetry:
         self._signed_nonce: str | None = None
         self._zconfig = zenoh_config
         self._ticks: deque[tuple[Any, ...]] = deque()
+        self._sensor_names: tuple[str, ...] = ()  # the tick's field of each obs entry (describe)
+        self._state_names: tuple[str, ...] = ()  # the key in "filtered" of each estimate entry
         self._other: deque[tuple[str, dict[str, Any]]] = deque()
         self._maxlen = config.queue_size
         self.inbox = inbox if inbox is not None else CommandInbox()
@@ -173,6 +194,18 @@ class Telemetry:
         self.last_error = ""
         self.session: Any = None
         self._started = time.monotonic()
+
+    def describe(self, sensors: Sequence[tuple[str, str]], state: Sequence[tuple[str, str]]) -> None:
+        """Name the ticks' values: each ``obs`` entry becomes the tick's field named by its sensor,
+        each ``filtered`` entry a key of its ``filtered`` object (both given as (name, unit), in
+        order; the units are in ``status``). Call before the first tick.
+
+        Raises:
+            ValueError: a name that is no plain identifier, is one of the tick's own fields
+                (:data:`hil.common.tick_fields.TICK_FIELDS`) or comes twice.
+        """
+        self._sensor_names = _checked_names(sensors, "sensor")
+        self._state_names = _checked_names(state, "estimate")
 
     # -- the loop side (cheap, never blocks) ---------------------------------------------------
     def publish_tick(
@@ -346,6 +379,7 @@ class Telemetry:
             kind, payload = other.popleft()
             self._put(kind, jsonable(payload))
         window = self._window
+        sensor_names, state_names = self._sensor_names, self._state_names
         while ticks:
             t, tick, obs, filtered, action, command, reward, failure, safety, lateness, compute, mode = (
                 ticks.popleft()
@@ -356,8 +390,8 @@ class Telemetry:
                 {
                     "t": t,
                     "tick": tick,
-                    "obs": _finite(obs),
-                    "filtered": _finite(filtered),
+                    **_named(sensor_names, obs, "sensor"),
+                    "filtered": _named(state_names, filtered, "x"),
                     "action": action if math.isfinite(action) else None,
                     "command": command,
                     "reward": reward if math.isfinite(reward) else None,

@@ -14,14 +14,20 @@ Data flow (docs/icd.md "Telemetry over Zenoh")::
 
 One MCAP channel per key (topic = the Zenoh key, message encoding ``json``), with a JSON Schema
 (encoding ``jsonschema``) per message kind of docs/icd.md: telemetry, episode, event, stats, status,
-alive. Keys of no known kind are still recorded, on schema-less channels (schema id 0); a payload that
-is not JSON goes on a second channel of the same topic with message encoding
-``application/octet-stream`` so that the JSON channels stay decodable. A liveliness token appearing or
-disappearing is a message ``{"alive": true|false}`` on a channel named by the token's key
-(``hil/<rig>/alive``); each appearance also queries ``hil/<rig>/status`` once and records the reply.
+alive. A telemetry channel's schema also names the sensor fields and ``filtered`` keys of its first
+tick, so that Foxglove offers the plot paths ``/hil/<rig>/telemetry.ball_position_m`` and
+``/hil/<rig>/telemetry.filtered.ball_velocity_m_s``. Events are recorded as Foxglove's
+``foxglove.Log`` (timestamp, level, message, name = the rig id, file, line; plus hil's ``kind`` and
+``detail`` as published), so Foxglove's Log panel lists them. Keys of no known kind are still
+recorded, on schema-less channels (schema id 0); a payload that is not JSON goes on a second channel
+of the same topic with message encoding ``application/octet-stream`` so that the JSON channels stay
+decodable. A liveliness token appearing or disappearing is a message ``{"alive": true|false}`` on a
+channel named by the token's key (``hil/<rig>/alive``); each appearance also queries
+``hil/<rig>/status`` once and records the reply (it carries the sensors' and the estimate's units).
 
-Times are ns since the Unix epoch: ``log_time`` is when the recorder received the sample
-(``time.time_ns()``), ``publish_time`` the sample's Zenoh timestamp when it carries one, else
+Times are ns: ``log_time`` is when the recorder received the sample (since the Unix epoch,
+``time.time_ns()``); ``publish_time`` is the rig's time, the payload's ``t`` (the loop clock of
+telemetry, event and stats messages), else the sample's Zenoh timestamp when it carries one, else
 ``log_time``.
 
 SIGINT, SIGTERM and ``--duration`` stop the recording cleanly: the subscribers go, the queue drains,
@@ -33,7 +39,9 @@ Exit codes: 0 recorded, 1 runtime error (Zenoh session, file), 2 usage (bad endp
 from __future__ import annotations
 
 import argparse
+import copy
 import json
+import math
 import os
 import queue
 import signal
@@ -71,7 +79,15 @@ _MODES = ["inactive", "active", "fault", "estop"]
 _NUMBER = {"type": "number"}
 _INTEGER = {"type": "integer"}
 _STRING = {"type": "string"}
-_NULLABLE_NUMBERS = {"type": "array", "items": {"type": ["number", "null"]}}  # NaN travels as null
+_NULLABLE_NUMBER = {"type": ["number", "null"]}  # NaN travels as null
+_CHANNELS = {
+    "type": "array",
+    "items": {
+        "type": "object",
+        "properties": {"name": _STRING, "unit": _STRING},
+        "required": ["name", "unit"],
+    },
+}
 _PERCENTILES = {
     "type": "object",
     "properties": {q: {"type": ["number", "null"]} for q in ("p50", "p99", "max")},
@@ -111,53 +127,88 @@ _STATS_PROPERTIES: dict[str, Any] = {
     },
 }
 
-SCHEMAS: dict[str, dict[str, Any]] = {
-    "telemetry": _schema(
-        "hil.Telemetry",
-        "hil/<rig>/telemetry: one control tick",
-        {
-            "t": {"type": "number", "description": "loop clock, s"},
-            "tick": _INTEGER,
-            "obs": {**_NULLABLE_NUMBERS, "description": "raw sensor values (NaN as null)"},
-            "filtered": {**_NULLABLE_NUMBERS, "description": "state estimate"},
-            "action": {"type": "number", "description": "the request, V"},
-            "command": {"type": "number", "description": "the command written, V"},
-            "reward": _NUMBER,
-            "failure": {"type": "boolean"},
-            "safety": {"type": "array", "items": _STRING, "description": "active trips"},
-            "lateness_us": {"type": "number", "description": "tick start lateness, us"},
-            "mode": {"type": "string", "enum": _MODES},
+_TELEMETRY_PROPERTIES: dict[str, Any] = {
+    "t": {"type": "number", "description": "the rig's loop clock, s"},
+    "tick": _INTEGER,
+    "filtered": {
+        "type": "object",
+        "description": "the state estimate by name (units: 'state' of hil/<rig>/status; NaN as null)",
+        "additionalProperties": _NULLABLE_NUMBER,
+    },
+    "action": {"type": ["number", "null"], "description": "the request, V"},
+    "command": {"type": "number", "description": "the command written, V"},
+    "reward": _NULLABLE_NUMBER,
+    "failure": {"type": "boolean"},
+    "safety": {"type": "array", "items": _STRING, "description": "active trips"},
+    "lateness_us": {"type": "number", "description": "tick start lateness, us"},
+    "mode": {"type": "string", "enum": _MODES},
+}
+_SENSOR_FIELD = {
+    **_NULLABLE_NUMBER,
+    "description": "a sensor reading, named by its sensor, in its unit ('sensors' of hil/<rig>/status; "
+    "NaN as null)",
+}
+_ESTIMATE_FIELD = {
+    **_NULLABLE_NUMBER,
+    "description": "an estimate, in its unit ('state' of hil/<rig>/status)",
+}
+
+LOG_LEVELS = ("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL")
+"""foxglove.LogLevel: the value of a level is its index here."""
+_ERROR_EVENTS = frozenset(
+    {"fault", "checkpoint_failed", "checkpoint_corrupt", "estop_marker_failed", "command_thread_restarted"}
+)
+_WARNING_EVENTS = frozenset({"estop", "estop_restored", "command_refused"})
+
+LOG_SCHEMA: dict[str, Any] = {
+    "$schema": _JSON_SCHEMA_DIALECT,
+    "title": "foxglove.Log",
+    "description": "A log message: hil/<rig>/event as Foxglove's log message (kind and detail are hil's)",
+    "type": "object",
+    "properties": {
+        "timestamp": {
+            "type": "object",
+            "title": "time",
+            "description": "the event's time on the rig's loop clock",
+            "properties": {
+                "sec": {"type": "integer", "minimum": 0},
+                "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
+            },
         },
-        [
-            "t",
-            "tick",
-            "obs",
-            "filtered",
-            "action",
-            "command",
-            "reward",
-            "failure",
-            "safety",
-            "lateness_us",
-            "mode",
-        ],
-    ),
+        "level": {
+            "title": "foxglove.LogLevel",
+            "description": "Log level",
+            "oneOf": [{"title": name, "const": value} for value, name in enumerate(LOG_LEVELS)],
+        },
+        "message": {"type": "string", "description": "the event's kind and detail"},
+        "name": {"type": "string", "description": "the rig id"},
+        "file": {"type": "string", "description": "always empty: events come from no source line"},
+        "line": {"type": "integer", "minimum": 0, "description": "always 0"},
+        "kind": {"type": "string", "description": "hil: the event's kind, as published"},
+        "detail": {"type": "object", "description": "hil: the event's detail, as published"},
+    },
+    "required": ["timestamp", "level", "message", "name", "file", "line"],
+}
+"""Foxglove's ``foxglove.Log`` JSON schema, with hil's ``kind`` and ``detail`` (an event as published)."""
+
+SCHEMAS: dict[str, dict[str, Any]] = {
+    "telemetry": {
+        **_schema(
+            "hil.Telemetry",
+            "hil/<rig>/telemetry: one control tick; the other fields are the sensor readings, each "
+            "named by its sensor",
+            _TELEMETRY_PROPERTIES,
+            list(_TELEMETRY_PROPERTIES),
+        ),
+        "additionalProperties": _SENSOR_FIELD,
+    },
     "episode": _schema(
         "hil.Episode",
         "hil/<rig>/episode: an episode ended (a failure)",
         {"index": _INTEGER, "ticks": _INTEGER, "return": _NUMBER, "cause": _STRING},
         ["index", "ticks", "return", "cause"],
     ),
-    "event": _schema(
-        "hil.Event",
-        "hil/<rig>/event: mode change, fault, trip or checkpoint",
-        {
-            "t": {"type": "number", "description": "loop clock, s"},
-            "kind": _STRING,
-            "detail": {"type": "object"},
-        },
-        ["t", "kind", "detail"],
-    ),
+    "event": LOG_SCHEMA,
     "stats": _schema(
         "hil.Stats",
         "hil/<rig>/stats: loop and learner statistics, 1 Hz",
@@ -174,6 +225,8 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "uptime_s": _NUMBER,
             # properties/required apply only to objects in JSON Schema, so this also admits null
             "stats": {"type": ["object", "null"], "properties": _STATS_PROPERTIES, "required": []},
+            "sensors": {**_CHANNELS, "description": "name and unit of each sensor field of the ticks"},
+            "state": {**_CHANNELS, "description": "name and unit of each key of the ticks' filtered"},
         },
         ["rig", "mode", "config_digest", "uptime_s", "stats"],
     ),
@@ -184,7 +237,72 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         ["alive"],
     ),
 }
-"""JSON Schema (draft 2020-12) of each message kind, by the last chunk of its key ``hil/<rig>/<kind>``."""
+"""JSON Schema (draft 2020-12) of each message kind, by the last chunk of its key ``hil/<rig>/<kind>``
+(events as recorded: :data:`LOG_SCHEMA`). A telemetry channel's own schema is
+:func:`telemetry_schema` of its first tick."""
+
+
+def telemetry_schema(first: Any) -> dict[str, Any]:
+    """The schema of a telemetry channel whose first tick is ``first``: :data:`SCHEMAS` ``["telemetry"]``
+    with the tick's sensor fields and ``filtered`` keys named, so that tools offer them as paths. Later
+    ticks with other sensors (a daemon restarted with another config) still validate."""
+    schema = copy.deepcopy(SCHEMAS["telemetry"])
+    if not isinstance(first, dict):
+        return schema
+    properties = schema["properties"]
+    for name in first:
+        if name not in properties:
+            properties[name] = dict(_SENSOR_FIELD)
+    filtered = first.get("filtered")
+    if isinstance(filtered, dict):
+        properties["filtered"]["properties"] = {str(name): dict(_ESTIMATE_FIELD) for name in filtered}
+    return schema
+
+
+def log_level(kind: str, detail: Any) -> int:
+    """The foxglove.LogLevel of an event: ERROR for faults and what was not written, WARNING for
+    e-stops, refused commands and a mode change to fault or estop, else INFO."""
+    if kind in _ERROR_EVENTS:
+        return LOG_LEVELS.index("ERROR")
+    if kind in _WARNING_EVENTS or (
+        kind == "mode" and isinstance(detail, dict) and detail.get("mode") in ("fault", "estop")
+    ):
+        return LOG_LEVELS.index("WARNING")
+    return LOG_LEVELS.index("INFO")
+
+
+def event_as_log(rig: str, event: dict[str, Any], fallback_ns: int) -> dict[str, Any]:
+    """An event payload (``t``, ``kind``, ``detail``) of ``rig`` as a ``foxglove.Log`` message; its
+    timestamp is the event's ``t`` (the rig's loop clock, s), or ``fallback_ns`` without one."""
+    kind = str(event.get("kind", "?"))
+    detail = event.get("detail")
+    ns = _rig_time_ns(event)
+    sec, nsec = divmod(fallback_ns if ns is None else ns, 1_000_000_000)
+    if isinstance(detail, dict) and detail:
+        text = ", ".join(f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in detail.items())
+        message = f"{kind}: {text}"
+    else:
+        message = kind
+    log: dict[str, Any] = {
+        "timestamp": {"sec": sec, "nsec": nsec},
+        "level": log_level(kind, detail),
+        "message": message,
+        "name": rig,
+        "file": "",
+        "line": 0,
+        "kind": kind,
+    }
+    if isinstance(detail, dict):
+        log["detail"] = detail
+    return log
+
+
+def _rig_time_ns(payload: Any) -> int | None:
+    """A payload's ``t`` (the rig's loop clock, s) in ns, or None without a finite, non-negative one."""
+    t = payload.get("t") if isinstance(payload, dict) else None
+    if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t) or t < 0:
+        return None
+    return round(t * 1e9)
 
 
 def schema_kind(key: str) -> str | None:
@@ -200,8 +318,9 @@ def alive_payload(alive: bool) -> bytes:
     return b'{"alive": true}' if alive else b'{"alive": false}'
 
 
-def _as_json(payload: bytes) -> tuple[bytes | None, bool]:
-    """(payload as strict JSON or None if it is not JSON, whether it had to be repaired).
+def _as_json(payload: bytes) -> tuple[Any, bytes | None, bool]:
+    """(the decoded value, payload as strict JSON or None if it is not JSON, whether it had to be
+    repaired).
 
     Python's json writes NaN/Infinity, which JSON.parse (Foxglove) rejects; those become null.
     """
@@ -213,11 +332,11 @@ def _as_json(payload: bytes) -> tuple[bytes | None, bool]:
 
     try:
         value = json.loads(payload, parse_constant=constant)
-    except (UnicodeDecodeError, ValueError):
-        return None, False
+    except (UnicodeDecodeError, ValueError, RecursionError):
+        return None, None, False
     if repaired:
-        return json.dumps(value, separators=(",", ":")).encode(), True
-    return payload, False
+        return value, json.dumps(value, separators=(",", ":")).encode(), True
+    return value, payload, False
 
 
 class McapSink:
@@ -244,26 +363,32 @@ class McapSink:
         """Messages whose NaN/Infinity were written as null, by key."""
         self.finished = False
 
-    def _schema_id(self, kind: str | None) -> int:
+    def _schema_id(self, kind: str | None, key: str, first: Any) -> int:
         if kind is None:
             return 0  # schema-less: the json message encoding allows it
-        if kind not in self._schema_ids:
-            data = json.dumps(SCHEMAS[kind], indent=1).encode()
-            self._schema_ids[kind] = self._writer.register_schema(
-                name=SCHEMAS[kind]["title"], encoding="jsonschema", data=data
+        # A telemetry channel's schema names its own sensors: one per key; the others one per kind.
+        which = key if kind == "telemetry" else kind
+        if which not in self._schema_ids:
+            schema = telemetry_schema(first) if kind == "telemetry" else SCHEMAS[kind]
+            self._schema_ids[which] = self._writer.register_schema(
+                name=schema["title"], encoding="jsonschema", data=json.dumps(schema, indent=1).encode()
             )
-        return self._schema_ids[kind]
+        return self._schema_ids[which]
 
-    def _channel_id(self, key: str, encoding: str) -> int:
+    def _channel_id(self, key: str, encoding: str, first: Any) -> int:
         channel = self._channels.get((key, encoding))
         if channel is None:
-            schema = self._schema_id(schema_kind(key)) if encoding == JSON_ENCODING else 0
+            schema = self._schema_id(schema_kind(key), key, first) if encoding == JSON_ENCODING else 0
             channel = self._writer.register_channel(topic=key, message_encoding=encoding, schema_id=schema)
             self._channels[(key, encoding)] = channel
         return channel
 
     def write(self, key: str, payload: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
-        """Write one sample of ``key``; ``publish_time_ns`` defaults to ``log_time_ns`` (ns since epoch).
+        """Write one sample of ``key`` received at ``log_time_ns`` (ns since the epoch).
+
+        ``publish_time`` is the rig's time: the payload's ``t`` (s on the loop clock) in ns, else
+        ``publish_time_ns`` (the sample's Zenoh timestamp), else ``log_time_ns``. An event
+        (``hil/<rig>/event``) is written as a ``foxglove.Log`` (:func:`event_as_log`).
 
         Raises:
             RuntimeError: after :meth:`finish`.
@@ -271,7 +396,8 @@ class McapSink:
         """
         if self.finished:
             raise RuntimeError("McapSink.write after finish")
-        data, repaired = _as_json(payload)
+        value, data, repaired = _as_json(payload)
+        rig_time_ns = _rig_time_ns(value)
         if data is None:
             encoding, data = RAW_ENCODING, payload
             self.not_json[key] += 1
@@ -279,13 +405,18 @@ class McapSink:
             encoding = JSON_ENCODING
             if repaired:
                 self.repaired[key] += 1
-        channel = self._channel_id(key, encoding)
+            if isinstance(value, dict) and schema_kind(key) == "event":
+                log = event_as_log(key.split("/")[1], value, log_time_ns)
+                data = json.dumps(log, separators=(",", ":")).encode()
+        if publish_time_ns is None:
+            publish_time_ns = log_time_ns
+        channel = self._channel_id(key, encoding, value)
         self._sequence[channel] += 1
         self._writer.add_message(
             channel_id=channel,
             log_time=log_time_ns,
             data=data,
-            publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
+            publish_time=publish_time_ns if rig_time_ns is None else rig_time_ns,
             sequence=self._sequence[channel] & 0xFFFFFFFF,
         )
         self.counts[key] += 1

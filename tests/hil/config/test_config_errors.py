@@ -222,6 +222,25 @@ def test_missing_required_keys(
 
 
 @pytest.mark.parametrize(
+    ("name", "problem"),
+    [
+        ("mode", "is a field of the telemetry tick itself"),
+        ("ball position", "is not a plain identifier"),
+        ("2nd_angle", "is not a plain identifier"),
+    ],
+)
+def test_a_can_sensor_needs_a_name_the_telemetry_tick_can_carry(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], name: str, problem: str
+) -> None:
+    """Each reading is a field of the tick named by its sensor (docs/icd.md)."""
+    sensor = f'{{name = "{name}", message = "M", signal = "s"}}'
+    text = f'[rig]\nid = "x"\n[backend]\nkind = "can"\nsensors = [{sensor}]\n'
+    path = write(tmp_path, text)
+    code, lines = run_cli(path, capsys)
+    assert_one_line(code, lines, path, "backend.sensors", f"sensor name {name!r} {problem}")
+
+
+@pytest.mark.parametrize(
     ("text", "key", "problem"),
     [
         ('[rig]\nid = "x"\n[backend]\nkind = "warp"\n', "backend.kind", "unknown kind 'warp'"),

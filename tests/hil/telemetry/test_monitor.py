@@ -41,8 +41,9 @@ def telemetry(tick: int, t: float, **over: Any) -> bytes:
     msg = {
         "t": t,
         "tick": tick,
-        "obs": [0.1, None],
-        "filtered": [0.1, 0.0],
+        "ball_position_m": 0.1,
+        "beam_angle_rad": None,
+        "filtered": {"ball_position_m": 0.1, "ball_velocity_m_s": 0.0},
         "action": 0.5,
         "command": 0.5,
         "reward": 0.0,
@@ -214,11 +215,14 @@ def test_bad_payloads_are_counted_never_fatal() -> None:
 def test_non_finite_numbers_come_out_as_strict_json() -> None:
     state = MonitorState(wall_clock=FakeWall())
     record = state.on_sample(
-        "hil/rigA/telemetry", b'{"t": 0, "tick": 0, "obs": [NaN, 1.0], "reward": Infinity}'
+        "hil/rigA/telemetry",
+        b'{"t": 0, "tick": 0, "ball_position_m": NaN, "filtered": {"ball_position_m": NaN},'
+        b' "reward": Infinity}',
     )
-    assert (
-        record is not None and record["payload"]["obs"] == [None, 1.0] and record["payload"]["reward"] is None
-    )
+    assert record is not None
+    payload = record["payload"]
+    assert payload["ball_position_m"] is None and payload["filtered"] == {"ball_position_m": None}
+    assert payload["reward"] is None
     json.dumps(record, allow_nan=False)
     assert state.rows["rigA"].reward is None
 
@@ -429,7 +433,8 @@ def test_end_to_end_json_through_hil_router() -> None:
             line = out.wait_for(is_("telemetry", "rigA"), 10.0, publish)
             record = json.loads(line)
             assert record["key"] == "hil/rigA/telemetry"
-            assert record["payload"]["mode"] == "active" and record["payload"]["obs"] == [0.1, None]
+            assert record["payload"]["mode"] == "active"
+            assert record["payload"]["ball_position_m"] == 0.1 and record["payload"]["beam_angle_rad"] is None
             out.wait_for(is_("stats", "rigA"), 10.0, publish)
             out.wait_for(is_("event", "rigA"), 10.0, publish)
         out_all.wait_for(is_("telemetry", "rigB"), 10.0, publish)

@@ -25,8 +25,10 @@ def telemetry(i: int) -> dict[str, object]:
     return {
         "t": i * 0.05,
         "tick": i,
-        "obs": [0.1 * math.sin(i / 10), None if i % 50 == 0 else math.cos(i / 10)],
-        "filtered": [0.1 * math.sin(i / 10), 0.0],
+        "ball_position_m": 0.1 * math.sin(i / 10),
+        "beam_angle_rad": None if i % 50 == 0 else 0.2 * math.cos(i / 10),
+        "left_contact": 1.0 if i % 40 == 39 else 0.0,
+        "filtered": {"ball_position_m": 0.1 * math.sin(i / 10), "ball_velocity_m_s": 0.0},
         "action": math.sin(i / 7),
         "command": 0.0 if mode != "active" else 0.9 * math.sin(i / 7),
         "reward": -1.0 if i % 40 == 39 else 0.0,
@@ -35,6 +37,21 @@ def telemetry(i: int) -> dict[str, object]:
         "lateness_us": 20.0 + i % 5,
         "mode": mode,
     }
+
+
+STATUS = {
+    "rig": RIG,
+    "mode": "inactive",
+    "config_digest": "0123456789abcdef",
+    "uptime_s": 0.1,
+    "stats": None,
+    "sensors": [
+        {"name": "ball_position_m", "unit": "m"},
+        {"name": "beam_angle_rad", "unit": "rad"},
+        {"name": "left_contact", "unit": "1"},
+    ],
+    "state": [{"name": "ball_position_m", "unit": "m"}, {"name": "ball_velocity_m_s", "unit": "m/s"}],
+}
 
 
 def stats(i: int) -> dict[str, object]:
@@ -56,6 +73,7 @@ def write_recording(
     sink = McapSink(f, chunk_size=chunk_size)
     for rig in rigs:
         sink.write_alive(f"hil/{rig}/alive", True, T0)
+        sink.write(f"hil/{rig}/status", json.dumps(STATUS).encode(), T0 + 1)
     for i in range(400):
         for rig in rigs:
             t_ns = T0 + i * S // 20
@@ -111,10 +129,70 @@ def test_plot_functions_draw_lines(tmp_path: Path) -> None:
     series = recording.rigs[RIG]
     assert len(series.telemetry_s) == 400 and len(series.stats_s) == 20 and len(series.episode_ticks) == 40
     assert series.telemetry_s[0] == 0.0 and series.telemetry_s[-1] == pytest.approx(399 / 20)
-    assert math.isnan(series.obs[0][1])  # null on the wire stays a gap
+    assert list(series.sensors) == ["ball_position_m", "beam_angle_rad", "left_contact"]
+    assert math.isnan(series.sensors["beam_angle_rad"][0])  # null on the wire stays a gap
+    assert series.units == {"ball_position_m": "m", "beam_angle_rad": "rad", "left_contact": "1"}
     plots = {p.path.name: p.lines for p in plot_mcap.plot_recording(recording, tmp_path / "out")}
-    # learning curve: episodes + running median; telemetry: 2 obs, command, request, reward; loop: 4
-    assert plots == {f"{RIG}-episodes.png": 2, f"{RIG}-telemetry.png": 5, f"{RIG}-loop.png": 4}
+    # learning curve: episodes + running median; telemetry: 3 sensors, command, request, reward; loop: 4
+    assert plots == {f"{RIG}-episodes.png": 2, f"{RIG}-telemetry.png": 6, f"{RIG}-loop.png": 4}
+
+
+def axis_texts(fig: object) -> list[tuple[str, list[str]]]:
+    """(y label, legend texts) of each axis of a figure."""
+    out = []
+    for ax in fig.axes:  # type: ignore[attr-defined]
+        legend = ax.get_legend()
+        out.append((ax.get_ylabel(), [t.get_text() for t in legend.get_texts()] if legend else []))
+    return out
+
+
+def test_the_telemetry_plot_names_the_sensors_and_their_units(tmp_path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    mcap = tmp_path / "run.mcap"
+    write_recording(mcap)
+    fig = plot_mcap.telemetry_figure(RIG, load(mcap).rigs[RIG])
+    try:
+        texts = axis_texts(fig)
+    finally:
+        plt.close(fig)
+    assert texts[:3] == [
+        ("m", ["ball_position_m"]),
+        ("rad", ["beam_angle_rad"]),
+        ("flag (0/1)", ["left_contact"]),
+    ]
+    assert texts[3] == ("voltage (V)", ["command (V)", "request (V)"])
+
+
+def test_many_units_share_the_last_sensor_axis_and_a_recording_without_units_still_plots() -> None:
+    import matplotlib.pyplot as plt
+
+    series = plot_mcap.RigSeries()
+    tick = {"t": 0.0, "tick": 0, "action": 0.0, "command": 0.0, "reward": 0.0, "mode": "active"}
+    names = [f"s{i}" for i in range(8)]
+    plot_mcap._add(
+        series, "status", {"sensors": [{"name": n, "unit": f"u{i}"} for i, n in enumerate(names)]}, 0
+    )
+    for k in range(3):
+        assert plot_mcap._add(
+            series, "telemetry", {**tick, "tick": k, **{n: float(k) for n in names}}, k * 0.1
+        )
+    axes = plot_mcap.unit_axes(series)
+    assert len(axes) == plot_mcap.MAX_UNIT_AXES
+    assert axes[-1] == (plot_mcap.OTHER_UNITS, ["s5", "s6", "s7"])
+    fig = plot_mcap.telemetry_figure(RIG, series)
+    try:
+        assert axis_texts(fig)[plot_mcap.MAX_UNIT_AXES - 1][1] == ["s5 (u5)", "s6 (u6)", "s7 (u7)"]
+    finally:
+        plt.close(fig)
+    # A tick of the older layout (an unnamed obs array), with no status in the recording.
+    old = plot_mcap.RigSeries()
+    plot_mcap._add(old, "telemetry", {**tick, "obs": [0.1, None], "filtered": [0.1, 0.0]}, 0.0)
+    plot_mcap._add(old, "telemetry", {**tick, "ball_position_m": 0.2}, 0.1)  # a restart in the new layout
+    assert list(old.sensors) == ["obs[0]", "obs[1]", "ball_position_m"]
+    assert old.sensors["obs[0]"][0] == 0.1 and math.isnan(old.sensors["obs[0]"][1])
+    assert math.isnan(old.sensors["ball_position_m"][0]) and old.sensors["ball_position_m"][1] == 0.2
+    assert plot_mcap.unit_axes(old) == [("unit not recorded", ["obs[0]", "obs[1]", "ball_position_m"])]
 
 
 def test_mode_spans_shade_what_is_not_active() -> None:

@@ -26,7 +26,16 @@ from mcap.reader import make_reader
 from support import free_port
 
 from hil.telemetry import record
-from hil.telemetry.record import SCHEMAS, McapSink, Recorder, alive_payload, schema_kind
+from hil.telemetry.record import (
+    LOG_LEVELS,
+    SCHEMAS,
+    McapSink,
+    Recorder,
+    alive_payload,
+    event_as_log,
+    schema_kind,
+    telemetry_schema,
+)
 
 ROOT = Path(__file__).resolve().parents[3]
 RIG = "rig-a"
@@ -35,8 +44,10 @@ TIMEOUT_S = 15.0
 TELEMETRY = {
     "t": 1.25,
     "tick": 25,
-    "obs": [0.012, None, 3.0],
-    "filtered": [0.011, -0.2],
+    "ball_position_m": 0.012,
+    "beam_angle_rad": None,
+    "left_contact": 1.0,
+    "filtered": {"ball_position_m": 0.011, "ball_velocity_m_s": -0.2},
     "action": 0.5,
     "command": 0.4,
     "reward": -1.0,
@@ -46,7 +57,17 @@ TELEMETRY = {
     "mode": "active",
 }
 EPISODE = {"index": 3, "ticks": 812, "return": -1.0, "cause": "ball_at_end"}
-EVENT = {"t": 2.0, "kind": "mode", "detail": {"from": "inactive", "to": "active"}}
+EVENT = {"t": 2.5, "kind": "mode", "detail": {"mode": "estop", "previous": "active", "trips": ["estop"]}}
+EVENT_LOG = {
+    "timestamp": {"sec": 2, "nsec": 500_000_000},
+    "level": 3,  # WARNING: a mode change to estop
+    "message": 'mode: mode=estop, previous=active, trips=["estop"]',
+    "name": RIG,
+    "file": "",
+    "line": 0,
+    "kind": "mode",
+    "detail": EVENT["detail"],
+}
 PERCENTILES = {"p50": 12.0, "p99": 80.5, "max": 140.0}
 STATS = {
     "t": 3.0,
@@ -64,11 +85,19 @@ STATS = {
     "learner": {"alpha": 0.5},
     "telemetry": {"queued": 0, "published": 60, "dropped": 0},
 }
-STATUS = {"rig": RIG, "mode": "active", "config_digest": "abc123", "uptime_s": 4.5, "stats": STATS}
+STATUS = {
+    "rig": RIG,
+    "mode": "active",
+    "config_digest": "abc123",
+    "uptime_s": 4.5,
+    "stats": STATS,
+    "sensors": [{"name": "ball_position_m", "unit": "m"}, {"name": "beam_angle_rad", "unit": "rad"}],
+    "state": [{"name": "ball_position_m", "unit": "m"}, {"name": "ball_velocity_m_s", "unit": "m/s"}],
+}
 EXAMPLES = {
     "telemetry": TELEMETRY,
     "episode": EPISODE,
-    "event": EVENT,
+    "event": EVENT_LOG,
     "stats": STATS,
     "status": STATUS,
     "alive": {"alive": True},
@@ -86,7 +115,8 @@ _TYPES: dict[str, Callable[[Any], bool]] = {
 
 
 def violations(schema: dict[str, Any], value: Any, where: str = "$") -> list[str]:
-    """The subset of JSON Schema our schemas use: type (one or a list), enum, properties, required, items."""
+    """The subset of JSON Schema our schemas use: type (one or a list), enum, const, oneOf, minimum,
+    maximum, properties, additionalProperties, required, items."""
     found: list[str] = []
     types = schema.get("type")
     if types is not None:
@@ -95,11 +125,21 @@ def violations(schema: dict[str, Any], value: Any, where: str = "$") -> list[str
             return [f"{where}: {value!r} is not {types}"]
     if "enum" in schema and value not in schema["enum"]:
         found.append(f"{where}: {value!r} not in {schema['enum']}")
+    if "const" in schema and value != schema["const"]:
+        found.append(f"{where}: {value!r} is not {schema['const']!r}")
+    if "oneOf" in schema and sum(not violations(sub, value) for sub in schema["oneOf"]) != 1:
+        found.append(f"{where}: {value!r} matches not exactly one of oneOf")
+    if "minimum" in schema and isinstance(value, int | float) and value < schema["minimum"]:
+        found.append(f"{where}: {value!r} < {schema['minimum']}")
+    if "maximum" in schema and isinstance(value, int | float) and value > schema["maximum"]:
+        found.append(f"{where}: {value!r} > {schema['maximum']}")
     if isinstance(value, dict):
         found += [f"{where}: missing {k!r}" for k in schema.get("required", []) if k not in value]
-        for key, sub in schema.get("properties", {}).items():
-            if key in value:
-                found += violations(sub, value[key], f"{where}.{key}")
+        properties = schema.get("properties", {})
+        for key, item in value.items():
+            sub = properties.get(key, schema.get("additionalProperties", True))
+            if isinstance(sub, dict):
+                found += violations(sub, item, f"{where}.{key}")
     if isinstance(value, list) and "items" in schema:
         for i, item in enumerate(value):
             found += violations(schema["items"], item, f"{where}[{i}]")
@@ -121,6 +161,10 @@ def check_schema_shape(schema: dict[str, Any], where: str = "$") -> None:
         )
     if "items" in schema:
         check_schema_shape(schema["items"], f"{where}[]")
+    if isinstance(schema.get("additionalProperties"), dict):
+        check_schema_shape(schema["additionalProperties"], f"{where}.*")
+    for i, sub in enumerate(schema.get("oneOf", [])):
+        check_schema_shape(sub, f"{where}|{i}")
 
 
 # -- schemas -------------------------------------------------------------------------------------------
@@ -150,9 +194,46 @@ def test_schemas_reject_missing_keys_and_wrong_types() -> None:
     assert violations(SCHEMAS["telemetry"], missing) == ["$: missing 'command'"]
     assert violations(SCHEMAS["telemetry"], {**TELEMETRY, "mode": "sleeping"})
     assert violations(SCHEMAS["telemetry"], {**TELEMETRY, "tick": 2.5})
+    assert violations(SCHEMAS["telemetry"], {**TELEMETRY, "ball_position_m": "12 mm"})  # a sensor: a number
+    assert violations(SCHEMAS["telemetry"], {**TELEMETRY, "filtered": {"x": [1.0]}})
+    assert violations(SCHEMAS["event"], {**EVENT_LOG, "level": 7})
+    assert violations(SCHEMAS["event"], {**EVENT_LOG, "timestamp": {"sec": 1, "nsec": 10**9}})
     assert violations(SCHEMAS["episode"], {**EPISODE, "ticks": "812"})
     assert violations(SCHEMAS["status"], {**STATUS, "stats": None}) == []
     assert violations(SCHEMAS["stats"], {**STATS, "loop": {"overruns": 0}})
+
+
+def test_a_telemetry_channel_schema_names_the_sensors_of_its_first_tick() -> None:
+    schema = telemetry_schema(TELEMETRY)
+    check_schema_shape(schema)
+    properties = schema["properties"]
+    assert {"ball_position_m", "beam_angle_rad", "left_contact"} <= set(properties)
+    assert properties["ball_position_m"]["type"] == ["number", "null"]
+    assert set(properties["filtered"]["properties"]) == {"ball_position_m", "ball_velocity_m_s"}
+    assert violations(schema, TELEMETRY) == []
+    # A later tick with other sensors (the daemon restarted with another config) still validates.
+    assert violations(schema, {**TELEMETRY, "force_mN": 12.0, "filtered": {"force_mN": 11.0}}) == []
+    assert telemetry_schema("not a tick") == SCHEMAS["telemetry"]
+
+
+def test_events_become_foxglove_logs_with_the_rig_time() -> None:
+    assert event_as_log(RIG, EVENT, 0) == EVENT_LOG
+    assert violations(SCHEMAS["event"], EVENT_LOG) == []
+    assert SCHEMAS["event"]["title"] == "foxglove.Log"
+    assert set(SCHEMAS["event"]["required"]) == {"timestamp", "level", "message", "name", "file", "line"}
+    levels = {
+        kind: LOG_LEVELS[event_as_log(RIG, {"t": 1.0, "kind": kind, "detail": detail}, 0)["level"]]
+        for kind, detail in (
+            ("fault", {"reason": "recovery timeout"}),
+            ("command_refused", {"command": "estop", "reason": "stale"}),
+            ("checkpoint", {"reason": "periodic"}),
+            ("mode", {"mode": "active", "previous": "inactive"}),
+        )
+    }
+    assert levels == {"fault": "ERROR", "command_refused": "WARNING", "checkpoint": "INFO", "mode": "INFO"}
+    bare = event_as_log(RIG, {"kind": "recovered"}, 7_000_000_123)  # no t: the receive time
+    assert bare["timestamp"] == {"sec": 7, "nsec": 123} and bare["message"] == "recovered"
+    assert "detail" not in bare
 
 
 def test_schema_kind_by_key() -> None:
@@ -172,21 +253,24 @@ def test_sink_writes_channels_per_key_schemas_and_times() -> None:
     sink = McapSink(buf)
     sink.write(f"hil/{RIG}/telemetry", json.dumps(TELEMETRY).encode(), 1_000, 900)
     sink.write(f"hil/{RIG}/telemetry", json.dumps({**TELEMETRY, "reward": math.nan}).encode(), 2_000)
-    sink.write(f"hil/{RIG}/episode", json.dumps(EPISODE).encode(), 3_000)
+    sink.write(f"hil/{RIG}/episode", json.dumps(EPISODE).encode(), 3_000, 2_900)
     sink.write(f"hil/{RIG}/custom", b'{"x": 1}', 4_000)
     sink.write(f"hil/{RIG}/custom", b"\xff\x00 not json", 5_000)
     sink.write_alive(f"hil/{RIG}/alive", True, 6_000)
+    sink.write(f"hil/{RIG}/event", json.dumps(EVENT).encode(), 7_000)
+    sink.write(f"hil/{RIG}/event", b"[1, 2]", 8_000)  # JSON but no event: written as it came
     sink.finish({"note": "unit"})
     assert sink.counts == {
         f"hil/{RIG}/telemetry": 2,
         f"hil/{RIG}/episode": 1,
         f"hil/{RIG}/custom": 2,
         f"hil/{RIG}/alive": 1,
+        f"hil/{RIG}/event": 2,
     }
     assert sink.not_json == {f"hil/{RIG}/custom": 1}
     assert sink.repaired == {f"hil/{RIG}/telemetry": 1}
     with pytest.raises(RuntimeError):
-        sink.write(f"hil/{RIG}/episode", b"{}", 7_000)
+        sink.write(f"hil/{RIG}/episode", b"{}", 9_000)
 
     buf.seek(0)
     reader = make_reader(buf)
@@ -201,17 +285,25 @@ def test_sink_writes_channels_per_key_schemas_and_times() -> None:
         (f"hil/{RIG}/custom", "json"),
         (f"hil/{RIG}/custom", "application/octet-stream"),
         (f"hil/{RIG}/alive", "json"),
+        (f"hil/{RIG}/event", "json"),
     }
     assert by_topic[(f"hil/{RIG}/custom", "json")].schema_id == 0
     assert by_topic[(f"hil/{RIG}/custom", "application/octet-stream")].schema_id == 0
-    telemetry_schema = summary.schemas[by_topic[(f"hil/{RIG}/telemetry", "json")].schema_id]
-    assert telemetry_schema.encoding == "jsonschema"
-    assert json.loads(telemetry_schema.data) == SCHEMAS["telemetry"]
+    telemetry_schema_record = summary.schemas[by_topic[(f"hil/{RIG}/telemetry", "json")].schema_id]
+    assert telemetry_schema_record.encoding == "jsonschema"
+    assert json.loads(telemetry_schema_record.data) == telemetry_schema(TELEMETRY)
+    event_schema = summary.schemas[by_topic[(f"hil/{RIG}/event", "json")].schema_id]
+    assert event_schema.name == "foxglove.Log" and json.loads(event_schema.data) == SCHEMAS["event"]
     messages = [(c.topic, m.log_time, m.publish_time, m.data) for _, c, m in reader.iter_messages()]
-    assert messages[0] == (f"hil/{RIG}/telemetry", 1_000, 900, json.dumps(TELEMETRY).encode())
-    assert messages[1][1:3] == (2_000, 2_000)  # no Zenoh timestamp: publish time = receive time
+    # publish_time is the rig's time: the payload's t (1.25 s) over the Zenoh timestamp (900 ns)
+    assert messages[0] == (f"hil/{RIG}/telemetry", 1_000, 1_250_000_000, json.dumps(TELEMETRY).encode())
+    assert messages[1][1:3] == (2_000, 1_250_000_000)
     assert json.loads(messages[1][3])["reward"] is None  # NaN is not JSON: written as null
+    assert messages[2][1:3] == (3_000, 2_900)  # no t: the Zenoh timestamp
     assert messages[4][3] == b"\xff\x00 not json"
+    assert messages[5][1:3] == (6_000, 6_000)  # neither: the receive time
+    assert messages[6][1:3] == (7_000, 2_500_000_000) and json.loads(messages[6][3]) == EVENT_LOG
+    assert json.loads(messages[7][3]) == [1, 2]
     assert [m.metadata for m in reader.iter_metadata()] == [{"note": "unit"}]
 
 
@@ -423,9 +515,10 @@ def test_record_end_to_end(
             **TELEMETRY,
             "tick": i,
             "t": i * 0.05,
-            "obs": [i * 0.001, None if i % 7 == 0 else 1.0, 3.0],
+            "ball_position_m": i * 0.001,
+            "beam_angle_rad": None if i % 7 == 0 else 0.01,
         }
-        if i % 2:  # half carry a Zenoh timestamp: it becomes the MCAP publish_time
+        if i % 2:  # half carry a Zenoh timestamp: the payload's t still wins as the MCAP publish_time
             stamp = session.new_timestamp()
             publishers["telemetry"].put(json.dumps(payload), timestamp=stamp)
             stamps[("telemetry", i)] = int(stamp.get_time_as_ntp64().as_nanos())
@@ -480,9 +573,16 @@ def test_record_end_to_end(
         if schema is not None:
             assert violations(json.loads(schema.data), payload) == [], (channel.topic, payload)
         kind = schema_kind(channel.topic)
-        stamp = stamps.get((kind or "", payload.get("tick", -1))) if kind == "telemetry" else None
-        assert message.publish_time == (stamp if stamp is not None else message.log_time)
+        if kind == "telemetry":
+            assert message.publish_time == round(payload["t"] * 1e9)  # the rig's time, not Zenoh's
+            assert message.publish_time != stamps.get((kind, payload["tick"]))
+        elif kind in ("stats", "event"):
+            assert message.publish_time in (0, 1_000_000_000)  # their t: 0.0 and 1.0 s
+        else:
+            assert message.publish_time == message.log_time
     for kind, payloads in sent.items():
+        if kind == "event":
+            payloads = [event_as_log(RIG, p, 0) for p in payloads]
         assert received[f"hil/{RIG}/{kind}"] == payloads
     assert received[f"hil/{RIG}/alive"] == [{"alive": True}, {"alive": False}]
     assert received[f"hil/{RIG}/status"] == [STATUS]

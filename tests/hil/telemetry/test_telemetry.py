@@ -23,6 +23,7 @@ from support import free_port, wait_for
 from hil.common.errors import ConfigError
 from hil.config import load_config
 from hil.core.clock import MonotonicClock
+from hil.core.filters import STATE_NAMES
 from hil.core.rig import build_rig
 from hil.core.session import RunOptions, Session
 from hil.telemetry.command_auth import sign_command, verify_reply
@@ -44,8 +45,10 @@ def client_session(port: int) -> zenoh.Session:
 class Daemon:
     """A real-time beam session with telemetry, run in a thread."""
 
-    def __init__(self, tmp: Path, port: int, duration_s: float, token: str | None) -> None:
-        config = load_config(ROOT / "deploy" / "beam-sim.toml")
+    def __init__(
+        self, tmp: Path, port: int, duration_s: float, token: str | None, config_name: str = "beam-sim.toml"
+    ) -> None:
+        config = load_config(ROOT / "deploy" / config_name)
         tel_cfg = replace(config.telemetry, listen=(f"tcp/127.0.0.1:{port}",))
         config = replace(config, telemetry=tel_cfg, rig=replace(config.rig, id="rigT"))
         clock = MonotonicClock()
@@ -110,7 +113,18 @@ def test_every_tick_and_the_keys_arrive(tmp_path: Path, port: int) -> None:
             status = query(sub_session, "hil/rigT/status", None)
             assert status["rig"] == "rigT" and status["mode"] in ("active", "inactive")
             assert len(status["config_digest"]) == 16
-            assert [c["name"] for c in status["sensors"]][:2] == ["ball_position_m", "beam_angle_rad"]
+            assert status["sensors"] == [
+                {"name": "ball_position_m", "unit": "m"},
+                {"name": "beam_angle_rad", "unit": "rad"},
+                {"name": "left_contact", "unit": "1"},
+                {"name": "right_contact", "unit": "1"},
+            ]
+            assert [(c["name"], c["unit"]) for c in status["state"]] == [
+                ("ball_position_m", "m"),
+                ("ball_velocity_m_s", "m/s"),
+                ("beam_angle_rad", "rad"),
+                ("beam_rate_rad_s", "rad/s"),
+            ]
             wait_for(lambda: "hil/rigT/stats" in got, 5.0, "a stats message")
             daemon.thread.join(timeout=10.0)
             wait_for(
@@ -127,12 +141,54 @@ def test_every_tick_and_the_keys_arrive(tmp_path: Path, port: int) -> None:
     assert ticks == list(range(first, first + len(ticks)))
     assert ticks[-1] == daemon.summary["ticks"] - 1
     sample = got["hil/rigT/telemetry"][-1]
-    assert set(sample) == {"t", "tick", "obs", "filtered", "action", "command", "reward", "failure",
-                           "safety", "lateness_us", "mode"}  # fmt: skip
-    assert len(sample["obs"]) == 4 and len(sample["filtered"]) == 4
+    # Each reading is a field named by its sensor (Foxglove's /hil/rigT/telemetry.ball_position_m),
+    # the estimate an object keyed by the state's names.
+    assert list(sample) == ["t", "tick", "ball_position_m", "beam_angle_rad", "left_contact", "right_contact",
+                            "filtered", "action", "command", "reward", "failure", "safety", "lateness_us",
+                            "mode"]  # fmt: skip
+    assert tuple(sample["filtered"]) == STATE_NAMES
+    assert abs(sample["ball_position_m"]) < 0.25 and sample["left_contact"] in (0.0, 1.0)
+    row = daemon.session.trace[sample["tick"] - daemon.summary["ticks"]]  # the trace of the same tick
+    columns = daemon.session.trace_columns
+    assert sample["t"] == row[columns.index("t")]
+    assert sample["ball_position_m"] == row[columns.index("raw.ball_position_m")]
+    assert sample["filtered"]["beam_rate_rad_s"] == row[columns.index("est.3")]
     stats = got["hil/rigT/stats"][-1]
     assert stats["loop"]["lateness_us"]["p99"] is not None and stats["telemetry"]["dropped"] == 0
     assert 15 < stats["tick_rate_hz"] < 25 or stats["tick_rate_hz"] == 0.0
+
+
+def test_a_gripper_tick_names_its_sensors_and_its_estimate(tmp_path: Path, port: int) -> None:
+    got: list[dict[str, Any]] = []
+    with Daemon(tmp_path, port, 30.0, None, config_name="gripper-sim.toml"):
+        sub_session = client_session(port)
+        try:
+            sub = sub_session.declare_subscriber(
+                "hil/rigT/telemetry", lambda sample: got.append(json.loads(sample.payload.to_bytes()))
+            )
+            wait_for(lambda: len(got) >= 3, 10.0, "three gripper ticks")
+            status = query(sub_session, "hil/rigT/status", None)
+            sub.undeclare()
+        finally:
+            sub_session.close()
+    tick = got[-1]
+    sensors = [c["name"] for c in status["sensors"]]
+    assert sensors == ["slip_mm_s", "force_mN", "finger_gap_mm", "contact", "crush_button", "dropped"]
+    assert [c["unit"] for c in status["sensors"]] == ["mm/s", "mN", "mm", "1", "1", "1"]
+    assert status["state"] == [{"name": "slip_mm_s", "unit": "mm/s"}, {"name": "force_mN", "unit": "mN"}]
+    assert [k for k in tick if k in sensors] == sensors and "obs" not in tick
+    assert list(tick["filtered"]) == ["slip_mm_s", "force_mN"]
+
+
+def test_describe_refuses_names_a_tick_cannot_carry() -> None:
+    telemetry = Telemetry(load_config(ROOT / "deploy" / "beam-sim.toml").telemetry, "rigD")  # never started
+    with pytest.raises(ValueError, match="'mode' is a field of the telemetry tick"):
+        telemetry.describe([("mode", "1")], [])
+    with pytest.raises(ValueError, match=r"estimate name 'ball\.x' is not a plain identifier"):
+        telemetry.describe([], [("ball.x", "m")])
+    with pytest.raises(ValueError, match="duplicate sensor names"):
+        telemetry.describe([("force_mN", "mN"), ("force_mN", "mN")], [])
+    telemetry.describe([("force_mN", "mN")], [("force_mN", "mN")])  # a sensor and its estimate: fine
 
 
 def test_commands_need_the_token_and_estop_makes_the_next_command_safe(tmp_path: Path, port: int) -> None:
