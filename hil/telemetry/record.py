@@ -260,8 +260,9 @@ def telemetry_schema(first: Any) -> dict[str, Any]:
 
 
 def log_level(kind: str, detail: Any) -> int:
-    """The foxglove.LogLevel of an event: ERROR for faults and what was not written, WARNING for
-    e-stops, refused commands and a mode change to fault or estop, else INFO."""
+    """The foxglove.LogLevel of an event: ERROR for faults, a corrupt checkpoint, what was not written
+    and a restarted command thread; WARNING for e-stops, refused commands and a mode change to fault
+    or estop; else INFO."""
     if kind in _ERROR_EVENTS:
         return LOG_LEVELS.index("ERROR")
     if kind in _WARNING_EVENTS or (
