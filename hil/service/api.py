@@ -34,13 +34,11 @@ import dataclasses
 import hmac
 import json
 import math
-import re
 import threading
 import time
 from collections.abc import Awaitable, Callable, Iterator, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from importlib import metadata
 from typing import Any
 
 from aiohttp import web
@@ -57,12 +55,13 @@ from prometheus_client.utils import floatToGoString
 from hil.common.jsonsafe import jsonable
 from hil.core.session import CONTROL_MODES, Session
 from hil.service.http_guard import (
-    UNLIMITED_PATHS,
     AuthThrottle,
     GuardedAppRunner,
     ReadLimiter,
     read_limit_middleware,
 )
+from hil.service.openapi import command_responses, json_answer, text_answer
+from hil.service.openapi import openapi_document as _openapi_document
 
 COMMAND_TIMEOUT_S = 2.0
 """How long a command request waits for the loop to apply it before it is answered 503, s."""
@@ -145,43 +144,11 @@ class Endpoint:
         return schema
 
 
-def _json_response(description: str, schema_ref: str) -> dict[str, Any]:
-    return {
-        "description": description,
-        "content": {"application/json": {"schema": {"$ref": f"#/components/schemas/{schema_ref}"}}},
-    }
-
-
-_READ_LIMITED: dict[str, Any] = {
-    "description": "this peer (or all peers together) read faster than the API serves reads: try "
-    "again after Retry-After (a plain-text answer)"
-}
-
-
-def _command_responses(done: str) -> dict[str, dict[str, Any]]:
-    return {
-        "200": _json_response(f"the loop applied it: {done}", "CommandResult"),
-        "400": _json_response("the body is not a JSON object of the documented keys and types", "Error"),
-        "401": {
-            "description": "no bearer token",
-            "headers": {"WWW-Authenticate": {"schema": {"type": "string"}}},
-            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}},
-        },
-        "403": _json_response("wrong token, or the daemon has no token configured", "Error"),
-        "429": _json_response(
-            "this peer failed to authenticate too often in the last minute: refused unchecked "
-            "until the minute is over (Retry-After)",
-            "Error",
-        ),
-        "409": _json_response("the loop refused the command (its reason in error and reason)", "Refused"),
-        "413": {"description": "the body is larger than 1 MiB (aiohttp's limit; a plain-text answer)"},
-        "503": _json_response(
-            f"the loop did not apply it within {COMMAND_TIMEOUT_S:g} s (stopped or stalled); it was "
-            "withdrawn and will not be applied",
-            "Error",
-        ),
-    }
-
+_HEALTH_REASONS = (
+    "the loop has not ticked yet, or not within the last periods (stalled or stopped); a checkpoint "
+    "or e-stop marker could not be written; the mode is not active (inactive, fault, estop); the "
+    "thread that answers remote commands is not running"
+)
 
 ENDPOINTS: tuple[Endpoint, ...] = (
     Endpoint(
@@ -189,10 +156,12 @@ ENDPOINTS: tuple[Endpoint, ...] = (
         "/health",
         "health",
         "Liveness of the control loop",
-        f"Healthy while the loop ticked within {HEALTHY_PERIODS} periods and the mode is active.",
+        f"Healthy while the loop ticked within {HEALTHY_PERIODS} periods and the mode is active; "
+        f"otherwise 503, by design (a supervisor's probe reads the status code): {_HEALTH_REASONS}. "
+        "Never read-limited.",
         {
-            "200": _json_response("the loop runs and controls the rig", "Health"),
-            "503": _json_response("not healthy: the reason says why", "Health"),
+            "200": json_answer("the loop runs and controls the rig", "Healthy"),
+            "503": json_answer("not healthy: reason says why", "Unhealthy"),
         },
     ),
     Endpoint(
@@ -201,7 +170,7 @@ ENDPOINTS: tuple[Endpoint, ...] = (
         "status",
         "The daemon's state and counters",
         "Read from the running session on each request. Durations in us; NaN (no samples) is null.",
-        {"200": _json_response("the status", "Status")},
+        {"200": json_answer("the status", "Status")},
     ),
     Endpoint(
         "GET",
@@ -212,7 +181,7 @@ ENDPOINTS: tuple[Endpoint, ...] = (
         "session at each scrape: hil_loop_lateness_us and hil_loop_compute_us histograms, "
         "hil_loop_overruns_total, hil_ticks_total, hil_failures_total, hil_safety_trips_total{kind}, "
         "hil_frames_rejected_total, hil_mode{mode} (1 for the current mode), hil_learning.",
-        {"200": {"description": "the metrics", "content": {"text/plain": {"schema": {"type": "string"}}}}},
+        {"200": text_answer("the metrics", ("text/plain", "application/openmetrics-text"))},
     ),
     Endpoint(
         "GET",
@@ -222,7 +191,7 @@ ENDPOINTS: tuple[Endpoint, ...] = (
         f"Every section of the config file with defaults filled in. Values of keys containing "
         f"{', '.join(SECRET_PARTS)} or ending in certificate are shown as {REDACTED!r}; "
         "non-finite numbers as the strings inf, -inf, nan.",
-        {"200": _json_response("the config", "Config")},
+        {"200": json_answer("the config", "Config")},
     ),
     Endpoint(
         "POST",
@@ -230,7 +199,7 @@ ENDPOINTS: tuple[Endpoint, ...] = (
         "command",
         "Latch the e-stop",
         "The safe command goes out from the next tick on until POST /clear. The body may be empty or {}.",
-        _command_responses("the e-stop is latched"),
+        command_responses("the e-stop is latched", COMMAND_TIMEOUT_S),
         command="estop",
     ),
     Endpoint(
@@ -240,7 +209,7 @@ ENDPOINTS: tuple[Endpoint, ...] = (
         "Clear a latched e-stop or fault",
         "Control resumes at the next tick (result was_latched says whether one was). The body may be "
         "empty or {}.",
-        _command_responses("cleared"),
+        command_responses("cleared", COMMAND_TIMEOUT_S),
         command="clear",
     ),
     Endpoint(
@@ -249,7 +218,7 @@ ENDPOINTS: tuple[Endpoint, ...] = (
         "command",
         "Turn learning on or off",
         "Off freezes the learner's weights; it still controls the rig.",
-        _command_responses("learning is as asked"),
+        command_responses("learning is as asked", COMMAND_TIMEOUT_S),
         command="learning",
         body=(BodyField("enabled", "true: learn; false: freeze the weights", required=True),),
     ),
@@ -260,7 +229,7 @@ ENDPOINTS: tuple[Endpoint, ...] = (
         "Press or release the operator's crush button",
         "Gripper rigs with an operator button only: on any other backend the loop refuses (409). "
         "The body may be empty (pressed).",
-        _command_responses("the button is as asked"),
+        command_responses("the button is as asked", COMMAND_TIMEOUT_S),
         command="crush",
         body=(BodyField("pressed", "true: press; false: release", default=True),),
     ),
@@ -270,102 +239,9 @@ ENDPOINTS: tuple[Endpoint, ...] = (
         "openapi",
         "This document",
         "OpenAPI 3.1 description of every route of the server.",
-        {"200": {"description": "the document", "content": {"application/json": {"schema": {}}}}},
+        {"200": json_answer("the document", "OpenApi")},
     ),
 )
-
-_SUMMARY_US = {
-    "type": "object",
-    "description": "us; null while there are no samples",
-    "properties": {k: {"type": ["number", "null"]} for k in ("p50", "p99", "max", "mean")},
-    "required": ["p50", "p99", "max", "mean"],
-}
-
-SCHEMAS: dict[str, dict[str, Any]] = {
-    "Error": {
-        "type": "object",
-        "properties": {"error": {"type": "string"}},
-        "required": ["error"],
-    },
-    "CommandResult": {
-        "type": "object",
-        "description": "The loop's answer; further keys depend on the command (was_latched, learning, "
-        "pressed, reason).",
-        "properties": {
-            "command": {"type": "string"},
-            "ok": {"type": "boolean", "const": True},
-            "tick": {"type": "integer", "description": "the tick at which it was applied"},
-        },
-        "required": ["command", "ok"],
-    },
-    "Refused": {
-        "type": "object",
-        "properties": {
-            "error": {"type": "string"},
-            "command": {"type": "string"},
-            "ok": {"type": "boolean", "const": False},
-            "reason": {"type": "string"},
-            "tick": {"type": "integer"},
-        },
-        "required": ["error", "command", "ok"],
-    },
-    "Health": {
-        "type": "object",
-        "properties": {
-            "healthy": {"type": "boolean"},
-            "mode": {"type": "string", "enum": list(CONTROL_MODES)},
-            "reason": {"type": "string", "description": "why not healthy (unhealthy only)"},
-            "last_tick_age_s": {"type": ["number", "null"], "description": "null before the first tick"},
-            "period_s": {"type": "number"},
-        },
-        "required": ["healthy", "mode", "last_tick_age_s", "period_s"],
-    },
-    "Status": {
-        "type": "object",
-        "properties": {
-            "rig": {"type": "string"},
-            "kind": {"type": "string", "enum": ["beam", "gripper"]},
-            "mode": {"type": "string", "enum": list(CONTROL_MODES)},
-            "learning": {"type": "boolean"},
-            "estopped": {"type": "boolean"},
-            "ticks": {"type": "integer", "description": "learning ticks in total (across restarts)"},
-            "session_ticks": {"type": "integer", "description": "ticks since this daemon started"},
-            "failures": {"type": "integer"},
-            "longest_run_ticks": {"type": "integer"},
-            "run_ticks": {"type": "integer"},
-            "uptime_s": {"type": "number", "description": "since the API was built (daemon start), s"},
-            "period_s": {"type": "number"},
-            "lateness_us": {"$ref": "#/components/schemas/SummaryUs"},
-            "compute_us": {"$ref": "#/components/schemas/SummaryUs"},
-            "overruns": {"type": "integer"},
-            "trips": {"type": "object", "additionalProperties": {"type": "integer"}},
-            "backend_stats": {"type": "object"},
-            "config_digest": {"type": "string"},
-        },
-        "required": [
-            "rig",
-            "kind",
-            "mode",
-            "learning",
-            "estopped",
-            "ticks",
-            "session_ticks",
-            "failures",
-            "longest_run_ticks",
-            "run_ticks",
-            "uptime_s",
-            "period_s",
-            "lateness_us",
-            "compute_us",
-            "overruns",
-            "trips",
-            "backend_stats",
-            "config_digest",
-        ],
-    },
-    "SummaryUs": _SUMMARY_US,
-    "Config": {"type": "object", "required": ["rig"], "properties": {"rig": {"type": "object"}}},
-}
 
 
 # -- helpers --------------------------------------------------------------------------------------
@@ -731,94 +607,9 @@ def build_app(
 
 
 # -- the OpenAPI document -------------------------------------------------------------------------
-def _resource_path(resource: web.AbstractResource) -> tuple[str, list[dict[str, Any]]]:
-    """An aiohttp resource's OpenAPI path template and its path parameters."""
-    info = resource.get_info()
-    if "prefix" in info:  # a static directory
-        return info["prefix"].rstrip("/") + "/{filename}", [
-            {"name": "filename", "in": "path", "required": True, "schema": {"type": "string"}}
-        ]
-    if "formatter" in info:
-        formatter: str = info["formatter"]
-        names = [part.split("}")[0] for part in formatter.split("{")[1:]]
-        params = [{"name": n, "in": "path", "required": True, "schema": {"type": "string"}} for n in names]
-        return formatter, params
-    return resource.canonical, []
-
-
-def _operation_id(method: str, path: str) -> str:
-    """``health_get``, ``static_name_get``, ``root_get``: unique per route, identifier-safe."""
-    name = re.sub(r"[^A-Za-z0-9]+", "_", path).strip("_") or "root"
-    return f"{name}_{method.lower()}"
-
-
-def _version() -> str:
-    try:
-        return metadata.version("hil")
-    except metadata.PackageNotFoundError:  # run from a source tree that was never installed
-        return "0+unknown"
-
-
 def openapi_document(app: web.Application) -> dict[str, Any]:
-    """The OpenAPI 3.1 document for every route of ``app``.
-
-    API routes are described from :data:`ENDPOINTS`; other routes (the dashboard's) get an entry
-    from the router, summarised by their handler's docstring, so the document never omits a route.
-    """
-    paths: dict[str, dict[str, Any]] = {}
-    for e in ENDPOINTS:
-        op: dict[str, Any] = {
-            "operationId": _operation_id(e.method, e.path),
-            "summary": e.summary,
-            "description": e.description,
-            "tags": ["commands" if e.command else "monitoring"],
-            "responses": {code: dict(r) for code, r in e.responses.items()}
-            | ({"429": dict(_READ_LIMITED)} if e.method == "GET" and e.path not in UNLIMITED_PATHS else {}),
-        }
-        if e.command is not None:
-            op["security"] = [{"bearerAuth": []}]
-            op["requestBody"] = {
-                "required": any(f.required for f in e.body),
-                "content": {"application/json": {"schema": e.body_schema()}},
-            }
-        paths.setdefault(e.path, {})[e.method.lower()] = op
-    for route in app.router.routes():
-        resource = route.resource
-        if resource is None or route.method == "*":
-            continue
-        path, params = _resource_path(resource)
-        method = route.method.lower()
-        if method in paths.get(path, {}):
-            continue
-        handler_doc = (getattr(route.handler, "__doc__", None) or "").strip()
-        op = {
-            "operationId": _operation_id(method, path),
-            "summary": handler_doc.splitlines()[0] if handler_doc else f"{route.method} {path}",
-            "tags": ["dashboard"],
-            "responses": {"default": {"description": "served by hil.service.dashboard"}},
-        }
-        if params:
-            op["parameters"] = params
-        paths.setdefault(path, {})[method] = op
-    return {
-        "openapi": "3.1.0",
-        "info": {
-            "title": "hil daemon",
-            "version": _version(),
-            "description": __doc__.split("\n\n")[0] if __doc__ else "",
-        },
-        "paths": paths,
-        "components": {
-            "securitySchemes": {
-                "bearerAuth": {
-                    "type": "http",
-                    "scheme": "bearer",
-                    "description": "The token of the rig's token file ([telemetry] token_file).",
-                }
-            },
-            "schemas": SCHEMAS,
-        },
-    }
+    """The OpenAPI 3.1 document for every route of ``app`` (see :mod:`hil.service.openapi`)."""
+    return _openapi_document(app, ENDPOINTS, __doc__.split("\n\n")[0] if __doc__ else "")
 
 
 # -- the server thread ----------------------------------------------------------------------------

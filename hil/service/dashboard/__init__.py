@@ -5,6 +5,8 @@
 
 - ``GET /``: the page (``static/index.html``);
 - ``GET /static/{name}``: ``dashboard.js`` and ``dashboard.css`` (and the page again), nothing else;
+- ``GET /static/vendor/{name}``: the vendored chart library, uPlot (``uPlot.iife.min.js``,
+  ``uPlot.min.css``; MIT, see ``static/vendor/README.md``);
 - ``GET /ws``: a WebSocket. The server sends one ``hello`` message, then an ``update`` about every
   :data:`UPDATE_INTERVAL_S` (see :func:`hello_message` and :class:`UpdateCursor` for the fields).
   Messages from the client are read (so a close is noticed) and ignored.
@@ -14,8 +16,9 @@ spec lists (mode, progress counters, learning, the :class:`~hil.core.control.Liv
 identity and sensor names) and never calls into the loop, so a slow or hostile browser cannot
 delay a tick: the worst it can do is cost this server's thread some CPU.
 
-The page is plain HTML/CSS/JS with its own canvas plotting (no CDN, no third-party code), so it
-works on a rig's network without Internet access and ships inside the wheel as package data.
+The page is plain HTML/CSS/JS; its charts (zoom, cursor, legend) are uPlot's, vendored beside it
+(no CDN), so it works on a rig's network without Internet access and ships inside the wheel as
+package data. Each handler carries its OpenAPI operation (:func:`hil.service.openapi.documented`).
 """
 
 from __future__ import annotations
@@ -25,17 +28,29 @@ import ipaddress
 import json
 import logging
 import math
+import re
 import urllib.parse
 from importlib import resources
 from typing import TYPE_CHECKING, Any
 
 from aiohttp import WSCloseCode, WSMsgType, web
 
+from hil.service.openapi import documented, header, text_answer
+
 if TYPE_CHECKING:
     from hil.core.control import LiveFeed
     from hil.core.session import Session
 
-__all__ = ["STATIC_FILES", "UPDATE_INTERVAL_S", "UpdateCursor", "add_routes", "hello_message"]
+__all__ = [
+    "PAGE_FILES",
+    "STATIC_FILES",
+    "UPDATE_INTERVAL_S",
+    "VENDOR_FILES",
+    "WS_OPERATION",
+    "UpdateCursor",
+    "add_routes",
+    "hello_message",
+]
 
 log = logging.getLogger(__name__)
 
@@ -50,13 +65,20 @@ which would hold up a daemon's shutdown behind one unresponsive tab)."""
 WS_HEARTBEAT_S = 15.0
 """Ping interval: a browser that vanished without a close (laptop lid shut) is dropped after this."""
 
-STATIC_FILES: dict[str, str] = {
+PAGE_FILES: dict[str, str] = {
     "index.html": "text/html",
     "dashboard.js": "text/javascript",
     "dashboard.css": "text/css",
 }
-"""The only files served, with their content types: a fixed table, so no path from a request ever
-reaches the file system (no traversal, no directory listing)."""
+"""``GET /static/{name}``: the page's own files, with their content types."""
+VENDOR_FILES: dict[str, str] = {
+    "uPlot.iife.min.js": "text/javascript",
+    "uPlot.min.css": "text/css",
+}
+"""``GET /static/vendor/{name}``: the vendored chart library (``static/vendor/``)."""
+STATIC_FILES: dict[str, str] = {**PAGE_FILES, **{f"vendor/{n}": t for n, t in VENDOR_FILES.items()}}
+"""The only files served (paths under ``static/``), with their content types: a fixed table, so no
+path from a request ever reaches the file system (no traversal, no directory listing)."""
 
 # Same-origin everything: the page loads only its own script and style and talks only to this
 # server (CSP 'self' covers ws:// to the same host). It also keeps a token typed into the page
@@ -190,6 +212,81 @@ def _dumps(message: dict[str, Any]) -> str:
     return json.dumps(message, allow_nan=False, separators=(",", ":"))
 
 
+# -- the routes' OpenAPI operations ---------------------------------------------------------------
+def _file_operation(summary: str, names: dict[str, str] | None) -> dict[str, Any]:
+    """The operation of a file route: 200 with one of its content types, 404 for other names."""
+    table = names if names is not None else {"index.html": "text/html"}
+    op: dict[str, Any] = {
+        "summary": summary,
+        "responses": {"200": text_answer("the file", sorted(set(table.values())))},
+    }
+    if names is not None:
+        op["parameters"] = [
+            {
+                "name": "name",
+                "in": "path",
+                "required": True,
+                "description": "one of the names listed: nothing else is served",
+                "schema": {"type": "string", "enum": list(names)},
+            }
+        ]
+        op["responses"]["404"] = text_answer("no such file")
+    return op
+
+
+def _ci(word: str) -> str:
+    """A case-insensitive regular expression for ``word`` (without inline flags, which ECMA 262,
+    the dialect of OpenAPI's ``pattern``, does not have)."""
+    return "".join(f"[{c.upper()}{c.lower()}]" if c.isalpha() else re.escape(c) for c in word)
+
+
+def _ws_header(name: str, description: str, schema: dict[str, Any]) -> dict[str, Any]:
+    return {"name": name, "in": "header", "required": True, "description": description, "schema": schema}
+
+
+WS_OPERATION: dict[str, Any] = {
+    "summary": "WebSocket of live updates (the dashboard's feed)",
+    "description": f"A WebSocket (RFC 6455): the server sends one hello message (rig, kind, sensor "
+    f"names and units, period_s), then an update about every {UPDATE_INTERVAL_S * 1000:g} ms (ticks "
+    "since the last one, mode, counters, new episodes); messages from the client are ignored. The "
+    "upgrade is refused (403) unless Host is an IP literal, localhost or an [api] allowed_hosts name, "
+    "and a browser's Origin is that same host (cross-site WebSocket hijacking, DNS rebinding). A "
+    "request that is not a WebSocket handshake, such as a plain GET, is answered 400. Never "
+    "read-limited.",
+    "parameters": [
+        _ws_header("Upgrade", "websocket", {"type": "string", "pattern": f"^ *{_ci('websocket')} *$"}),
+        _ws_header(
+            "Connection",
+            "a comma-separated list with the token upgrade",
+            {"type": "string", "pattern": f"^(.*,)?[ \\t]*{_ci('upgrade')}[ \\t]*(,.*)?$"},
+        ),
+        _ws_header(
+            "Sec-WebSocket-Key",
+            "16 random bytes in base64",
+            {"type": "string", "pattern": "^[A-Za-z0-9+/]{21}[AQgw]==$"},
+        ),
+        _ws_header(
+            "Sec-WebSocket-Version",
+            "13 (RFC 6455; the drafts' 8 and 7 are accepted too)",
+            {"type": "string", "enum": ["13", "8", "7"]},
+        ),
+    ],
+    "responses": {
+        "101": {
+            "description": "Switching Protocols: the connection is a WebSocket from here on",
+            "headers": {
+                "Upgrade": header("websocket"),
+                "Connection": header("upgrade"),
+                "Sec-WebSocket-Accept": header("the handshake's answer to Sec-WebSocket-Key"),
+            },
+        },
+        "400": text_answer("not a WebSocket handshake (a plain GET, a missing or bad upgrade header)"),
+        "403": text_answer("Host or Origin refused: the reason as text"),
+    },
+}
+"""``GET /ws`` in the OpenAPI document."""
+
+
 # -- routes --------------------------------------------------------------------------------------
 def _load_static() -> dict[str, bytes]:
     """Read the static files once, so a wheel built without them fails at start-up, not on a click."""
@@ -250,7 +347,8 @@ def ws_refusal(host: str | None, origin: str | None, allowed: set[str]) -> str |
 
 
 def add_routes(app: web.Application, session: Session) -> None:
-    """Register ``GET /``, ``GET /static/{name}`` and ``GET /ws`` on ``app`` for ``session``.
+    """Register ``GET /``, ``GET /static/{name}``, ``GET /static/vendor/{name}`` and ``GET /ws`` on
+    ``app`` for ``session`` (and HEAD for the files).
 
     Also registers an ``on_shutdown`` handler that closes open WebSockets (code 1001), so the
     app's runner is not held up waiting for dashboard connections when the daemon stops.
@@ -270,19 +368,30 @@ def add_routes(app: web.Application, session: Session) -> None:
             headers=page_headers if name == "index.html" else headers,
         )
 
+    @documented(_file_operation("The live dashboard page (HTML)", None))
     async def index(request: web.Request) -> web.Response:
         """The live dashboard page (HTML)."""
         return _file("index.html")
 
+    @documented(_file_operation("The dashboard's script, style sheet or page", PAGE_FILES))
     async def static(request: web.Request) -> web.Response:
         """The dashboard's script, style sheet or page (name: dashboard.js, dashboard.css, index.html)."""
         name = request.match_info["name"]
-        if name not in STATIC_FILES:
+        if name not in PAGE_FILES:
             raise web.HTTPNotFound(text=f"no static file {name!r}")
         return _file(name)
 
+    @documented(_file_operation("The vendored chart library, uPlot (MIT)", VENDOR_FILES))
+    async def vendor(request: web.Request) -> web.Response:
+        """The vendored chart library, uPlot (name: uPlot.iife.min.js, uPlot.min.css)."""
+        name = request.match_info["name"]
+        if name not in VENDOR_FILES:
+            raise web.HTTPNotFound(text=f"no vendored file {name!r}")
+        return _file(f"vendor/{name}")
+
     allowed = {h.lower() for h in getattr(getattr(session.rig.config, "api", None), "allowed_hosts", ())}
 
+    @documented(WS_OPERATION)
     async def websocket(request: web.Request) -> web.WebSocketResponse:
         """WebSocket of live updates: a hello message, then an update about every 100 ms. Refused
         (403) unless ``Host`` is an IP literal, ``localhost`` or an ``[api] allowed_hosts`` name and
@@ -326,5 +435,6 @@ def add_routes(app: web.Application, session: Session) -> None:
     app.on_shutdown.append(close_websockets)
     app.router.add_get("/", index)
     app.router.add_get("/static/{name}", static)
+    app.router.add_get("/static/vendor/{name}", vendor)
     # No implicit HEAD for /ws: a WebSocket has nothing to show a HEAD request.
     app.router.add_route("GET", "/ws", websocket)

@@ -11,6 +11,7 @@ import contextlib
 import http.client
 import json
 import logging
+import re
 import threading
 import time
 import urllib.parse
@@ -188,12 +189,18 @@ def check_schema(value: Any, schema: dict[str, Any], doc: dict[str, Any], where:
 
 
 def check_documented(doc: dict[str, Any], method: str, path: str, reply: Reply) -> None:
-    """The reply's status is documented for the operation, and a JSON body matches its schema."""
+    """The reply's status is documented for the operation, with its content type and headers, and
+    a JSON body matches its schema."""
     op = doc["paths"][path][method.lower()]
     responses = op["responses"]
     key = str(reply.status)
     assert key in responses or "default" in responses, f"{method} {path}: {reply.status} undocumented"
     response = responses.get(key, responses.get("default", {}))
+    if response.get("content") and reply.body:
+        declared = response["content"]
+        assert reply.headers.get_content_type() in declared, (method, path, reply.status, reply.headers)
+    for name in response.get("headers", {}):
+        assert name in reply.headers, f"{method} {path}: {reply.status} without its header {name}"
     schema = response.get("content", {}).get("application/json", {}).get("schema")
     if schema is not None:
         assert reply.headers.get_content_type() == "application/json"
@@ -373,6 +380,7 @@ def test_an_oversized_body_is_413(live: tuple[Session, ApiServer]) -> None:
     session, server = live
     reply = call(server, "POST", "/learning", b" " * (2 << 20), token=TOKEN)
     assert reply.status == 413 and not session.inbox
+    check_documented(call(server, "GET", "/openapi.json").json(), "POST", "/learning", reply)
 
 
 def test_estop_then_clear(live: tuple[Session, ApiServer]) -> None:
@@ -511,6 +519,52 @@ def test_openapi_documents_exactly_the_routes(live: tuple[Session, ApiServer]) -
     learning = doc["paths"]["/learning"]["post"]["requestBody"]
     assert learning["required"] is True
     assert learning["content"]["application/json"]["schema"]["required"] == ["enabled"]
+
+
+def test_openapi_declares_the_dashboards_answers(live: tuple[Session, ApiServer]) -> None:
+    """/ws: 101 for a handshake, 400 for a plain GET, 403 for a foreign Origin; the files: 200 and
+    404; every read but /health and /ws: the read limiter's 429."""
+    _, server = live
+    doc = call(server, "GET", "/openapi.json").json()
+    handshake = {
+        "Connection": "Upgrade",
+        "Upgrade": "websocket",
+        "Sec-WebSocket-Version": "13",
+        "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ==",
+    }
+    ws = doc["paths"]["/ws"]["get"]
+    assert set(ws["responses"]) == {"101", "400", "403"}
+    for param in ws["parameters"]:
+        assert param["in"] == "header" and param["required"]
+        assert re.fullmatch(param["schema"].get("pattern", ".*"), handshake[param["name"]]), param
+    upgraded = call(server, "GET", "/ws", headers=handshake)  # the connection closes after the reply
+    assert upgraded.status == 101
+    check_documented(doc, "GET", "/ws", upgraded)
+    plain = call(server, "GET", "/ws")
+    assert plain.status == 400
+    check_documented(doc, "GET", "/ws", plain)
+    foreign = call(server, "GET", "/ws", headers={**handshake, "Origin": "http://evil.example"})
+    assert foreign.status == 403
+    check_documented(doc, "GET", "/ws", foreign)
+
+    for template, name in (("/static/{name}", "dashboard.js"), ("/static/vendor/{name}", "uPlot.min.css")):
+        assert doc["paths"][template]["get"]["parameters"][0]["schema"]["enum"]
+        for method in ("GET", "HEAD"):
+            found = call(server, method, template.format(name=name))
+            assert found.status == 200
+            check_documented(doc, method, template, found)
+            missing = call(server, method, template.format(name="nothing.js"))
+            assert missing.status == 404
+            check_documented(doc, method, template, missing)
+    check_documented(doc, "GET", "/", call(server, "GET", "/"))
+    for path, item in doc["paths"].items():
+        for method, op in item.items():
+            if method != "post":  # a command's 429 is the token check's
+                limited = path not in ("/health", "/ws")
+                assert ("429" in op["responses"]) == limited, (method, path)
+    health = doc["paths"]["/health"]["get"]["responses"]
+    assert set(health) == {"200", "503"}
+    assert "reason" in doc["components"]["schemas"]["Unhealthy"]["required"]
 
 
 # -- property: requests generated from the OpenAPI document never get a 5xx -----------------------
@@ -729,6 +783,7 @@ def test_failed_authentication_is_throttled_per_peer(live: tuple[Session, ApiSer
     # Used up: refused unchecked, even with the right token, and nothing reaches the loop.
     blocked = call(server, "POST", "/estop", {}, token=TOKEN)
     assert blocked.status == 429 and blocked.headers["Retry-After"] == "60"
+    check_documented(call(server, "GET", "/openapi.json").json(), "POST", "/estop", blocked)
     assert not session.rig.safety.estopped
     assert call(server, "GET", "/health").status in (200, 503)  # reads are not throttled
 
@@ -825,6 +880,7 @@ def test_a_read_flood_from_one_peer_is_answered_429_and_commands_still_pass(
     monkeypatch.setattr(guard, "READ_TARPIT_S", 0.0)  # the pause is for floods, not for this test
     monkeypatch.setattr(guard, "READS_PER_S_PER_PEER", 1e-6)  # no refill: however slow this machine is
     session, server = live
+    doc = openapi_document(server.app)  # not read over HTTP: that would take from the burst
     statuses = [call(server, "GET", "/status").status for _ in range(int(READ_BURST_PER_PEER) + 20)]
     assert statuses.count(200) == int(READ_BURST_PER_PEER) and statuses.count(429) == 20
     assert call(server, "GET", "/health").status in (200, 503)  # never limited
@@ -832,6 +888,10 @@ def test_a_read_flood_from_one_peer_is_answered_429_and_commands_still_pass(
     started = time.monotonic()
     limited = call(server, "GET", "/metrics")
     assert limited.status == 429 and limited.headers["Retry-After"] == "1"
+    check_documented(doc, "GET", "/metrics", limited)
+    for path in ("/", "/static/dashboard.js"):  # the dashboard's reads are limited, and say so
+        template = "/static/{name}" if path.startswith("/static") else path
+        check_documented(doc, "GET", template, call(server, "GET", path))
     assert time.monotonic() - started >= 0.2  # answered after the pause
     # Authenticated commands are not reads: the e-stop gets through the flood.
     assert call(server, "POST", "/estop", {}, token=TOKEN).status == 200

@@ -204,7 +204,7 @@ async def test_page_and_static_files(aiohttp_client: Any, beam_session: Session)
         assert resp.content_type == content_type, name
         assert resp.headers["X-Content-Type-Options"] == "nosniff"
         body = await resp.read()
-        assert body == (ROOT / "hil" / "dashboard" / "static" / name).read_bytes()
+        assert body == (ROOT / "hil" / "service" / "dashboard" / "static" / name).read_bytes()
     js = await (await client.get("/static/dashboard.js")).text()
     assert "sessionStorage" in js and "Bearer " in js and "new WebSocket(" in js
 
