@@ -12,6 +12,7 @@ import importlib.util
 import json
 import threading
 import time
+import urllib.parse
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import SimpleNamespace
@@ -32,6 +33,14 @@ BEAM_SIM = ROOT / "deploy" / "beam-sim.toml"
 SCREENSHOT = ROOT / "var" / "screenshots" / "dashboard.png"
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMEDRIVER = Path("/usr/bin/chromedriver")
+CHARTS = {
+    "plot-a": ["ball position"],
+    "plot-b": ["beam angle"],
+    "plot-command": ["command"],
+    "plot-reward": ["reward"],
+    "plot-episodes": ["ticks per episode", "mean of 10"],
+}
+"""The page's uPlot charts (element id) and the series each one's legend names."""
 TOKEN = "dashboard-test-token"
 HAVE_API = importlib.util.find_spec("hil.service.api") is not None
 TICK_KEYS = {"seq", "t", "tick", "obs", "filtered", "command", "reward", "mode"}
@@ -193,6 +202,7 @@ async def test_page_and_static_files(aiohttp_client: Any, beam_session: Session)
     assert "script-src 'self'" in resp.headers["Content-Security-Policy"]
     page = await resp.text()
     assert '<script src="/static/dashboard.js"' in page
+    assert '<script src="/static/vendor/uPlot.iife.min.js"' in page  # the vendored charts, served here
     assert "http://" not in page and "https://" not in page  # nothing from outside (no CDN)
     for element_id in ("mode", "ticks", "failures", "longest", "command", "token", "estop", "clear", "reply"):
         assert f'id="{element_id}"' in page, element_id
@@ -208,10 +218,20 @@ async def test_page_and_static_files(aiohttp_client: Any, beam_session: Session)
     js = await (await client.get("/static/dashboard.js")).text()
     assert "sessionStorage" in js and "Bearer " in js and "new WebSocket(" in js
 
-    # Only the three files: no listing, no other file of the package, no traversal.
-    for bad in ("", "__init__.py", "..%2F__init__.py", "../__init__.py", "static", "x.js"):
+    # Only the files listed: no listing, no other file of the package, no traversal.
+    for bad in ("", "__init__.py", "..%2F__init__.py", "../__init__.py", "static", "x.js", "vendor",
+                "vendor%2FuPlot.min.css", "vendor/LICENSE", "vendor/README.md", "vendor/dashboard.js",
+                "vendor/..%2Fdashboard.js"):  # fmt: skip
         resp = await client.get(f"/static/{bad}")
         assert resp.status == 404, bad
+    vendor = ROOT / "hil" / "service" / "dashboard" / "static" / "vendor"
+    assert "MIT License" in (vendor / "LICENSE").read_text()
+    assert "1.6.32" in (vendor / "README.md").read_text()
+    assert (
+        (vendor / "uPlot.iife.min.js")
+        .read_text()
+        .startswith("/*! https://github.com/leeoniya/uPlot (v1.6.32) */")
+    )
 
 
 @pytest.mark.asyncio
@@ -316,6 +336,19 @@ class ThreadedServer:
         self.loop.close()
 
 
+def requested_urls(performance_log: list[dict[str, Any]]) -> list[str]:
+    """The URLs of the requests in Chrome's performance log (its ``Network.requestWillBeSent``
+    events, the WebSocket's ``Network.webSocketCreated``)."""
+    urls = []
+    for entry in performance_log:
+        message = json.loads(entry["message"])["message"]
+        if message["method"] == "Network.requestWillBeSent":
+            urls.append(message["params"]["request"]["url"])
+        elif message["method"] == "Network.webSocketCreated":
+            urls.append(message["params"]["url"])
+    return urls
+
+
 def browser_app(session: Session) -> web.Application:
     """The daemon's app (API and dashboard) when hil.service.api exists, else the dashboard alone."""
     if not HAVE_API:
@@ -334,6 +367,7 @@ def browser_app(session: Session) -> web.Application:
 )
 def test_page_in_headless_chromium(beam_session: Session) -> None:
     webdriver = pytest.importorskip("selenium.webdriver")
+    from selenium.webdriver.common.action_chains import ActionChains
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
 
@@ -341,7 +375,8 @@ def test_page_in_headless_chromium(beam_session: Session) -> None:
     options.binary_location = str(CHROMIUM)
     for arg in ("--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--window-size=1400,1000"):
         options.add_argument(arg)
-    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    # The performance log carries every network request the page makes (Chrome's DevTools events).
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL", "performance": "ALL"})
     service = webdriver.ChromeService(str(CHROMEDRIVER))
 
     server = ThreadedServer(browser_app(beam_session))
@@ -367,6 +402,30 @@ def test_page_in_headless_chromium(beam_session: Session) -> None:
         assert text("failures").isdigit() and text("longest").isdigit()
         assert driver.find_element(By.ID, "token").get_attribute("type") == "password"
 
+        # The uPlot charts: one drawn canvas each, and a legend naming the chart's series.
+        for chart_id, labels in CHARTS.items():
+            chart = driver.find_element(By.ID, chart_id)
+            canvases = chart.find_elements(By.CSS_SELECTOR, ".uplot canvas")
+            assert len(canvases) == 1, chart_id
+            width, height = (int(canvases[0].get_attribute(a) or 0) for a in ("width", "height"))
+            assert width > 100 and height > 100, (chart_id, width, height)
+            legend = chart.find_element(By.CSS_SELECTOR, ".u-legend").text
+            assert all(label in legend for label in labels), (chart_id, legend)
+        # Once ticks arrived, the legend shows the newest values (not "–"): the charts have data.
+        wait.until(
+            lambda d: d.find_element(
+                By.CSS_SELECTOR, "#plot-command .u-series:nth-child(2) .u-value"
+            ).text.endswith(" V"),
+            "the command chart's legend shows no value",
+        )
+        # Dragging across a time chart zooms the time charts; a double-click follows live again.
+        over = driver.find_element(By.CSS_SELECTOR, "#plot-a .u-over")
+        ActionChains(driver).move_to_element_with_offset(over, -over.size["width"] // 4, 0).click_and_hold()\
+            .move_by_offset(over.size["width"] // 3, 0).release().perform()  # fmt: skip
+        wait.until(lambda d: text("view").startswith("zoomed"), f"no zoom after a drag: {text('view')!r}")
+        ActionChains(driver).double_click(over).perform()
+        wait.until(lambda d: text("view").startswith("live"), "a double-click did not follow live again")
+
         SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
         assert driver.save_screenshot(str(SCREENSHOT)), "screenshot not written"
 
@@ -390,6 +449,12 @@ def test_page_in_headless_chromium(beam_session: Session) -> None:
 
         errors = [e for e in driver.get_log("browser") if e["level"] == "SEVERE"]
         assert not errors, errors  # a script error or a CSP violation shows up here
+        # Every request the page made went to this server (no CDN, no font or map service).
+        urls = requested_urls(driver.get_log("performance"))
+        assert any(u.endswith("/static/vendor/uPlot.iife.min.js") for u in urls), urls
+        here = f"127.0.0.1:{server.port}"
+        off_host = [u for u in urls if urllib.parse.urlsplit(u).netloc != here and not u.startswith("data:")]
+        assert not off_host, off_host
 
         # The daemon's web server restarts: the page notices and reconnects by itself.
         port = server.port

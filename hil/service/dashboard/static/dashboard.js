@@ -1,6 +1,7 @@
-// hil live dashboard: reads the daemon's WebSocket (/ws), draws the plots on <canvas> with the small
-// plotting code below (no libraries: the page must work on a rig's offline network), and sends
-// E-STOP / CLEAR to the HTTP API with the bearer token typed into the page.
+// hil live dashboard: reads the daemon's WebSocket (/ws), draws the plots with uPlot (vendored and
+// served by the daemon under /static/vendor/: the page must work on a rig's offline network; drag to
+// zoom, a cursor with the values in each chart's legend), and sends E-STOP / CLEAR to the HTTP API
+// with the bearer token typed into the page.
 "use strict";
 
 (() => {
@@ -40,6 +41,7 @@
     sensorUnits: [],
     channels: [], // [{index, label, unit, scale}] for plot A and B
     ticks: [], // tick objects from the server, oldest first
+    t0: null, // rig time of the first tick shown: the time plots' zero
     episodes: [], // ticks per episode, oldest first
     episodesDropped: 0, // episodes trimmed off the front (so the x axis keeps true indices)
     lastMessageAt: 0,
@@ -64,240 +66,215 @@
 
   const caption = (ch) => (ch.unit && ch.unit !== "1" ? `${ch.label} (${ch.unit})` : ch.label);
 
-  // -- plotting ---------------------------------------------------------------------------------
-  // A step of 1, 2 or 5 times a power of ten giving about `count` intervals over [lo, hi].
-  function niceStep(lo, hi, count) {
-    const raw = (hi - lo) / Math.max(count, 1);
-    const mag = Math.pow(10, Math.floor(Math.log10(raw)));
-    const norm = raw / mag;
-    return (norm < 1.5 ? 1 : norm < 3.5 ? 2 : norm < 7.5 ? 5 : 10) * mag;
-  }
-
-  function formatTick(v, step) {
-    const digits = Math.max(0, -Math.floor(Math.log10(step) + 1e-9));
-    return Math.abs(v) < step / 2 ? "0" : v.toFixed(Math.min(digits, 6));
-  }
-
-  // Padded data range of the finite values in `ys`; `includeZero` keeps the zero line in view.
-  function yRange(seriesList, includeZero) {
-    let lo = Infinity;
-    let hi = -Infinity;
-    for (const s of seriesList) {
-      for (const y of s.ys) {
-        if (y === null || !Number.isFinite(y)) continue;
-        if (y < lo) lo = y;
-        if (y > hi) hi = y;
-      }
-    }
-    if (!Number.isFinite(lo)) return null; // nothing to show: say so rather than draw a fake axis
-    if (includeZero) {
-      lo = Math.min(lo, 0);
-      hi = Math.max(hi, 0);
-    }
-    if (hi - lo < 1e-12) {
-      const pad = Math.abs(hi) > 1e-12 ? Math.abs(hi) * 0.1 : 1;
-      return [lo - pad, hi + pad];
-    }
-    const pad = (hi - lo) * 0.08;
-    return [lo - pad, hi + pad];
-  }
-
-  class Plot {
-    constructor(canvas) {
-      this.canvas = canvas;
-      this.ctx = canvas.getContext("2d");
-      this.margin = { left: 56, right: 10, top: 10, bottom: 22 };
-    }
-
-    // Match the backing store to the displayed size (sharp lines on high-DPI screens).
-    resize() {
-      const dpr = window.devicePixelRatio || 1;
-      const w = Math.max(1, Math.round(this.canvas.clientWidth * dpr));
-      const h = Math.max(1, Math.round(this.canvas.clientHeight * dpr));
-      if (this.canvas.width !== w || this.canvas.height !== h) {
-        this.canvas.width = w;
-        this.canvas.height = h;
-      }
-      this.ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
-      this.w = this.canvas.clientWidth;
-      this.h = this.canvas.clientHeight;
-    }
-
-    // series: [{xs, ys, colour, label, points, width}]; opts: {xRange, xLabel, includeZero, integerX, bands}
-    draw(series, opts) {
-      this.resize();
-      const { ctx, margin: m } = this;
-      const pw = this.w - m.left - m.right;
-      const ph = this.h - m.top - m.bottom;
-      ctx.clearRect(0, 0, this.w, this.h);
-      ctx.font = "11px system-ui, sans-serif";
-      const [x0, x1] = opts.xRange;
-      const yr = yRange(series, opts.includeZero);
-      if (yr === null || pw <= 0 || ph <= 0 || !(x1 > x0)) {
-        ctx.fillStyle = COLOURS.text;
-        ctx.textAlign = "center";
-        ctx.textBaseline = "middle";
-        ctx.fillText("no data yet", this.w / 2, this.h / 2);
-        return;
-      }
-      const [y0, y1] = yr;
-      const sx = (x) => m.left + ((x - x0) / (x1 - x0)) * pw;
-      const sy = (y) => m.top + (1 - (y - y0) / (y1 - y0)) * ph;
-
-      // Mode bands first (behind everything): where the loop was not in control.
-      for (const band of opts.bands || []) {
-        ctx.fillStyle = band.colour;
-        const a = Math.max(sx(band.from), m.left);
-        const b = Math.min(sx(band.to), m.left + pw);
-        if (b > a) ctx.fillRect(a, m.top, b - a, ph);
-      }
-
-      // Grid and tick labels.
-      ctx.strokeStyle = COLOURS.grid;
-      ctx.fillStyle = COLOURS.text;
-      ctx.lineWidth = 1;
-      const ys = niceStep(y0, y1, Math.max(2, Math.floor(ph / 35)));
-      ctx.textAlign = "right";
-      ctx.textBaseline = "middle";
-      for (let y = Math.ceil(y0 / ys) * ys; y <= y1; y += ys) {
-        const py = Math.round(sy(y)) + 0.5;
-        ctx.beginPath();
-        ctx.moveTo(m.left, py);
-        ctx.lineTo(m.left + pw, py);
-        ctx.stroke();
-        ctx.fillText(formatTick(y, ys), m.left - 6, py);
-      }
-      let xs = niceStep(x0, x1, Math.max(2, Math.floor(pw / 70)));
-      if (opts.integerX) xs = Math.max(xs, 1); // episode numbers: no "episode 1.5"
-      ctx.textAlign = "center";
-      ctx.textBaseline = "top";
-      for (let x = Math.ceil(x0 / xs) * xs; x <= x1 + 1e-9; x += xs) {
-        const px = Math.round(sx(x)) + 0.5;
-        ctx.beginPath();
-        ctx.moveTo(px, m.top);
-        ctx.lineTo(px, m.top + ph);
-        ctx.stroke();
-        ctx.fillText(formatTick(x, xs) + (opts.xLabel || ""), px, m.top + ph + 4);
-      }
-      if (y0 < 0 && y1 > 0) {
-        ctx.strokeStyle = COLOURS.axis;
-        const pz = Math.round(sy(0)) + 0.5;
-        ctx.beginPath();
-        ctx.moveTo(m.left, pz);
-        ctx.lineTo(m.left + pw, pz);
-        ctx.stroke();
-      }
-
-      // Data, clipped to the plot area; null values leave a gap.
-      ctx.save();
-      ctx.beginPath();
-      ctx.rect(m.left, m.top, pw, ph);
-      ctx.clip();
-      for (const s of series) {
-        ctx.strokeStyle = s.colour;
-        ctx.fillStyle = s.colour;
-        ctx.lineWidth = s.width || 1.5;
-        ctx.beginPath();
-        let pen = false;
-        for (let i = 0; i < s.xs.length; i++) {
-          const y = s.ys[i];
-          if (y === null || !Number.isFinite(y)) {
-            pen = false;
-            continue;
-          }
-          const px = sx(s.xs[i]);
-          const py = sy(y);
-          if (pen) ctx.lineTo(px, py);
-          else ctx.moveTo(px, py);
-          pen = true;
-        }
-        ctx.stroke();
-        if (s.points) {
-          for (let i = 0; i < s.xs.length; i++) {
-            const y = s.ys[i];
-            if (y === null || !Number.isFinite(y)) continue;
-            ctx.fillRect(sx(s.xs[i]) - 1.5, sy(y) - 1.5, 3, 3);
-          }
-        }
-      }
-      ctx.restore();
-
-      // Legend when there is more than one series.
-      if (series.length > 1) {
-        ctx.textAlign = "right";
-        ctx.textBaseline = "top";
-        let ly = m.top + 2;
-        for (const s of series) {
-          ctx.fillStyle = s.colour;
-          ctx.fillText(s.label, m.left + pw - 4, ly);
-          ly += 13;
-        }
-      }
-    }
-  }
-
-  const plots = {
-    a: new Plot($("plot-a")),
-    b: new Plot($("plot-b")),
-    command: new Plot($("plot-command")),
-    reward: new Plot($("plot-reward")),
-    episodes: new Plot($("plot-episodes")),
+  // -- plotting (uPlot) -------------------------------------------------------------------------
+  const CHART_HEIGHT = 180;
+  const AXIS = {
+    stroke: COLOURS.text,
+    font: "11px system-ui, sans-serif",
+    grid: { stroke: COLOURS.grid, width: 1 },
+    ticks: { stroke: COLOURS.grid, width: 1 },
   };
+  // A legend value: at the cursor, or the newest one while the cursor is elsewhere.
+  const legendValue = (format) => (u, v, si, idx) => {
+    if (idx === null || idx === undefined) {
+      const values = u.data[si];
+      v = values && values.length ? values[values.length - 1] : null;
+    }
+    return v === null || v === undefined ? "–" : format(v);
+  };
+  const INTEGER_STEPS = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000, 20000, 50000];
 
-  // Shaded spans of rig time where the mode was not "active" (x relative to the newest tick).
-  function modeBands(ticks, tNow) {
+  // What the plots show: following the newest data, or a range the operator zoomed into. The time
+  // plots share one view (and one cursor), the learning curve has its own.
+  const views = { time: { follow: true, range: null }, episodes: { follow: true, range: null } };
+
+  // y range of the visible data, padded; `includeZero` keeps the zero line in view.
+  function yRange(includeZero) {
+    return (u, min, max) => {
+      if (min === null || max === null || !Number.isFinite(min) || !Number.isFinite(max)) return [-1, 1];
+      if (includeZero) {
+        min = Math.min(min, 0);
+        max = Math.max(max, 0);
+      }
+      if (max - min < 1e-12) {
+        const pad = Math.abs(max) > 1e-12 ? Math.abs(max) * 0.1 : 1;
+        return [min - pad, max + pad];
+      }
+      const pad = (max - min) * 0.08;
+      return [min - pad, max + pad];
+    };
+  }
+
+  // Shaded spans of rig time where the mode was not "active", behind the series.
+  function drawBands(u) {
+    const bands = u.hilBands || [];
+    if (!bands.length) return;
+    const { ctx, bbox } = u;
+    ctx.save();
+    for (const band of bands) {
+      const a = Math.max(u.valToPos(band.from, "x", true), bbox.left);
+      const b = Math.min(u.valToPos(band.to, "x", true), bbox.left + bbox.width);
+      if (b > a) {
+        ctx.fillStyle = band.colour;
+        ctx.fillRect(a, bbox.top, b - a, bbox.height);
+      }
+    }
+    ctx.restore();
+  }
+
+  // A drag selects a range: zoom that view into it (every chart of the view), stop following.
+  function onSelect(viewName) {
+    return (u) => {
+      const sel = u.select;
+      if (sel.width < 3) return;
+      const view = views[viewName];
+      view.follow = false;
+      view.range = [u.posToVal(sel.left, "x"), u.posToVal(sel.left + sel.width, "x")];
+      u.setSelect({ left: 0, top: 0, width: 0, height: 0 }, false);
+      showView();
+      state.dirty = true;
+    };
+  }
+
+  function showView() {
+    const zoomed = !views.time.follow || !views.episodes.follow;
+    $("view").textContent = zoomed
+      ? "zoomed: double-click a plot to follow live again."
+      : `live: the last ${WINDOW_S} s of rig time (0 s: the first tick shown). Drag across a plot to zoom ` +
+        "(the time plots together), double-click to follow live again.";
+  }
+
+  // series: [{label, stroke, width, points, digits, unit}]; the first entry of data is x.
+  function makeChart(elementId, xLabel, xFormat, series, { viewName, includeZero, integerX }) {
+    const el = $(elementId);
+    const opts = {
+      width: Math.max(200, el.clientWidth),
+      height: CHART_HEIGHT,
+      legend: { show: true, live: true },
+      // Drag selects (onSelect zooms the view); the time plots share one cursor.
+      cursor: { drag: { x: true, y: false, setScale: false }, ...(viewName === "time" ? { sync: { key: "hil-time" } } : {}) },
+      scales: { x: { time: false, auto: false, min: 0, max: WINDOW_S }, y: { range: yRange(includeZero) } },
+      axes: [
+        { ...AXIS, values: (u, splits) => splits.map(xFormat), ...(integerX ? { incrs: INTEGER_STEPS } : {}) },
+        { ...AXIS, size: 56 },
+      ],
+      series: [
+        { label: xLabel, value: legendValue(xFormat) },
+        ...series.map((s) => ({
+          label: s.label,
+          stroke: s.stroke,
+          width: s.width || 1.5,
+          points: s.points ? { show: true, size: 4, fill: s.stroke } : { show: false },
+          value: legendValue((v) => v.toFixed(s.digits === undefined ? 3 : s.digits) + (s.unit ? " " + s.unit : "")),
+          spanGaps: false,
+        })),
+      ],
+      hooks: { drawClear: [drawBands], setSelect: [onSelect(viewName)] },
+    };
+    const data = [[], ...series.map(() => [])];
+    const u = new uPlot(opts, data, el);
+    u.hilBands = [];
+    u.over.addEventListener("dblclick", () => {
+      views[viewName].follow = true;
+      views[viewName].range = null;
+      showView();
+      state.dirty = true;
+    });
+    return u;
+  }
+
+  const timeFormat = (v) => `${+v.toFixed(3)} s`;
+  const episodeFormat = (v) => String(Math.round(v));
+  let charts = null; // made at the first hello, when the sensors' names and units are known
+
+  function makeCharts() {
+    const time = { viewName: "time" };
+    const a = state.channels[0];
+    const b = state.channels[1];
+    const beam = state.kind === "beam";
+    charts = {
+      a: makeChart("plot-a", "time", timeFormat, [{ label: a.label, stroke: COLOURS.a, unit: a.unit }],
+        { ...time, includeZero: beam }),
+      b: makeChart("plot-b", "time", timeFormat, [{ label: b.label, stroke: COLOURS.b, unit: b.unit }],
+        { ...time, includeZero: beam }),
+      command: makeChart("plot-command", "time", timeFormat,
+        [{ label: "command", stroke: COLOURS.command, unit: "V", digits: 2 }], { ...time, includeZero: true }),
+      reward: makeChart("plot-reward", "time", timeFormat,
+        [{ label: "reward", stroke: COLOURS.reward }], { ...time, includeZero: true }),
+      episodes: makeChart("plot-episodes", "episode", episodeFormat, [
+        { label: "ticks per episode", stroke: COLOURS.episodes, width: 1, points: true, digits: 0 },
+        { label: "mean of 10", stroke: COLOURS.mean, width: 2, digits: 1 },
+      ], { viewName: "episodes", includeZero: true, integerX: true }),
+    };
+  }
+
+  function dropCharts() {
+    if (charts) for (const u of Object.values(charts)) u.destroy();
+    charts = null;
+  }
+
+  // Mode spans (rig time less t0) where the loop was not in control.
+  function modeBands(ticks, t0) {
     const bands = [];
     let start = null;
     let mode = null;
     for (const tk of ticks) {
       if (tk.t === null) continue;
       if (tk.mode !== mode) {
-        if (start !== null && mode !== "active") bands.push({ from: start - tNow, to: tk.t - tNow, mode });
+        if (start !== null && mode !== "active") bands.push({ from: start - t0, to: tk.t - t0, mode });
         start = tk.t;
         mode = tk.mode;
       }
     }
-    if (start !== null && mode !== "active") bands.push({ from: start - tNow, to: 0, mode });
+    const last = ticks.length ? ticks[ticks.length - 1].t : null;
+    if (start !== null && mode !== "active" && last !== null) bands.push({ from: start - t0, to: last - t0, mode });
     return bands.map((b) => ({ ...b, colour: (MODE_COLOURS[b.mode] || MODE_COLOURS.inactive) + "40" }));
   }
 
+  function show(u, data, range, bands) {
+    u.hilBands = bands || [];
+    u.batch(() => {
+      u.setData(data, false);
+      u.setScale("x", { min: range[0], max: range[1] });
+      // The legend follows the cursor; without one over this chart it shows the newest values.
+      if (u.cursor.idx === null || u.cursor.idx === undefined) u.setLegend({ idx: null });
+    });
+  }
+
   function render() {
-    const ticks = state.ticks;
-    const last = ticks.length ? ticks[ticks.length - 1] : null;
-    const tNow = last && last.t !== null ? last.t : 0;
-    const shown = ticks.filter((tk) => tk.t !== null && tk.t >= tNow - WINDOW_S);
-    const xs = shown.map((tk) => tk.t - tNow);
-    const bands = modeBands(shown, tNow);
-    const timeOpts = { xRange: [-WINDOW_S, 0], xLabel: " s", bands };
-    const obsSeries = (ch, colour) => ({
-      xs,
-      ys: shown.map((tk) => {
+    if (!charts) return;
+    const ticks = state.ticks.filter((tk) => tk.t !== null);
+    if (state.t0 === null && ticks.length) state.t0 = ticks[0].t;
+    const t0 = state.t0 || 0;
+    const last = ticks.length ? ticks[ticks.length - 1].t - t0 : 0;
+    const time = views.time;
+    const range = time.follow || !time.range ? [last - WINDOW_S, last] : time.range;
+    const xs = ticks.map((tk) => tk.t - t0);
+    const bands = modeBands(ticks, t0);
+    const obs = (ch) =>
+      ticks.map((tk) => {
         const v = tk.obs[ch.index];
         return v === null || v === undefined ? null : v * ch.scale;
-      }),
-      colour,
-      label: ch.label,
-    });
-    if (state.channels.length === 2) {
-      plots.a.draw([obsSeries(state.channels[0], COLOURS.a)], { ...timeOpts, includeZero: state.kind === "beam" });
-      plots.b.draw([obsSeries(state.channels[1], COLOURS.b)], { ...timeOpts, includeZero: state.kind === "beam" });
-    }
-    plots.command.draw([{ xs, ys: shown.map((tk) => tk.command), colour: COLOURS.command, label: "command" }],
-      { ...timeOpts, includeZero: true });
-    plots.reward.draw([{ xs, ys: shown.map((tk) => tk.reward), colour: COLOURS.reward, label: "reward" }],
-      { ...timeOpts, includeZero: true });
+      });
+    show(charts.a, [xs, obs(state.channels[0])], range, bands);
+    show(charts.b, [xs, obs(state.channels[1])], range, bands);
+    show(charts.command, [xs, ticks.map((tk) => tk.command)], range, bands);
+    show(charts.reward, [xs, ticks.map((tk) => tk.reward)], range, bands);
 
     const eps = state.episodes;
     const first = state.episodesDropped + 1;
     const exs = eps.map((_, i) => first + i);
-    const mean = movingMean(eps, 10);
-    plots.episodes.draw(
-      [
-        { xs: exs, ys: eps, colour: COLOURS.episodes, label: "ticks per episode", points: true, width: 1 },
-        { xs: exs, ys: mean, colour: COLOURS.mean, label: "mean of 10", width: 2 },
-      ],
-      { xRange: [first - 0.5, Math.max(first + eps.length - 0.5, first + 0.5)], includeZero: true, integerX: true },
-    );
+    const view = views.episodes;
+    const eRange = view.follow || !view.range ? [first - 0.5, Math.max(first + eps.length - 0.5, first + 0.5)] : view.range;
+    show(charts.episodes, [exs, eps, movingMean(eps, 10)], eRange);
+  }
+
+  function resize() {
+    if (!charts) return;
+    for (const [name, u] of Object.entries(charts)) {
+      const width = Math.max(200, $(`plot-${name}`).clientWidth);
+      if (width !== u.width) u.setSize({ width, height: CHART_HEIGHT });
+    }
   }
 
   function movingMean(values, n) {
@@ -314,6 +291,7 @@
   function frame() {
     if (state.dirty) {
       state.dirty = false;
+      resize();
       render();
     }
     requestAnimationFrame(frame);
@@ -343,12 +321,15 @@
     state.sensorNames = msg.sensor_names || [];
     state.sensorUnits = msg.sensor_units || [];
     state.ticks = [];
+    state.t0 = null;
     state.episodes = [];
     state.episodesDropped = 0;
     $("rig").textContent = msg.rig;
     $("kind").textContent = msg.kind;
     document.title = `hil ${msg.rig}`;
     setupChannels();
+    dropCharts(); // the sensors' names and units may differ after a reconnect
+    makeCharts();
     state.dirty = true;
   }
 
@@ -358,6 +339,7 @@
       // Rig time going backwards means a new run behind the same server: drop the old trace.
       if (ticks.length && tk.t !== null && ticks[ticks.length - 1].t !== null && tk.t < ticks[ticks.length - 1].t) {
         ticks.length = 0;
+        state.t0 = null;
       }
       ticks.push(tk);
     }
