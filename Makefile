@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 CONFIG ?= deploy/beam-sim.toml
 
-.PHONY: run test lint venv clean experiment emulate bench-wire
+.PHONY: run test lint venv clean experiment emulate bench-wire screenshots
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -54,6 +54,11 @@ bench-wire: $(STAMP)
 	mkdir -p var
 	unshare -rn sh -c 'ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && \
 		$(BIN)/hil bench wire-roundtrip --summary var/bench-wire.json'
+
+## screenshots: docs/img/dashboard.png and docs/img/plot.png from a 40 s run of the simulated beam
+## (headless Chromium on the dashboard, hil record and hil plot; see deploy/screenshots.py)
+screenshots: $(STAMP)
+	$(BIN)/python deploy/screenshots.py --out docs/img
 
 clean:
 	rm -rf $(VENV) var build *.egg-info .pytest_cache .ruff_cache .hypothesis
