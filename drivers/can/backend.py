@@ -255,8 +255,8 @@ class CanBackend(Backend):
                     raise self._missing(where, f"bit {s.bit} beyond the {dbc_signal.length}-bit {s.signal!r}")
                 lo, hi, unit = 0.0, 1.0, s.unit or "1"
             else:
-                a, b = (v * s.scale for v in self._codec.signal_limits(s.message, s.signal))
-                lo, hi, unit = min(a, b), max(a, b), s.unit or (dbc_signal.unit or "")
+                m, n = (v * s.scale for v in self._codec.signal_limits(s.message, s.signal))
+                lo, hi, unit = min(m, n), max(m, n), s.unit or (dbc_signal.unit or "")
             lo = s.lo if math.isfinite(s.lo) else lo
             hi = s.hi if math.isfinite(s.hi) else hi
             sensors.append(ChannelSpec(s.name, unit, lo, hi))

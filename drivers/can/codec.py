@@ -13,7 +13,7 @@ import math
 from collections import Counter
 from collections.abc import Mapping
 from pathlib import Path
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import can
 import cantools.database
@@ -228,8 +228,10 @@ class CanFrameCodec:
             self.rejected["length"] += 1
             return None
         try:
-            raw = dbc.decode(data, decode_choices=False, scaling=False)
-            physical = dbc.decode(data, decode_choices=False, scaling=True)
+            # Without decode_containers and decode_choices, decode() returns one number per signal;
+            # cantools types it for containers and choice strings too.
+            raw = cast(dict[str, int | float], dbc.decode(data, decode_choices=False, scaling=False))
+            physical = cast(dict[str, int | float], dbc.decode(data, decode_choices=False, scaling=True))
         except Exception:  # cantools' DecodeError and friends: the bytes do not fit the message
             self.rejected["malformed"] += 1
             return None
@@ -245,8 +247,8 @@ class CanFrameCodec:
         return DecodedFrame(
             name=dbc.name,
             frame_id=dbc.frame_id,
-            signals={k: float(v) for k, v in physical.items()},  # type: ignore[arg-type]
-            raw={k: int(v) for k, v in raw.items()},  # type: ignore[call-overload]
+            signals={k: float(v) for k, v in physical.items()},
+            raw={k: int(v) for k, v in raw.items()},
         )
 
     def reset_counters(self) -> None:

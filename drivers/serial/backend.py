@@ -114,7 +114,7 @@ class SerialBackend(Backend):
         # guards the tx state.
         self._lock = threading.Lock()
         self._port_lock = threading.Lock()
-        self._port: serial.SerialBase | None = None
+        self._port: serial.Serial | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._cycle = threading.Event()  # a write failed: the receiver should reopen the port
@@ -152,7 +152,7 @@ class SerialBackend(Backend):
         """
         if self._opened:
             return
-        port: serial.SerialBase | None
+        port: serial.Serial | None
         try:
             port = self._open_port()
         except _PORT_ERRORS as exc:
@@ -371,7 +371,7 @@ class SerialBackend(Backend):
             self._sync_tx = False
 
     # -- receive (receiver thread) -------------------------------------------------------------
-    def _open_port(self) -> serial.SerialBase:
+    def _open_port(self) -> serial.Serial:
         port = serial.serial_for_url(
             self.config.port,
             baudrate=self.config.baudrate,
@@ -390,12 +390,12 @@ class SerialBackend(Backend):
         return port
 
     @staticmethod
-    def _close_port(port: serial.SerialBase) -> None:
+    def _close_port(port: serial.Serial) -> None:
         with contextlib.suppress(*_PORT_ERRORS):  # the device may be gone already: best effort
             port.close()
 
     @staticmethod
-    def _cancel_read(port: serial.SerialBase) -> None:
+    def _cancel_read(port: serial.Serial) -> None:
         cancel = getattr(port, "cancel_read", None)  # POSIX ports only
         if cancel is not None:
             with contextlib.suppress(*_PORT_ERRORS):
@@ -405,7 +405,7 @@ class SerialBackend(Backend):
         with self._lock:
             self._last_error = message
 
-    def _drop_port(self, port: serial.SerialBase, why: str) -> None:
+    def _drop_port(self, port: serial.Serial, why: str) -> None:
         """Close a failed port and report the link down (in this order: once ``link_down`` shows,
         the device is no longer held open)."""
         with self._port_lock:
@@ -417,7 +417,7 @@ class SerialBackend(Backend):
             self._port_errors += 1
             self._last_error = why
 
-    def _receive(self, port: serial.SerialBase | None) -> None:
+    def _receive(self, port: serial.Serial | None) -> None:
         first_s, longest_s = self.config.reconnect_backoff_s
         delay_s = first_s
         try:
@@ -451,7 +451,7 @@ class SerialBackend(Backend):
             with self._lock:
                 self._link_up = False
 
-    def _reopen(self) -> serial.SerialBase | None:
+    def _reopen(self) -> serial.Serial | None:
         try:
             port = self._open_port()
         except _PORT_ERRORS as exc:
