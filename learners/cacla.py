@@ -56,7 +56,7 @@ WIDTH_FACTOR = 1.42
 """Thesis section 5.1 (Fig. 5.1): width = 1.42 (~sqrt 2) x the centre spacing covers the state space."""
 
 
-def _bounds(value: float | Sequence[float] | None, n: int, fill: float) -> np.ndarray:
+def _bounds(value: float | Sequence[float] | np.ndarray | None, n: int, fill: float) -> np.ndarray:
     """A length-n array of action bounds: ``fill`` everywhere for None, else value broadcast."""
     if value is None:
         return np.full(n, fill)
@@ -199,8 +199,8 @@ class CACLA(Learner):
         sigma_min: float = 0.0,
         alpha_decay: float = 1.0,
         alpha_min: float = 0.0,
-        action_low: float | Sequence[float] | None = None,
-        action_high: float | Sequence[float] | None = None,
+        action_low: float | Sequence[float] | np.ndarray | None = None,
+        action_high: float | Sequence[float] | np.ndarray | None = None,
     ) -> None:
         if network.n_outputs < 2:
             raise ValueError("the network needs output 0 for V and one output per action dimension")

@@ -124,7 +124,37 @@ def _initial_weights(
     return np.clip(w, 0.0, 1.0)
 
 
-class NeurofuzzyNetwork:
+class _CentreOfSums:
+    """Centre-of-sums defuzzification and its gradient, shared by :class:`NeurofuzzyNetwork` and
+    :class:`FuzzyGrid` (from their rule confidences, output sets and default output)."""
+
+    w: np.ndarray
+    areas: np.ndarray
+    centres: np.ndarray
+    _area_centres: np.ndarray
+    default_output: float
+
+    def centre_of_sums(self, mu: np.ndarray) -> tuple[float, float]:
+        """(output y, denominator) of CoS for rule activations ``mu`` (``default_output`` and 0
+        when no rule fires into any output set)."""
+        g = mu @ self.w  # total scaling of each output set
+        den = float(g @ self.areas)
+        if den <= 0.0:
+            return self.default_output, 0.0
+        return float(g @ self._area_centres) / den, den
+
+    def gradient_at(self, mu: np.ndarray, y: float, den: float) -> np.ndarray:
+        """dy/dw from :meth:`evaluate`'s results: mu_i A_j (c_j - y) / den, shape (n_rules, n_outputs).
+
+        Where the denominator is 0 the output is the constant default and jumps to c_j as soon as
+        any w_ij of a firing rule becomes positive: there is no derivative, and zeros are returned.
+        """
+        if den <= 0.0:
+            return np.zeros_like(self.w)
+        return np.outer(mu, self.areas * (self.centres - y) / den)
+
+
+class NeurofuzzyNetwork(_CentreOfSums):
     """The Fig. 3 network: slip and force in, motor voltage out, rule confidences ``w`` trainable.
 
     Args:
@@ -250,25 +280,6 @@ class NeurofuzzyNetwork:
             "output_width": self.output_width,
             "default_output": self.default_output,
         }
-
-    def centre_of_sums(self, mu: np.ndarray) -> tuple[float, float]:
-        """(output y, denominator) of CoS for rule activations ``mu`` (``default_output`` and 0
-        when no rule fires into any output set)."""
-        g = mu @ self.w  # total scaling of each output set
-        den = float(g @ self.areas)
-        if den <= 0.0:
-            return self.default_output, 0.0
-        return float(g @ self._area_centres) / den, den
-
-    def gradient_at(self, mu: np.ndarray, y: float, den: float) -> np.ndarray:
-        """dy/dw from :meth:`evaluate`'s results: mu_i A_j (c_j - y) / den, shape (n_rules, n_outputs).
-
-        Where the denominator is 0 the output is the constant default and jumps to c_j as soon as
-        any w_ij of a firing rule becomes positive: there is no derivative, and zeros are returned.
-        """
-        if den <= 0.0:
-            return np.zeros_like(self.w)
-        return np.outer(mu, self.areas * (self.centres - y) / den)
 
     def gradient(self, slip: float, force: float) -> np.ndarray:
         """dy/dw, shape (n_rules, n_outputs) (analytic; see :meth:`gradient_at`)."""
@@ -437,7 +448,7 @@ def rule_grid(net: NeurofuzzyNetwork, threshold: float = 0.05) -> str:
     return "\n".join(line.rstrip() for line in lines)
 
 
-class FuzzyGrid:
+class FuzzyGrid(_CentreOfSums):
     """The Fig. 3 network generalised to any number of inputs: one rule per cell of the grid of
     input terms (product firing strength), the same output terms, rule confidences and centre of
     sums. With the beam's four state variables in 5, 6, 3 and 2 terms it has the 180 rules of seed
@@ -474,7 +485,7 @@ class FuzzyGrid:
         self.n_rules = int(np.prod([len(c) for c in self.input_centres]))
         self.w = _initial_weights((self.n_rules, self.n_outputs), weights, rng, initial_weight)
 
-    def rule_activations(self, x: Sequence[float]) -> np.ndarray:
+    def rule_activations(self, x: Sequence[float] | np.ndarray) -> np.ndarray:
         """Firing strengths, row-major over the inputs (first input slowest, like the boxes)."""
         mu = np.ones(1)
         for value, centres in zip(x, self.input_centres, strict=False):
@@ -489,9 +500,6 @@ class FuzzyGrid:
         """(rule activations, output, CoS denominator) for observation ``x``."""
         mu = self.rule_activations(x)
         return (mu, *self.centre_of_sums(mu))
-
-    centre_of_sums = NeurofuzzyNetwork.centre_of_sums
-    gradient_at = NeurofuzzyNetwork.gradient_at
 
     def describe(self) -> dict[str, Any]:
         return {

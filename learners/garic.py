@@ -122,7 +122,7 @@ class GARIC(Learner):
 
     kind = "garic"
     version = 1
-    structure = ("slip_centres", "force_centres", "output_centres")
+    structure: tuple[str, ...] = ("slip_centres", "force_centres", "output_centres")
 
     def __init__(
         self,

@@ -21,7 +21,7 @@ import contextlib
 import multiprocessing
 import threading
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import Any, Literal, overload
 
 import numpy as np
 
@@ -88,11 +88,16 @@ class _Worker:
         with contextlib.suppress(OSError):  # stopped while sending: the job goes with the worker
             self._conn.send(job)
 
+    @overload
+    def result(self, *, block: Literal[True]) -> tuple[np.ndarray, int, float]: ...
+    @overload
+    def result(self, *, block: bool) -> tuple[np.ndarray, int, float] | None: ...
     def result(self, *, block: bool) -> tuple[np.ndarray, int, float] | None:
         """The finished retraining, or None if it is still running (``block=False``)."""
         if not block and not self._conn.poll():
             return None
-        return self._conn.recv()  # type: ignore[no-any-return]
+        result: tuple[np.ndarray, int, float] = self._conn.recv()
+        return result
 
     def stop(self) -> None:
         self._process.terminate()
@@ -225,6 +230,7 @@ class Hybrid(GARIC):
     def _collect(self) -> None:
         if self._job is None or self._worker is None:
             return
+        result: tuple[np.ndarray, int, float] | None
         if self.deterministic:
             if self.steps - self._started_step < self.apply_after_steps:
                 return
