@@ -47,6 +47,12 @@ class BeamSensorModel:
     _end: float
     _injector: Any
     _t: float
+    # Blocks of draws (_refill)
+    _normals: list[list[float]]
+    _uniforms: list[list[float]]
+    _draw: int
+    _walk: list[float]
+    _walk_i: int
 
     def _true_position_angle(self) -> tuple[float, float]:
         """The true ball position (m) and beam angle (rad) now."""

@@ -32,7 +32,7 @@ import gymnasium
 import numpy as np
 from gymnasium import spaces
 
-from hil.config import HilConfig, load_config
+from hil.config import BulletBeamConfig, HilConfig, SimBackendConfig, load_config
 from hil.core.backend import Command, SimulatedBackend
 from hil.core.clock import VirtualClock
 from hil.core.filters import State
@@ -149,7 +149,7 @@ class HilRigEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         act = spec.actuators[0]
         self.action_space = spaces.Box(np.array([act.lo], FLOAT), np.array([act.hi], FLOAT), dtype=FLOAT)
         lo, hi = self._observation_bounds()
-        self.observation_space = spaces.Box(lo, hi, dtype=FLOAT)
+        self.observation_space: spaces.Box = spaces.Box(lo, hi, dtype=FLOAT)
         self._state: State | None = None
         self._held_V = 0.0
         self._closed = False
@@ -179,7 +179,9 @@ class HilRigEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         elif self.config.rig.kind == "beam":
             pos = spec.sensors[spec.sensor_index("ball_position_m")]
             ang = spec.sensors[spec.sensor_index("beam_angle_rad")]
-            physics = self.config.backend.physics  # type: ignore[union-attr]
+            beam = self.config.backend
+            assert isinstance(beam, SimBackendConfig | BulletBeamConfig)  # a simulated beam (see _build)
+            physics = beam.physics
             # Fastest ball: rolling the whole strip down the steepest beam (seed 000: x'' = (5/7) g sin th).
             accel = 5.0 / 7.0 * physics.g_m_s2 * math.sin(math.radians(physics.bumper_deg))
             speed = BEAM_SPEED_MARGIN * math.sqrt(2.0 * accel * (pos.hi - pos.lo))

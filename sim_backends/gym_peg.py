@@ -43,7 +43,7 @@ class PegInHoleEnv(gymnasium.Env[np.ndarray, np.ndarray]):
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict]:
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
         world = self._ensure_world(seed)
         sensed = world.reset()
@@ -66,4 +66,4 @@ class PegInHoleEnv(gymnasium.Env[np.ndarray, np.ndarray]):
 def register() -> None:
     """Register ``hil/PegInHole-v0`` with a 100-step TimeLimit (idempotent)."""
     if PEG_ID not in gymnasium.registry:
-        gymnasium.register(id=PEG_ID, entry_point=PegInHoleEnv, max_episode_steps=TRIAL_STEPS)
+        gymnasium.register(id=PEG_ID, entry_point=f"{__name__}:PegInHoleEnv", max_episode_steps=TRIAL_STEPS)

@@ -15,7 +15,7 @@ pybullet is loaded only when an environment is created. Call :func:`register` (i
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, SupportsFloat
+from typing import Any, SupportsFloat
 
 import gymnasium
 import numpy as np
@@ -36,7 +36,7 @@ class SnakeHeadLiftEnv(gymnasium.Env):
         render_mode: only None is supported.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium's class attribute)
 
     def __init__(
         self,
