@@ -415,7 +415,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     token = (
         read_token(args.token_file) if args.token_file is not None else token_from_config(config.telemetry)
     )
-    clock = VirtualClock() if args.lockstep else SpinClock(config.realtime.spin_us * 1e-6)
+    spin = None if args.lockstep else SpinClock(config.realtime.spin_us * 1e-6)
+    clock = VirtualClock() if spin is None else spin
     backend_options: dict[str, Any] = {}
     if args.record_can is not None:
         if config.backend.kind != "can":
@@ -518,13 +519,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     realtime, collector = None, None
     faults_before = resource.getrusage(resource.RUSAGE_SELF).ru_majflt
-    if not args.lockstep:
+    if spin is not None:  # not --lockstep
         # Here, on the loop's thread, after the telemetry and HTTP threads exist: they stay SCHED_OTHER.
         realtime = apply_realtime(config.realtime)
         for line in realtime.warnings:
             print(f"hil: warning: realtime: {line}", file=sys.stderr, flush=True)
         if config.realtime.spin_needs_realtime and not realtime.realtime_policy:
-            clock.spin_s = 0.0  # type: ignore[attr-defined]  # see RealtimeConfig.spin_needs_realtime
+            spin.spin_s = 0.0  # see RealtimeConfig.spin_needs_realtime
         if config.realtime.gc_freeze:
             collector = SlackCollector(config.realtime.gc_slack_us * 1e-6, clock.now)
             session.loop.on_slack = collector
@@ -540,10 +541,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         if telemetry is not None:
             telemetry.close()
         notifier.close()
-    if realtime is not None:
+    if realtime is not None and spin is not None:  # (both or neither)
         summary["realtime"] = {
             **realtime.to_dict(),
-            "spin_us": round(clock.spin_s * 1e6, 3),  # type: ignore[attr-defined]
+            "spin_us": round(spin.spin_s * 1e6, 3),
             "gc": collector.stats() if collector is not None else None,
             # Pages read back from disk during the run (evicted code or data): each one is a stall
             # of milliseconds; mlockall keeps them resident.

@@ -24,11 +24,13 @@ from hil.config.beam import BeamInitial as BeamInitial
 from hil.config.beam import BeamNoise as BeamNoise
 from hil.config.beam import BeamPhysics as BeamPhysics
 from hil.config.beam import BeamSimConfig as BeamSimConfig
-from hil.config.beam import SimBackendConfig
-from hil.config.bullet import BulletBeamConfig, BulletGripperConfig
-from hil.config.drivers import CanBackendConfig, SerialBackendConfig
+from hil.config.beam import SimBackendConfig as SimBackendConfig
+from hil.config.bullet import BulletBeamConfig as BulletBeamConfig
+from hil.config.bullet import BulletGripperConfig as BulletGripperConfig
+from hil.config.drivers import CanBackendConfig as CanBackendConfig
+from hil.config.drivers import SerialBackendConfig as SerialBackendConfig
 from hil.config.fault import FaultConfig as FaultConfig
-from hil.config.gripper import GripperSimConfig
+from hil.config.gripper import GripperSimConfig as GripperSimConfig
 from hil.config.tomlconf import build, field_range, load_toml
 
 # -- filter ----------------------------------------------------------------------------------------
@@ -556,7 +558,7 @@ class HilConfig:
         if safety_rig != rig:
             raise ValueError(("safety.kind", f"is {self.safety.kind!r}, not the {rig!r} rig's"))
         # Cross-checks against a simulated rig's physics (a real rig's limits are its own).
-        physics = getattr(self.backend, "physics", None)
+        physics: object = getattr(self.backend, "physics", None)
         if (
             isinstance(self.safety, SafetyConfig)
             and hasattr(physics, "voltage_max_V")

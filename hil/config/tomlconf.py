@@ -157,7 +157,8 @@ def build(cls: type[T], table: Mapping[str, Any], *, file: str | Path, key: str 
         TypeError: if *cls* (or a dataclass it contains) is not a frozen dataclass or uses an
             annotation or metadata this module does not support.
     """
-    _check_schema(cls)
+    schema: type = cls  # functools.cache wants a Hashable, and mypy does not take type[T] for one
+    _check_schema(schema)
     try:
         if not isinstance(table, Mapping):
             raise _Invalid(key, f"expected a table, got {_show(table)}")

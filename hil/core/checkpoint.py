@@ -483,16 +483,15 @@ def _encode_scalar(value: object) -> dict[str, Any] | None:
     """JSON node of a Python scalar, or None if ``value`` is not one of the supported scalars."""
     # Exact type checks: bool is an int subclass, and subclasses such as IntEnum would not come
     # back as the same type.
-    kind = type(value)
     if value is None:
         return {"t": "none"}
-    if kind is bool:
+    if type(value) is bool:
         return {"t": "bool", "v": value}
-    if kind is int:
+    if type(value) is int:
         return {"t": "int", "v": value}
-    if kind is float:
+    if type(value) is float:
         return {"t": "float", "v": _float_bits(value)}
-    if kind is str:
+    if type(value) is str:
         return {"t": "str", "v": value}
     return None
 

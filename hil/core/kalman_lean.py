@@ -26,7 +26,17 @@ class LeanKalmanFilter(KalmanFilter):
     Everything else (``update_sequential``, attributes, ``inv``) is filterpy's.
     """
 
-    def predict(self, u: np.ndarray | None = None, B: None = None, F: None = None, Q: None = None) -> None:
+    # filterpy ships no types: the two attributes this class assigns from themselves.
+    x: np.ndarray
+    P: np.ndarray
+
+    def predict(
+        self,
+        u: np.ndarray | None = None,
+        B: np.ndarray | None = None,
+        F: np.ndarray | None = None,
+        Q: np.ndarray | None = None,
+    ) -> None:
         """x = F x + B u, P = F P F' + Q (filterpy's names; the matrices are the filter's own)."""
         if B is not None or F is not None or Q is not None:  # pragma: no cover - not used by hil
             super().predict(u=u, B=B, F=F, Q=Q)
@@ -35,7 +45,7 @@ class LeanKalmanFilter(KalmanFilter):
         self.x = dot(self.F, self.x) if u is None else dot(self.F, self.x) + dot(self.B, u)
         self.P = dot(dot(self.F, self.P), self.F.T) + self.Q
 
-    def update(self, z: np.ndarray, R: None = None, H: np.ndarray | None = None) -> None:
+    def update(self, z: np.ndarray, R: float | np.ndarray | None = None, H: np.ndarray | None = None) -> None:
         """Joseph-form update for a column ``z`` of ``dim_z`` values (H defaults to the filter's)."""
         if R is not None:  # pragma: no cover - not used by hil
             super().update(z, R=R, H=H)

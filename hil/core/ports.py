@@ -37,6 +37,9 @@ class TelemetrySink(Protocol):
     def publish(self, kind: str, payload: dict[str, Any]) -> None:
         """Queue an ``episode`` or ``event`` message."""
 
+    def commands_alive(self) -> bool:
+        """True while remote commands are answered (what the API's health check reports)."""
+
 
 class Notifier(Protocol):
     """The service manager's readiness and watchdog protocol (systemd's sd_notify)."""

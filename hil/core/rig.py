@@ -9,12 +9,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import numpy as np
 
 from hil.config import (
     ASEACEConfig,
+    CanBackendConfig,
     GARICConfig,
     GripperKalmanConfig,
     GripperSafetyConfig,
@@ -23,9 +24,10 @@ from hil.config import (
     HybridConfig,
     LearnerConfig,
     RawFilterConfig,
+    SerialBackendConfig,
     SRVBoxesConfig,
 )
-from hil.core.backend import Backend, Fault, SimulatedBackend, create_backend
+from hil.core.backend import Backend, Fault, FaultKind, SimulatedBackend, create_backend
 from hil.core.clock import Clock
 from hil.core.filters import (
     BeamKalmanFilter,
@@ -243,9 +245,13 @@ def build_rig(
     backend = create_backend(
         config.backend.kind, config.backend, clock=clock, seed=backend_seed, **(backend_options or {})
     )
-    if isinstance(backend, SimulatedBackend):
+    # Only the simulated backends' configs have faults (the wire backends' have none).
+    if isinstance(backend, SimulatedBackend) and not isinstance(
+        config.backend, CanBackendConfig | SerialBackendConfig
+    ):
         for f in config.backend.faults:
-            backend.inject(Fault(f.kind, f.sensor, f.start_s, f.duration_s, f.magnitude))  # type: ignore[arg-type]
+            # FaultConfig's choices() are FaultKind's names
+            backend.inject(Fault(cast(FaultKind, f.kind), f.sensor, f.start_s, f.duration_s, f.magnitude))
     period = config.rig.period_s
     filt: Filter
     task: Task

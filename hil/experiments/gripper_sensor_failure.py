@@ -43,7 +43,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.config import GARICConfig, HilConfig, load_config
+from hil.config import GARICConfig, GripperSimConfig, HilConfig, load_config
 from learners.base import Learner
 
 FAILURE_AT_S = 5.5
@@ -102,12 +102,15 @@ def run_interaction(
     # different from the ones used in collecting the labeled training data": each interaction
     # starts with 35 or 40 g in the can (the teacher's trials start empty).
     extra_g = float(np.random.default_rng(seed).choice(TEST_MASSES_G))
+    sim = config.backend
+    if not isinstance(sim, GripperSimConfig):  # the force offset is the simulated gripper's
+        raise TypeError(f"the force-sensor failure needs the simulated gripper, not backend {sim.kind!r}")
     backend = replace(
-        config.backend,
+        sim,
         force_offset_mN=offset_mN if failure_from_s is not None else 0.0,
         force_offset_from_s=failure_from_s if failure_from_s is not None else float("inf"),
-        disturbance=replace(config.backend.disturbance, seed=seed),
-        initial=replace(config.backend.initial, extra_mass_g=extra_g),
+        disturbance=replace(sim.disturbance, seed=seed),
+        initial=replace(sim.initial, extra_mass_g=extra_g),
     )
     learner.end_episode()  # a new interaction starts in GARIC's start state
     session, summary = run_lockstep(

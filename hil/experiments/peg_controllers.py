@@ -101,8 +101,8 @@ VARIANTS: dict[str, Variant] = {
         sigma_min=0.0,
         mean_bound=None,
         mode=("absolute",) * 5,
-        center=tuple(COMMAND_CENTER.tolist()),  # type: ignore[arg-type]
-        scale=tuple(COMMAND_SCALE.tolist()),  # type: ignore[arg-type]
+        center=tuple(COMMAND_CENTER.tolist()),
+        scale=tuple(COMMAND_SCALE.tolist()),
     ),
     "relative-steps": Variant(
         learning_rate=LEARNING_RATE,
@@ -110,7 +110,7 @@ VARIANTS: dict[str, Variant] = {
         sigma_min=0.0,
         mean_bound=None,
         mode=("relative",) * 5,
-        center=(0.0,) * 5,  # type: ignore[arg-type]
+        center=(0.0,) * 5,
         scale=(0.5, 0.5, 1.0, 0.5, 0.5),
     ),
     "axis-servo+descent+bounded": Variant(
@@ -119,7 +119,7 @@ VARIANTS: dict[str, Variant] = {
         sigma_min=0.1,
         mean_bound=1.0,
         mode=("axis", "axis", "relative", "axis", "axis"),
-        center=(0.0,) * 5,  # type: ignore[arg-type]
+        center=(0.0,) * 5,
         scale=(1.0, 1.0, 1.0, 1.0, 1.0),
         z_descent_mm=0.25,
     ),

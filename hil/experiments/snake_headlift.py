@@ -48,7 +48,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NotRequired, TypedDict
 
 import numpy as np
 
@@ -246,6 +246,18 @@ def baselines(
     return out
 
 
+class Hyper(TypedDict):
+    """:func:`learn`'s hyperparameters (alpha_min None or absent: a constant actor rate)."""
+
+    alpha: float
+    beta: float
+    gamma: float
+    sigma: float
+    sigma_min: float
+    spacing: float
+    alpha_min: NotRequired[float | None]
+
+
 def learn(
     snake: Any,
     *,
@@ -253,7 +265,7 @@ def learn(
     episodes: int,
     eval_every: int,
     config: Any,
-    hyper: dict[str, float | None],
+    hyper: Hyper,
     maximum: float | None = None,
     random_episodes: int = RANDOM_EPISODES,
     log: Any = None,
@@ -413,7 +425,7 @@ def run(args: argparse.Namespace) -> int:
         active_joints=args.active_joints,
         min_angle_rad=math.radians(args.min_angle),
     )
-    hyper = {
+    hyper: Hyper = {
         "alpha": args.alpha,
         "alpha_min": args.alpha_min,
         "beta": args.beta,

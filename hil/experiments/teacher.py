@@ -78,6 +78,11 @@ class KeyboardTeacher(Learner):
     """
 
     kind = "teacher"
+    # The operator's state, set by end_episode()
+    _voltage: float
+    _target: float
+    _quiet: int
+    _slipping: bool
 
     def __init__(self, policy: TeacherPolicy | None = None) -> None:
         self.policy = policy or TeacherPolicy()

@@ -315,7 +315,8 @@ def add_routes(app: web.Application, session: Session) -> None:
         return ws
 
     async def close_websockets(app: web.Application) -> None:
-        sockets = list(app[_SOCKETS])
+        open_sockets = app[_SOCKETS]  # apart: inside list(), mypy would infer the key from its context
+        sockets = list(open_sockets)
         await asyncio.gather(
             *(ws.close(code=WSCloseCode.GOING_AWAY, message=b"server shutdown") for ws in sockets),
             return_exceptions=True,
