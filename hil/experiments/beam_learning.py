@@ -41,11 +41,20 @@ import statistics
 import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import replace
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
-from hil.config import ASEACEConfig, BeamInitial, HilConfig, SRVBoxesConfig, load_config
+from hil.config import (
+    ASEACEConfig,
+    BeamInitial,
+    BulletBeamConfig,
+    HilConfig,
+    KalmanConfig,
+    SimBackendConfig,
+    SRVBoxesConfig,
+    load_config,
+)
 from learners.base import Learner
 
 FIG13_START_M = 0.18  # inside the outermost position box, 1 cm from the end bumper
@@ -155,7 +164,10 @@ def lqr_gain(config: HilConfig) -> np.ndarray:
 
 
 def configure(
-    config: HilConfig, filter_kind: str | None, learner_kind: str | None, baseline: str | None = None
+    config: HilConfig,
+    filter_kind: Literal["kalman", "differencing"] | None,
+    learner_kind: Literal["srv-boxes", "ase-ace"] | None,
+    baseline: str | None = None,
 ) -> HilConfig:
     """Apply the experiment's overrides (estimator, learner kind, baseline) to a config.
 
@@ -165,27 +177,39 @@ def configure(
 
     Raises:
         ValueError: for a baseline not in :data:`BASELINES`, or ``untrained``/``search-only`` with a
-            learner that has no rates ``alpha`` and ``beta`` (only the SRV actor-critic and ASE/ACE).
+            learner that has no rates ``alpha`` and ``beta`` (only the SRV actor-critic and ASE/ACE);
+            for ``filter_kind`` with a filter that is not the beam's Kalman estimator, or
+            ``learner_kind`` with a learner that has no boxes to keep.
     """
     if filter_kind is not None:
+        if not isinstance(config.filter, KalmanConfig):
+            raise ValueError(
+                f"the filter override picks the beam's estimator (kalman or differencing), "
+                f"which filter {config.filter.kind!r} is not"
+            )
         config = replace(config, filter=replace(config.filter, kind=filter_kind))
     if learner_kind is not None and learner_kind != config.learner.kind:
+        if not isinstance(config.learner, SRVBoxesConfig | ASEACEConfig):
+            raise ValueError(
+                f"the {learner_kind} learner takes over the boxes of srv-boxes or ase-ace, "
+                f"which learner {config.learner.kind!r} does not have"
+            )
         boxes = config.learner.boxes
         learner = SRVBoxesConfig(boxes=boxes) if learner_kind == "srv-boxes" else ASEACEConfig(boxes=boxes)
         config = replace(config, learner=learner)
     if baseline is not None and baseline not in BASELINES:
         raise ValueError(f"unknown baseline {baseline!r} (known: {', '.join(BASELINES)})")
-    if baseline in ("untrained", "search-only") and not isinstance(
-        config.learner, SRVBoxesConfig | ASEACEConfig
-    ):
-        raise ValueError(
-            f"the {baseline} baseline zeroes the rates alpha and beta of srv-boxes or ase-ace, "
-            f"which learner {config.learner.kind!r} does not have"
-        )
-    if baseline == "untrained":
-        config = replace(config, learner=replace(config.learner, alpha=0.0, beta=0.0))
-    elif baseline == "search-only":
-        config = replace(config, learner=replace(config.learner, alpha=0.0))
+    if baseline in ("untrained", "search-only"):
+        rated = config.learner
+        if not isinstance(rated, SRVBoxesConfig | ASEACEConfig):
+            raise ValueError(
+                f"the {baseline} baseline zeroes the rates alpha and beta of srv-boxes or ase-ace, "
+                f"which learner {rated.kind!r} does not have"
+            )
+        if baseline == "untrained":
+            config = replace(config, learner=replace(rated, alpha=0.0, beta=0.0))
+        else:
+            config = replace(config, learner=replace(rated, alpha=0.0))
     return config
 
 
@@ -204,7 +228,7 @@ def run_seed(
         if baseline == "open-loop":
             return OpenLoop()
         if baseline == "lqr":
-            return FixedGain(lqr_gain(config), config.task.action_gain_V)  # type: ignore[union-attr]
+            return FixedGain(lqr_gain(config), config.task.action_gain_V)
         return None
 
     fixed_controller = baseline in ("open-loop", "lqr")
@@ -216,6 +240,10 @@ def run_seed(
         max_failures=max_failures,
     )
     # Fig. 13: the ball placed near an end, the learned controller (still learning on-line) in charge.
+    if not isinstance(config.backend, SimBackendConfig | BulletBeamConfig):
+        raise TypeError(
+            f"Fig. 13 places the ball on a simulated beam, not on backend {config.backend.kind!r}"
+        )
     placed = replace(
         config,
         backend=replace(config.backend, initial=BeamInitial(position_m=FIG13_START_M, position_spread_m=0.0)),
@@ -280,10 +308,12 @@ def cmd_beam_learning(args: argparse.Namespace) -> int:
     from hil.common.files import write_json_atomic
 
     baseline = getattr(args, "baseline", None)
+    loaded = load_config(args.config)
     try:
-        config = configure(load_config(args.config), args.filter, args.learner, baseline)
-    except ValueError as exc:  # a baseline this config's learner cannot run: a usage error, exit 2
-        raise ConfigError(args.config, "learner.kind", str(exc)) from exc
+        config = configure(loaded, args.filter, args.learner, baseline)
+    except ValueError as exc:  # an override or baseline this config cannot take: a usage error, exit 2
+        bad_filter = args.filter is not None and not isinstance(loaded.filter, KalmanConfig)
+        raise ConfigError(args.config, "filter.kind" if bad_filter else "learner.kind", str(exc)) from exc
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     quiet = args.quiet
     results: dict[int, dict[str, Any]] = {}

@@ -78,6 +78,17 @@ def test_unknown_baseline_is_refused() -> None:
     assert (search.alpha, search.beta) == (0.0, config.learner.beta)  # type: ignore[union-attr]
 
 
+def test_overrides_the_config_cannot_take(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--learner keeps the boxes (GARIC has none); --filter picks the beam's estimator (not "raw")."""
+    with pytest.raises(ValueError, match="learner 'garic' does not have"):
+        configure(load_config(ROOT / "deploy" / "beam-garic.toml"), None, "srv-boxes")
+    with pytest.raises(ValueError, match="filter 'raw' is not"):
+        configure(load_config(ROOT / "deploy" / "gripper-srv.toml"), "kalman", None)
+    assert main(["experiment", "beam-learning", "--config", str(ROOT / "deploy" / "beam-garic.toml"),
+                 "--learner", "ase-ace", "--quiet", "--summary", str(tmp_path / "s.json")]) == 2  # fmt: skip
+    assert "beam-garic.toml: learner.kind: the ase-ace learner takes" in capsys.readouterr().err
+
+
 def _trials(config: HilConfig, baseline: str | None) -> list[int]:
     r = run_seed(config, 0, stop_when_balanced=100_000, max_failures=MECHANISM_FAILURES, baseline=baseline)
     assert r["failures"] == MECHANISM_FAILURES
