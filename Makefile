@@ -27,14 +27,16 @@ $(TOKEN):
 	mkdir -p $(dir $(TOKEN))
 	umask 077 && $(BIN)/python -c 'import secrets; print(secrets.token_urlsafe(24))' > $(TOKEN)
 
-## test: lint and the whole test suite
+## test: lint, the type check and the whole test suite
 test: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/python -m mypy
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+	$(BIN)/python -m mypy
 
 ## experiment: seed 000 Figs. 12/13 over 10 seeds in lockstep (summary and plots under var/)
 experiment: $(STAMP)
@@ -56,4 +58,4 @@ bench-wire: $(STAMP)
 		$(BIN)/hil bench wire-roundtrip --summary var/bench-wire.json'
 
 clean:
-	rm -rf $(VENV) var build *.egg-info .pytest_cache .ruff_cache .hypothesis
+	rm -rf $(VENV) var build *.egg-info .pytest_cache .ruff_cache .mypy_cache .hypothesis
