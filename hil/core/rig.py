@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import numpy as np
 
@@ -28,7 +28,7 @@ from hil.config import (
     SRVBoxesConfig,
 )
 from hil.config.plugins import create_from_plugin, plugin_for
-from hil.core.backend import Backend, Fault, SimulatedBackend, create_backend
+from hil.core.backend import Backend, Fault, FaultKind, SimulatedBackend, create_backend
 from hil.core.clock import Clock
 from hil.core.filters import (
     BeamKalmanFilter,
@@ -268,8 +268,10 @@ def build_rig(
         config.backend.kind, config.backend, clock=clock, seed=backend_seed, **(backend_options or {})
     )
     if isinstance(backend, SimulatedBackend):
-        for f in getattr(config.backend, "faults", ()):  # a plugin backend may have no faults table
-            backend.inject(Fault(f.kind, f.sensor, f.start_s, f.duration_s, f.magnitude))  # type: ignore[arg-type]
+        # The simulated backends' configs have faults; the wire backends' and a plugin's may not.
+        for f in getattr(config.backend, "faults", ()):
+            # FaultConfig's choices() are FaultKind's names
+            backend.inject(Fault(cast(FaultKind, f.kind), f.sensor, f.start_s, f.duration_s, f.magnitude))
     period = config.rig.period_s
     filt: Filter
     task: Task

@@ -20,7 +20,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any, TextIO
+from typing import IO, Any
 
 import numpy as np
 
@@ -72,10 +72,10 @@ def row_loop_stall(workdir: Path, *, quick: bool) -> dict[str, Any]:
     ticks: list[tuple[int, float, float, float]] = []
     inner_tick = session.tick
 
-    def logged_tick(k: int, deadline: float) -> bool:
+    def logged_tick(k: int, deadline_s: float) -> bool:
         start = clock.now()
-        keep = inner_tick(k, deadline)
-        ticks.append((k, deadline, start, clock.now()))
+        keep = inner_tick(k, deadline_s)
+        ticks.append((k, deadline_s, start, clock.now()))
         return keep
 
     session.tick = logged_tick  # type: ignore[method-assign]
@@ -215,14 +215,14 @@ def read_daemon_audit(paths: Iterable[Path]) -> tuple[int, int, list[dict[str, A
 class _Lines:
     """Collects a text stream's lines in a thread; :meth:`wait_for` waits on a pattern."""
 
-    def __init__(self, stream: TextIO | None) -> None:
+    def __init__(self, stream: IO[str] | None) -> None:
         self.lines: list[str] = []
         self._cond = threading.Condition()
         self.closed = False
         self._thread = threading.Thread(target=self._pump, args=(stream,), daemon=True)
         self._thread.start()
 
-    def _pump(self, stream: TextIO | None) -> None:
+    def _pump(self, stream: IO[str] | None) -> None:
         if stream is not None:
             for line in stream:
                 with self._cond:

@@ -91,8 +91,8 @@ class Limits:
     def of(cls, config: HilConfig) -> Limits:
         s = config.safety
         if s.kind == "gripper":
-            return cls(s.voltage_min_V, s.voltage_max_V)  # type: ignore[union-attr]
-        return cls(-s.voltage_limit_V, s.voltage_limit_V)  # type: ignore[union-attr]
+            return cls(s.voltage_min_V, s.voltage_max_V)
+        return cls(-s.voltage_limit_V, s.voltage_limit_V)
 
     def ok(self, u: float) -> bool:
         return math.isfinite(u) and self.lo <= u <= self.hi

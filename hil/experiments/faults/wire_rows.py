@@ -26,6 +26,7 @@ import math
 import time
 import uuid
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -34,8 +35,14 @@ import numpy as np
 from hil.core.clock import MonotonicClock
 from hil.experiments.faults.wire_harness import Daemon, EmulatorThread, Limits, RigAudit, Waits, write_config
 
-
 # -- the row contract ------------------------------------------------------------------------------
+
+
+def at_least(read: Callable[[], float], n: float) -> Callable[[], bool]:
+    """The predicate ``read() >= n``, with ``n`` bound now (a closure would see a later loop value)."""
+    return lambda: read() >= n
+
+
 def _result(
     row: str,
     fault: str,
@@ -231,7 +238,7 @@ def row_can_bus_off(workdir: Path, *, quick: bool) -> dict[str, Any]:
             controller.bus_off()
             # The outage lasts outage_s of the daemon's ticks: the fault's length, counted on the loop.
             until = ticks0 + round(outage_s / config.rig.period_s)
-            waits.until(lambda n=until: daemon.ticks() >= n, outage_s + 10.0, "outage ticks")
+            waits.until(at_least(daemon.ticks, until), outage_s + 10.0, "outage ticks")
             seen_t = dict(daemon.tap.last_fault_t)
             link_down_seen = seen_t.get("link_down", -math.inf) >= t_off
             bus_error_seen = seen_t.get("bus_error", -math.inf) >= t_off
@@ -239,7 +246,7 @@ def row_can_bus_off(workdir: Path, *, quick: bool) -> dict[str, Any]:
             controller.restart()
             t_on = time.monotonic()
             back = waits.until(
-                lambda t=t_on: audit.enabled_since(t) >= 5, 15.0, f"control back after outage {i + 1}"
+                at_least(partial(audit.enabled_since, t_on), 5), 15.0, f"control back after outage {i + 1}"
             )
             t_back = audit.first_enabled_since(t_on)
             stats1 = backend.stats()
@@ -257,7 +264,7 @@ def row_can_bus_off(workdir: Path, *, quick: bool) -> dict[str, Any]:
             # A stretch of normal control after each outage.
             t_end = time.monotonic()
             waits.until(
-                lambda t=t_end: audit.enabled_since(t) >= stretch, 15.0, f"control after outage {i + 1}"
+                at_least(partial(audit.enabled_since, t_end), stretch), 15.0, f"control after outage {i + 1}"
             )
     finally:
         daemon.stop()
@@ -443,13 +450,13 @@ def row_router_gone(workdir: Path, *, quick: bool) -> dict[str, Any]:
             t_kill = time.monotonic()
             router.kill()
             until = ticks0 + round(outage_s / config.rig.period_s)
-            waits.until(lambda n=until: daemon.ticks() >= n, outage_s + 10.0, "outage ticks")
+            waits.until(at_least(daemon.ticks, until), outage_s + 10.0, "outage ticks")
             ticks_gone = daemon.ticks() - ticks0
             # The port may be in TIME_WAIT for a moment after the kill: retry the start, bounded.
             started = waits.until(lambda: router.start(5.0), 15.0, f"router restart {i + 1}")
             t_up = time.monotonic()
             back = started and waits.until(
-                lambda t=t_up: sub.since(t) >= 5, 20.0, f"telemetry back after restart {i + 1}"
+                at_least(partial(sub.since, t_up), 5), 20.0, f"telemetry back after restart {i + 1}"
             )
             cycles.append(
                 {
