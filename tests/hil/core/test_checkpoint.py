@@ -656,7 +656,7 @@ def test_self_referencing_payload_raises(ckdir: Path) -> None:
 def test_a_huge_checkpoint_is_refused_from_its_header_without_being_read(
     ckdir: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import hil.core.checkpoint as ck
+    import hil.core.checkpoint_format as ck
 
     reports = Reports()
     store = CheckpointStore(ckdir, on_corrupt=reports)
