@@ -5,8 +5,9 @@
 Rigs are found through their liveliness tokens ``hil/<rig>/alive`` (declared with history, so rigs that were
 already running when the monitor started are seen too); the monitor subscribes to ``hil/<rig>/telemetry``,
 ``stats``, ``event`` and ``episode`` of every rig, or only of the RIG ids given, and shows one table row per
-rig: mode, tick rate, lateness p99, last reward, failures, longest run, recent events, and whether its token
-is alive or gone (with the time it went).
+rig: whether its token is alive (since when) or gone (when), mode, tick rate, lateness p99, overruns, last
+reward, failures and longest run; the rigs' recent events are listed under the table. The view fits an
+80-column terminal.
 
 ``--json`` prints one JSON object per line instead, flushed, for scripts::
 
@@ -41,7 +42,8 @@ from types import FrameType
 from typing import Any
 
 import zenoh
-from rich.console import Console
+from rich import box
+from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 from rich.text import Text
@@ -63,6 +65,8 @@ _RATE_WINDOW_S = 1.0
 # Telemetry lateness samples kept to estimate p99 when no stats have arrived (about 1 s at 1 kHz).
 _LATENESS_SAMPLES = 1000
 _REFRESH_S = 0.25
+#: The width the monitor's view fits at its natural size: an 80-column terminal.
+WIDTH = 80
 
 
 class PayloadError(ValueError):
@@ -329,46 +333,73 @@ class MonitorState:
             text += f" ({cause})"
         row.events.append(f"{_clock_text(now)} episode {index}: {text}")
 
-    def render(self, caption: str | None = None) -> Table:
-        """The table: one row per rig, sorted by id; ``caption`` is appended to the totals line.
+    def render(self, caption: str | None = None) -> Group:
+        """The view: a table with one row per rig (sorted by id), the rigs' recent events under it, the
+        totals line, and ``caption`` on a line of its own.
 
-        Values marked ``~`` are estimated from telemetry because no stats message has arrived yet.
+        Everything fits :data:`WIDTH` columns at its natural width (an 80-column terminal shows it
+        unwrapped): event lines longer than that are cut with "...". Values marked ``~`` are estimated
+        from telemetry because no stats message has arrived yet.
         """
-        table = Table(title="hil monitor", expand=False)
-        table.add_column("rig", style="bold")
+        table = Table(
+            title="hil monitor",
+            title_justify="left",
+            box=box.SIMPLE_HEAD,
+            show_edge=False,
+            padding=(0, 0),
+            expand=False,
+        )
+        table.add_column("rig", style="bold", max_width=16, overflow="ellipsis")
         table.add_column("status")
-        table.add_column("mode")
-        table.add_column("rate Hz", justify="right")
-        table.add_column("late p99 us", justify="right")
+        table.add_column("mode", max_width=11)  # and the safety trips, one a line
+        table.add_column("Hz", justify="right")
+        table.add_column("late\np99 us", justify="right")
+        table.add_column("over-\nruns", justify="right")
         table.add_column("reward", justify="right")
-        table.add_column("failures", justify="right")
-        table.add_column("longest", justify="right")
-        table.add_column("msgs", justify="right")
-        table.add_column("last events")
+        table.add_column("fail-\nures", justify="right")
+        table.add_column("longest\nrun", justify="right")
+        events: list[Text] = []
         for rig in sorted(self.rows):
             row = self.rows[rig]
+            overruns = _number(_path(row.stats, "loop", "overruns"))
             table.add_row(
                 row.rig,
                 _status_text(row),
                 _mode_text(row),
                 _estimated(row.tick_rate_hz, "{:.1f}"),
-                _lateness_text(row),
+                _estimated(row.lateness_p99_us, "{:.0f}"),
+                "-" if overruns is None else str(int(overruns)),
                 "-" if row.reward is None else f"{row.reward:.3g}",
                 "-" if row.failures is None else str(row.failures),
                 "-" if row.longest_run_ticks is None else str(row.longest_run_ticks),
-                Text(f"{row.messages} ({row.errors} bad)", style="red") if row.errors else str(row.messages),
-                "\n".join(row.events),
             )
+            events.extend(Text(_fit(f"{row.rig}  {line}")) for line in row.events)
         totals = f"{len(self.rows)} rigs, {self.messages} messages, {self.decode_errors} undecodable"
-        table.caption = f"{totals}; {caption}" if caption else totals
-        if self.decode_errors:
-            table.caption_style = "red"
-        return table
+        lines: list[Any] = [table]
+        if events:
+            lines.append(Text("last events", style="bold"))
+            lines.extend(events)
+        lines.append(Text(totals, style="red" if self.decode_errors else ""))
+        if caption:
+            lines.append(Text(caption))
+        return Group(*lines)
+
+
+def _fit(line: str, width: int = WIDTH) -> str:
+    """``line`` cut to ``width`` characters, ending in "..." when it was longer."""
+    return line if len(line) <= width else line[: width - 3] + "..."
 
 
 def _status_text(row: RigRow) -> Text:
+    text = _liveness_text(row)
+    if row.errors:
+        text.append(f"\n{row.errors} bad msg{'s' if row.errors != 1 else ''}", style="red")
+    return text
+
+
+def _liveness_text(row: RigRow) -> Text:
     if row.alive:
-        since = f" since {_clock_text(row.alive_since)}" if row.alive_since is not None else ""
+        since = f" {_clock_text(row.alive_since)}" if row.alive_since is not None else ""
         return Text("alive" + since, style="green")
     if row.alive is False:
         return Text(f"gone {_clock_text(row.gone_at)}" if row.gone_at is not None else "gone", style="red")
@@ -386,7 +417,7 @@ def _mode_text(row: RigRow) -> Text:
         return Text("-")
     text = Text(row.mode, style=_MODE_STYLES.get(row.mode, ""))
     if row.safety:
-        text.append("\n" + ", ".join(row.safety), style="red")
+        text.append("".join("\n" + trip for trip in row.safety), style="red")
     return text
 
 
@@ -395,14 +426,6 @@ def _estimated(value: tuple[float | None, bool], fmt: str) -> str:
     if number is None:
         return "-"
     return ("~" if estimated else "") + fmt.format(number)
-
-
-def _lateness_text(row: RigRow) -> str:
-    text = _estimated(row.lateness_p99_us, "{:.0f}")
-    overruns = _number(_path(row.stats, "loop", "overruns"))
-    if overruns:
-        text += f" ({int(overruns)} overruns)"
-    return text
 
 
 # ---------------------------------------------------------------------------------------------- plumbing

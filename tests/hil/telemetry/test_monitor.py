@@ -106,7 +106,7 @@ def test_rigs_appear_and_vanish_with_the_time() -> None:
         "t": wall.t,
     }
     assert state.rows["rigA"].alive is True
-    assert "alive since " + time.strftime("%H:%M:%S", time.localtime(wall.t)) in text_of(state)
+    assert "alive " + time.strftime("%H:%M:%S", time.localtime(wall.t)) in text_of(state)
 
     wall.t += 65.0
     record = state.on_liveliness("hil/rigA/alive", False)
@@ -155,7 +155,10 @@ def test_safety_trips_are_shown_with_the_mode() -> None:
     state = MonitorState(wall_clock=FakeWall())
     state.on_sample("hil/rigA/telemetry", telemetry(1, 0.0, mode="fault", safety=["angle", "current"]))
     assert state.rows["rigA"].safety == ["angle", "current"]
-    assert "angle, current" in text_of(state)
+    lines = text_of(state).splitlines()
+    assert [line for line in lines if "fault" in line and "rigA" in line]
+    for trip in ("angle", "current"):  # one a line, under the mode
+        assert [line for line in lines if line.split() == [trip]], lines
 
 
 def test_stats_take_precedence_over_estimates() -> None:
@@ -171,7 +174,7 @@ def test_stats_take_precedence_over_estimates() -> None:
     assert " 200.0 " in text and " 85 " in text and "estop" in text
 
     state.on_sample("hil/rigA/stats", stats(loop={"lateness_us": {"p99": 900.0}, "overruns": 3}))
-    assert "900 (3 overruns)" in text_of(state)
+    assert " 900     3 " in text_of(state)  # lateness p99, then the overruns column
 
 
 def test_episodes_and_events_fill_the_last_events_column() -> None:
@@ -207,7 +210,7 @@ def test_bad_payloads_are_counted_never_fatal() -> None:
     assert record is not None and "error" not in record
     assert state.decode_errors == 4 and state.rows["rigA"].errors == 4 and state.messages == 5
     text = text_of(state)
-    assert "5 (4 bad)" in text and "4 undecodable" in text
+    assert "4 bad msgs" in text and "4 undecodable" in text
     assert state.rows["rigA"].tick_rate_hz == (None, True)
 
 
@@ -221,6 +224,62 @@ def test_non_finite_numbers_come_out_as_strict_json() -> None:
     )
     json.dumps(record, allow_nan=False)
     assert state.rows["rigA"].reward is None
+
+
+def beam_and_gripper_state() -> MonitorState:
+    """A monitor that has seen what the shipped beam and gripper rigs publish, at its widest: stats with
+    overruns, lateness and tick counts of a long run, safety trips in the mode, estimated rates (a rig
+    with no stats yet), bad messages, and events whose detail is longer than a line."""
+    wall = FakeWall()
+    state = MonitorState(wall_clock=wall)
+    for rig in ("beam-sim", "gripper-sim"):
+        state.on_liveliness(f"hil/{rig}/alive", True)
+    state.on_sample("hil/beam-sim/telemetry", telemetry(1, 0.0, reward=-1.0))
+    state.on_sample(
+        "hil/beam-sim/stats",
+        stats(
+            tick_rate_hz=19.95,
+            failures=12345,  # a rig that has learned for weeks ...
+            longest_run_ticks=1234567,
+            loop={"lateness_us": {"p99": 12345.6}, "overruns": 12345},  # ... on a loaded host
+        ),
+    )
+    for i in range(3):
+        payload = {"index": 1000 + i, "ticks": 12345, "return": -1.0, "cause": "right_end"}
+        state.on_sample("hil/beam-sim/episode", json.dumps(payload).encode())
+    change = {"tick": 98765432, "t": 31199.565427, "mode": "fault", "previous": "active",
+              "trips": ["stale", "implausible"], "faults": ["frame_loss"], "frame_age_s": 0.2}  # fmt: skip
+    event = {"t": 1.0, "kind": "mode", "detail": change}
+    state.on_sample("hil/gripper-sim/event", json.dumps(event).encode())
+    for i in range(200):  # no stats yet: estimated rate and lateness (~)
+        state.on_sample(
+            "hil/gripper-sim/telemetry",
+            telemetry(i, i * 0.017, mode="fault", safety=["stale", "implausible", "slew"], reward=0.0381,
+                      lateness_us=54321.0),
+        )  # fmt: skip
+    state.on_sample("hil/gripper-sim/telemetry", b"{not json")
+    state.on_sample("hil/gripper-sim/episode", json.dumps({"index": 7, "ticks": 1583}).encode())
+    return state
+
+
+@pytest.mark.parametrize("rows", [("beam-sim",), ("gripper-sim",), ("beam-sim", "gripper-sim")])
+def test_the_view_fits_80_columns(rows: tuple[str, ...]) -> None:
+    """The widest line hil monitor prints for the beam and the gripper rig, at its natural width (a
+    240-column console) is at most 80; an 80-column console shows the same lines, nothing wrapped."""
+    full = beam_and_gripper_state()
+    state = MonitorState(rows, wall_clock=FakeWall())
+    state.rows.update({rig: full.rows[rig] for rig in rows})
+    caption = "0 routers, 2 peers via tcp/127.0.0.1:7447, tcp/127.0.0.1:7448"
+    wide = text_of(state, caption)
+    widest = max(wide.splitlines(), key=len)
+    assert len(widest) <= monitor.WIDTH, widest
+    narrow = io.StringIO()
+    Console(file=narrow, width=monitor.WIDTH, color_system=None).print(state.render(caption))
+    assert narrow.getvalue() == wide
+    for rig in rows:
+        assert rig in wide
+    assert ("1234567" in wide) == ("beam-sim" in rows)  # the beam's longest run is shown whole
+    assert ("~58.8" in wide) == ("gripper-sim" in rows)  # the gripper's estimated rate
 
 
 def test_rig_filter_shows_requested_rigs_and_ignores_others() -> None:
@@ -360,7 +419,7 @@ def test_table_view_in_process_sees_a_running_rig(
             token.undeclare()
     assert code == monitor.EXIT_OK
     out = capsys.readouterr().out
-    assert "hil monitor" in out and "rig-in-proc" in out and "alive since" in out
+    assert "hil monitor" in out and "rig-in-proc" in out and "alive " in out
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
