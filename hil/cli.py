@@ -1,7 +1,8 @@
 """The ``hil`` command line.
 
     hil run CONFIG [--lockstep] [--seed N] [--ticks N | --duration S] [--stop-when-balanced N]
-                   [--max-failures N] [--fresh | --resume] [--summary PATH] [--record-can FILE] [--quiet]
+                   [--max-failures N] [--fresh | --resume] [--summary PATH] [--record-can FILE]
+                   [--quiet | --progress-every S]
     hil emulate CONFIG --transport can:slcan:pty|can:INTERFACE:CHANNEL|serial:pty|serial:PATH
                    [--link PATH] [--fault KIND[:k=v,...]] [--duration S] [--summary PATH] [--echo]
     hil teach CONFIG --out DIR [--seed N] [--trials N]
@@ -101,6 +102,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="record every CAN frame received and sent (.blf, .asc, .log, .csv: python-can's Logger)",
     )
     run.add_argument("--quiet", action="store_true", help="no progress line")
+    run.add_argument(
+        "--progress-every",
+        type=_positive_float,
+        metavar="S",
+        help="seconds between progress lines (default 0.5, redrawn in place, on a terminal; 5 as plain "
+        "lines otherwise)",
+    )
     tel = run.add_mutually_exclusive_group()
     tel.add_argument("--no-telemetry", action="store_true", help="do not publish over Zenoh")
     tel.add_argument("--telemetry", action="store_true", help="publish over Zenoh in lockstep too")
@@ -458,6 +466,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         max_failures=args.max_failures,
         resume=resume,
         progress=progress,
+        progress_every_s=args.progress_every,
         announce=sys.stderr,
     )
     from hil.core.control import LiveFeed

@@ -33,6 +33,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from hil.common.errors import CheckpointError, CorruptCheckpointError, HilError, LearnerStateError
+from hil.common.progress import ProgressLine, TickRate
 from hil.core.backend import Command, Reading
 from hil.core.checkpoint import CheckpointStore, first_nonfinite, layout_mismatch
 from hil.core.clock import Clock
@@ -77,8 +78,10 @@ class RunOptions:
         max_failures: stop after this many failures.
         resume: load the newest checkpoint before starting.
         checkpoints: whether to write checkpoints at all.
-        progress: stream for the live progress line (None: quiet).
-        progress_every_s: wall time between progress updates, s.
+        progress: stream for the live progress line (None: quiet): redrawn in place on a terminal,
+            plain lines elsewhere (a pipe, a log).
+        progress_every_s: wall time between progress lines, s; None: 0.5 s on a terminal, 5 s
+            elsewhere.
         announce: stream for one-line notices (resumed from a checkpoint), also when quiet.
         record_trace: keep a per-tick trace (true and estimated state, command) for plots.
         close_learner: stop the learner's background work when the run ends (an experiment that
@@ -94,7 +97,7 @@ class RunOptions:
     resume: bool = True
     checkpoints: bool = True
     progress: TextIO | None = None
-    progress_every_s: float = 0.5
+    progress_every_s: float | None = None
     announce: TextIO | None = None
     record_trace: bool = False
     close_learner: bool = True
@@ -211,7 +214,8 @@ class Session:
         self._next_checkpoint_s = math.inf
         self._wall_start = 0.0
         self._wall_end = 0.0
-        self._last_progress = 0.0
+        self._progress_line: ProgressLine | None = None
+        self._tick_rate = TickRate()  # the progress line's ticks/s: over the last few seconds
 
     # -- events ----------------------------------------------------------------------------------
     def event(self, kind: str, **detail: Any) -> None:
@@ -227,7 +231,7 @@ class Session:
         self.checkpoint_info["corrupt"].append({"path": err.path, "reason": err.reason})
         self.event("checkpoint_corrupt", path=err.path, reason=err.reason)
         if self.options.progress is not None:
-            print(f"hil: warning: {err}; using the previous checkpoint", file=self.options.progress)
+            self._say(self.options.progress, f"hil: warning: {err}; using the previous checkpoint")
 
     # -- checkpoints -----------------------------------------------------------------------------
     def payload(self) -> dict[str, Any]:
@@ -306,7 +310,7 @@ class Session:
             self.event("checkpoint_failed", reason=reason, error=str(exc))
             stream = self._warning_stream()
             if stream is not None:
-                print(f"\nhil: warning: checkpoint not written: {exc}", file=stream, flush=True)
+                self._say(stream, f"hil: warning: checkpoint not written: {exc}")
             return
         self.persistence_errors.pop("checkpoint", None)
         self.checkpoint_info["last"] = str(info.path)
@@ -438,13 +442,21 @@ class Session:
         unit), so that a daemon that cannot save says so in its log; None for neither."""
         return self.options.progress if self.options.progress is not None else self.options.announce
 
+    def _say(self, stream: TextIO, text: str) -> None:
+        """One line on ``stream``; on the progress stream after the line being redrawn, if any."""
+        line = self._progress_line
+        if line is not None and stream is line.stream:
+            line.note(text)
+        else:
+            print(text, file=stream, flush=True)
+
     def _persistence_failed(self, what: str, message: str) -> None:
         """Remember (for /health) and say once per kind of trouble that something is not on disk."""
         first = what not in self.persistence_errors
         self.persistence_errors[what] = message
         stream = self._warning_stream()
         if first and stream is not None:
-            print(f"\nhil: error: {message}", file=stream, flush=True)
+            self._say(stream, f"hil: error: {message}")
 
     def _restore_estop(self) -> None:
         """Start e-stopped if the previous process was (its marker is still there)."""
@@ -679,24 +691,32 @@ class Session:
         if self._checkpoint_clock() >= self._next_checkpoint_s:
             self.save_checkpoint("periodic")
             self._next_checkpoint_s = self._checkpoint_clock() + self.rig.config.checkpoint.every_s
-        if opts.progress is not None:
-            now = time.perf_counter()
-            if now - self._last_progress >= opts.progress_every_s:
-                self._last_progress = now
-                self._print_progress(now)
+        line = self._progress_line
+        if line is not None and line.due():
+            self._print_progress(line)
         return True
 
-    def _print_progress(self, now: float) -> None:
+    @property
+    def control_label(self) -> str:
+        """The control mode as the progress line names it: ``learning`` or ``frozen`` (remote
+        "learning off") while active, else the mode (``inactive``, ``fault``, ``estop``)."""
+        if self.mode == "active":
+            return "learning" if self.learning else "frozen"
+        return self.mode
+
+    def progress_text(self, rate: float | None) -> str:
+        """The progress line: control mode, ticks and failures (across restarts), the current and the
+        longest run, and ``rate`` (ticks/s over the last few seconds; None: not known yet)."""
         p = self.progress
-        wall = max(now - self._wall_start, 1e-9)
-        line = (
-            f"\rticks {p.ticks:>9}  failures {p.failures:>5}  run {p.run_ticks:>6}  "
-            f"longest {p.longest_run_ticks:>6}  {self.session_ticks / wall:>8.0f} ticks/s"
+        shown = "-" if rate is None else f"{rate:.1f}" if rate < 1000 else f"{rate:.0f}"
+        return (
+            f"{self.control_label:<8} {p.ticks:>7} ticks {p.failures:>5} failures  run {p.run_ticks:>5}  "
+            f"longest {p.longest_run_ticks:>5}  {shown:>5} ticks/s"
         )
-        stream = self.options.progress
-        assert stream is not None
-        stream.write(line)
-        stream.flush()
+
+    def _print_progress(self, line: ProgressLine) -> None:
+        self._tick_rate.mark(self.session_ticks)
+        line.show(self.progress_text(self._tick_rate.rate()))
 
     # -- the run ---------------------------------------------------------------------------------
     def run(self) -> dict[str, Any]:
@@ -711,6 +731,10 @@ class Session:
             self._t_start = self.clock.now()
             self._next_checkpoint_s = self._checkpoint_clock() + rig.config.checkpoint.every_s
             self._wall_start = time.perf_counter()
+            opts = self.options
+            if opts.progress is not None:
+                self._progress_line = ProgressLine(opts.progress, every_s=opts.progress_every_s)
+                self._tick_rate.mark(self.session_ticks)
             self.loop.run(self.tick)
             if self.loop.stopping and not self.stop_reason:
                 self.stop_reason = "signal"
@@ -721,6 +745,11 @@ class Session:
             raise
         finally:
             self._wall_end = time.perf_counter()
+            line = self._progress_line
+            if line is not None:  # the last line shows the mode the loop stopped in
+                self._print_progress(line)
+                line.close()
+                self._progress_line = None
             if self.notifier is not None:
                 self.notifier.stopping(f"stopping: {self.stop_reason or 'error'}")
             self.mode = "inactive"
@@ -729,10 +758,6 @@ class Session:
             if self.options.close_learner:
                 rig.learner.close()
             self.save_checkpoint("exit")
-            if self.options.progress is not None:
-                self._print_progress(self._wall_end)
-                self.options.progress.write("\n")
-                self.options.progress.flush()
         return self.summary()
 
     def _checkpoint_clock(self) -> float:

@@ -115,6 +115,30 @@ def test_lockstep_run_writes_summary(tmp_path: Path) -> None:
     assert json.loads(out3.read_text())["totals"]["ticks"] == 2010
 
 
+def test_progress_off_a_terminal_is_plain_lines_with_the_mode_and_the_rate_of_the_last_seconds(
+    tmp_path: Path,
+) -> None:
+    """stderr to a pipe: plain lines (no carriage returns), each with the control mode and a rate
+    over the last few seconds: about 20 ticks/s on the 20 Hz beam from the first line on (a rate
+    averaged since start-up said thousands)."""
+    cfg = write_config(tmp_path, "\n[api]\nenabled = false\n\n[telemetry]\nenabled = false\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil", "run", str(cfg), "--duration", "2", "--progress-every", "0.5"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=60.0,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "\r" not in proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.endswith(" ticks/s")]
+    assert len(lines) >= 3, proc.stderr  # at 0.5, 1 and 1.5 s (and the last one at the end)
+    assert lines[0].split()[0] == "learning", lines
+    for line in lines:
+        assert 10.0 <= float(line.split()[-2]) <= 30.0, lines
+    assert lines[-1].split()[1] == "40", lines  # 2 s at 50 ms
+
+
 def test_fresh_archives_previous_checkpoints(tmp_path: Path) -> None:
     cfg = write_config(tmp_path)
     assert main(["run", str(cfg), "--lockstep", "--ticks", "50", "--quiet"]) == 0

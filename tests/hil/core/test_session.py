@@ -182,3 +182,28 @@ def test_a_checksum_valid_checkpoint_with_bad_content_is_corrupt_and_the_previou
     for _ in range(4):
         s2.save_checkpoint("test")
     assert bad.exists()
+
+
+def test_the_progress_line_names_the_control_mode_and_ends_with_the_mode_it_stopped_in(
+    config: HilConfig,
+) -> None:
+    """Off a terminal (a StringIO): plain lines, no carriage returns; the label is the session's
+    control mode, with learning on or off (frozen) while active."""
+    import io
+
+    out = io.StringIO()
+    session = make_session(config, 0, max_ticks=300, progress=out, progress_every_s=1e-9)
+    session.run()
+    lines = out.getvalue().splitlines()
+    assert "\r" not in out.getvalue() and len(lines) >= 300
+    assert all(line.endswith(" ticks/s") for line in lines)
+    assert lines[-1].split()[:2] == ["learning", "300"]  # the mode the loop stopped in, all ticks
+    session.mode = "active"
+    session.learning = False
+    assert session.control_label == "frozen"
+    for mode in ("inactive", "fault", "estop"):
+        session.mode = mode
+        assert session.control_label == mode
+        assert session.progress_text(None).startswith(f"{mode:<8} ")
+    assert session.progress_text(None).endswith("     - ticks/s")
+    assert len(session.progress_text(12345.0)) < 80
