@@ -3,6 +3,10 @@
     hil record [--connect ENDPOINT ...] [--mode peer|client] [--scout] --out FILE.mcap
                [--duration S] [--keys 'hil/**'] [--progress S]
 
+Without ``--connect`` (and without ``--scout``) it connects to ``tcp/127.0.0.1:7447``, where a daemon
+on this machine listens by default (and ``hil monitor`` looks). When after ``SILENCE_WARN_S`` it has
+reached no peer or router, or has received nothing, it says so on stderr once, with what to check.
+
 Data flow (docs/icd.md "Telemetry over Zenoh")::
 
     Zenoh threads                      one writer thread
@@ -60,6 +64,8 @@ CHUNK_SIZE = 256 * 1024  # ~1 s of 1 kHz telemetry: what a SIGKILL can lose (SIG
 STATUS_QUERY_TIMEOUT_S = 2.0
 WRITER_POLL_S = 0.1  # how long the writer waits for a sample before checking for the end
 MAIN_POLL_S = 0.1  # how often the main thread looks at signals, the deadline and status requests
+SILENCE_WARN_S = 5.0  # seconds without a peer or a message before the one-line warning
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"  # a daemon's default [telemetry] listen, and hil router's
 
 JSON_ENCODING = "json"
 RAW_ENCODING = "application/octet-stream"
@@ -368,6 +374,7 @@ class Recorder:
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
         self._file: IO[bytes] | None = None
+        self.received = threading.Event()  # set by the first sample or token offered
         self._sink: McapSink | None = None
         self._started = 0.0
         self.error: BaseException | None = None
@@ -399,6 +406,8 @@ class Recorder:
         """Queue one sample for the writer; False (and counted as dropped) if the queue is full."""
         if self._closing.is_set():
             return False
+        if not self.received.is_set():
+            self.received.set()
         try:
             self._queue.put_nowait(item)
         except queue.Full:
@@ -548,7 +557,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="ENDPOINT",
-        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+        help=f"Zenoh endpoint to connect to, repeatable (default {DEFAULT_CONNECT} unless --scout)",
     )
     parser.add_argument(
         "--mode", choices=("peer", "client"), default="peer", help="client when ENDPOINT is a router"
@@ -581,8 +590,9 @@ def _positive_float(text: str) -> float:
 def run(args: argparse.Namespace) -> int:
     """Record until SIGINT/SIGTERM or ``args.duration``; return the exit code (see module docstring)."""
     zenoh = _zenoh()
+    connect = list(args.connect) or ([] if args.scout else [DEFAULT_CONNECT])
     try:
-        config = session_config(args.connect, args.mode, args.scout)
+        config = session_config(connect, args.mode, args.scout)
         zenoh.KeyExpr(args.keys)
     except (ValueError, zenoh.ZError) as exc:
         print(f"hil record: {_zenoh_message(exc)}", file=sys.stderr)
@@ -591,7 +601,7 @@ def run(args: argparse.Namespace) -> int:
         session = zenoh.open(config)
     except zenoh.ZError as exc:
         print(
-            f"hil record: cannot open a Zenoh session ({args.mode}, {args.connect}): {_zenoh_message(exc)}",
+            f"hil record: cannot open a Zenoh session ({args.mode}, {connect}): {_zenoh_message(exc)}",
             file=sys.stderr,
         )
         return EXIT_ERROR
@@ -599,7 +609,7 @@ def run(args: argparse.Namespace) -> int:
         args.out,
         progress=sys.stderr if args.progress > 0 else None,
         progress_s=args.progress if args.progress > 0 else PROGRESS_S,
-        metadata={"keys": args.keys, "connect": " ".join(args.connect), "mode": args.mode},
+        metadata={"keys": args.keys, "connect": " ".join(connect), "mode": args.mode},
     )
     stop = threading.Event()
     restore = _on_signals(lambda: stop.set())
@@ -616,10 +626,21 @@ def run(args: argparse.Namespace) -> int:
         )
         subscribers.append(session.declare_subscriber(args.keys, recorder.on_sample))
         deadline = None if args.duration is None else time.monotonic() + args.duration
+        warn_at: float | None = time.monotonic() + SILENCE_WARN_S
         while not stop.is_set() and not recorder.failed:
             now = time.monotonic()
             if deadline is not None and now >= deadline:
                 break
+            if warn_at is not None and now >= warn_at:
+                warn_at = None
+                problem = silence_problem(
+                    len(session.info.routers_zid()) + len(session.info.peers_zid()),
+                    recorder.received.is_set(),
+                    connect,
+                    args.keys,
+                )
+                if problem is not None:
+                    print(f"hil record: warning: {problem}", file=sys.stderr, flush=True)
             wait = MAIN_POLL_S if deadline is None else min(MAIN_POLL_S, deadline - now)
             try:
                 status_key = recorder.status_requests.get(timeout=wait)
@@ -634,6 +655,26 @@ def run(args: argparse.Namespace) -> int:
         summary = recorder.close()
         restore()
     return _report(summary)
+
+
+def silence_problem(reached: int, received: bool, connect: Sequence[str], keys: str) -> str | None:
+    """What ``hil record`` says when, ``SILENCE_WARN_S`` after it started, it has ``reached`` no
+    peer or router, or has ``received`` nothing; None when neither is the case.
+    """
+    where = ", ".join(connect) or "no --connect endpoint (scouting only)"
+    if reached == 0:
+        return (
+            f"no Zenoh peer or router reached at {where} in {SILENCE_WARN_S:g} s: check the endpoint "
+            "(--connect: a daemon's [telemetry] listen, or its router's) and that the daemon or the "
+            "router (hil router, zenohd) runs there"
+        )
+    if not received:
+        return (
+            f"connected ({reached} peers or routers at {where}) but nothing received on {keys!r} in "
+            f"{SILENCE_WARN_S:g} s: check that a daemon publishes there (hil run with telemetry on, "
+            "not --lockstep), that the router connects it, and --keys"
+        )
+    return None
 
 
 def _report(summary: RecordSummary) -> int:

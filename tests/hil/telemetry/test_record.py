@@ -276,6 +276,16 @@ def test_unreachable_router_is_a_runtime_error(tmp_path: Path, capsys: pytest.Ca
     assert not list(tmp_path.iterdir())
 
 
+def test_silence_problem_names_what_to_check() -> None:
+    nobody = record.silence_problem(0, False, ["tcp/127.0.0.1:7447"], "hil/**")
+    assert nobody is not None and "tcp/127.0.0.1:7447" in nobody and "router" in nobody
+    assert "endpoint" in nobody and "\n" not in nobody
+    quiet = record.silence_problem(1, False, ["tcp/127.0.0.1:7447"], "hil/**")
+    assert quiet is not None and "nothing received on 'hil/**'" in quiet and "router" in quiet
+    assert record.silence_problem(1, True, ["tcp/127.0.0.1:7447"], "hil/**") is None
+    assert "scouting" in (record.silence_problem(0, False, [], "hil/**") or "")
+
+
 # -- end to end over Zenoh ------------------------------------------------------------------------------
 
 
@@ -514,3 +524,30 @@ def test_sigterm_mid_run_leaves_a_complete_mcap(
     assert summary.statistics is not None and summary.statistics.message_count == 200
     assert [json.loads(m.data)["tick"] for _, _, m in messages] == list(range(200))
     assert not out.with_name(out.name + ".part").exists()
+
+
+def test_a_recorder_that_reaches_nobody_or_hears_nothing_says_what_to_check_once(
+    daemon: tuple[int, Any], tmp_path: Path, killer: list[subprocess.Popen[bytes]]
+) -> None:
+    """Two recorders with real Zenoh sessions on loopback: one pointed at a port where nothing listens,
+    one at a peer that publishes nothing. Each prints one warning line within a bounded wait, and goes
+    on recording (it exits 0 with a valid, empty MCAP)."""
+    port, _session = daemon
+    nowhere = start_recorder(free_port(), tmp_path / "nowhere.mcap", "--duration", "30")
+    silent = start_recorder(port, tmp_path / "silent.mcap", "--duration", "30")
+    killer.extend((nowhere, silent))
+    watches = {"nowhere": StderrWatch(nowhere), "silent": StderrWatch(silent)}
+    bound = record.SILENCE_WARN_S + TIMEOUT_S
+    for watch in watches.values():
+        watch.wait_for(lambda text: "hil record: warning:" in text, timeout_s=bound)
+    for proc in (nowhere, silent):
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=TIMEOUT_S) == 0
+    texts = {name: watch.drain() for name, watch in watches.items()}
+    for name, text in texts.items():
+        warnings = [line for line in text.splitlines() if line.startswith("hil record: warning:")]
+        assert len(warnings) == 1, text
+        assert "router" in warnings[0] and "Traceback" not in text, text
+        assert (tmp_path / f"{name}.mcap").exists()
+    assert "no Zenoh peer or router reached" in texts["nowhere"] and "check the endpoint" in texts["nowhere"]
+    assert "nothing received" in texts["silent"] and f"tcp/127.0.0.1:{port}" in texts["silent"]
