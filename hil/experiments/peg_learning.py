@@ -14,9 +14,12 @@ success rate; insertion time of the first 100 successful trials and of the last 
 
 Seeds: ``--seeds N --first-seed S`` runs seeds S .. S+N-1. Seeds 0-9 are the tuning seeds (every
 hyper-parameter and interface choice was made on them), 10-19 the held-out ones that report.
-Progress goes to stderr; ``--summary`` writes everything as JSON; ``--plots`` draws Fig. 7 (final
-evaluation, success rate and insertion time, 25-trial moving means) per seed and averaged over the
-seeds, with the baselines drawn in; ``--replot`` redraws the averaged figure from summaries.
+Progress goes to stderr: a line redrawn in place on a terminal (plain lines every few seconds
+elsewhere), a line of its own every ``PROGRESS_EVERY`` trials and one per finished run.
+``--summary`` writes everything as JSON; ``--plots`` draws Fig. 7 (final evaluation, success rate
+and insertion time, moving means over 25 trials, or all of a shorter run) per seed and averaged
+over the seeds, with the baselines drawn in and the reported window shaded; ``--replot`` redraws
+the averaged figure from summaries.
 
 A long run loses nothing when it is killed: with ``--summary PATH`` every finished (seed,
 controller) run is written at once to ``PATH.parts/`` and a rerun with the same options reuses the
@@ -28,6 +31,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import multiprocessing
 import statistics
 import sys
 import time
@@ -37,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from hil.common.progress import ProgressLine
 from hil.experiments.peg_controllers import CONTROLLERS, DEFAULT_VARIANT, VARIANTS, Variant, make_controller
 
 SMOOTH = 25  # Fig. 7: "a moving-average window of 25 consecutive values"
@@ -44,7 +49,7 @@ WINDOW_START = 400  # Fig. 7: "levels off close to 1 after about 400 trials"
 TARGET_EVALUATION = 0.95
 TARGET_SUCCESS = 0.95
 BASELINE_SUCCESS_MAX = 0.2  # a baseline that succeeds more often means the world is too easy
-PROGRESS_EVERY = 100  # trials between progress lines
+PROGRESS_EVERY = 100  # trials between the progress lines that stay (between them: a redrawn line)
 
 
 def run_trials(
@@ -59,7 +64,10 @@ def run_trials(
     """Run trials ``first_trial`` .. ``trials - 1`` of one controller on seed ``seed``'s trials.
 
     ``first_trial`` > 0 draws the earlier trials from the seed's trial stream without running
-    them (for controllers that do not learn, whose earlier trials change nothing).
+    them (for controllers that do not learn, whose earlier trials change nothing). With
+    ``progress``, stderr shows the trial, the success rate so far and the time left: redrawn in
+    place on a terminal in the main process, plain lines every few seconds elsewhere (a log, or a
+    worker process of ``--jobs``, whose lines would otherwise overwrite each other's).
 
     Returns:
         per-trial lists: ``final_evaluation``, ``success`` (0/1), ``steps``, ``peak_force_n`` (largest
@@ -80,6 +88,9 @@ def run_trials(
     extra = ("max_position_uncertainty_mm", "lateral_offset_mm", "depth_mm")
     out: dict[str, list[float]] = {k: [] for k in (*keys, *extra)}
     t0 = time.monotonic()
+    line = None
+    if progress:
+        line = ProgressLine(sys.stderr, tty=None if multiprocessing.parent_process() is None else False)
     with PegWorld(seed=seed) as world:
         for _ in range(first_trial):
             world.draw_trial()
@@ -105,18 +116,27 @@ def run_trials(
             out["max_position_uncertainty_mm"].append(uncertainty)
             out["lateral_offset_mm"].append(world.lateral_offset_mm())
             out["depth_mm"].append(world.depth_mm())
-            if progress and (trial + 1) % PROGRESS_EVERY == 0:
+            if line is None:
+                continue
+            elapsed = time.monotonic() - t0
+            if (trial + 1) % PROGRESS_EVERY == 0:
                 recent = slice(-PROGRESS_EVERY, None)
                 stats = ", ".join(f"{k} {val:.2f}" for k, val in ctl.stats().items() if k != "updates")
-                print(
+                line.note(
                     f"peg-learning: seed {seed} {ctl.name}: trial {trial + 1}/{trials}, last "
                     f"{PROGRESS_EVERY}: evaluation {np.mean(out['final_evaluation'][recent]):.3f}, "
                     f"success {np.mean(out['success'][recent]):.2f}, steps "
-                    f"{np.mean(out['steps'][recent]):.1f}{', ' + stats if stats else ''} "
-                    f"({time.monotonic() - t0:.0f} s)",
-                    file=sys.stderr,
-                    flush=True,
+                    f"{np.mean(out['steps'][recent]):.1f}{', ' + stats if stats else ''} ({elapsed:.0f} s)"
                 )
+            elif trial + 1 < trials and line.due():
+                done = trial + 1 - first_trial
+                left = elapsed / done * (trials - trial - 1)
+                line.show(
+                    f"peg-learning: seed {seed} {ctl.name}: trial {trial + 1}/{trials}, success "
+                    f"{np.mean(out['success']):.2f} so far, {elapsed:.0f} s, about {left:.0f} s left"
+                )
+    if line is not None:
+        line.close()
     return out
 
 
@@ -257,6 +277,15 @@ def run_experiment(
         per_seed[s][c] = result
         if parts_dir is not None:
             save_part(parts_dir / f"seed{s}-{c}.json", keys[c], result)
+        if progress:
+            done = sum(len(v) for v in per_seed.values())
+            print(
+                f"peg-learning: seed {s} {c}: done in {result['wall_time_s']:.0f} s, success "
+                f"{result['success_rate_all']:.2f} over its trials ({done}/{len(seeds) * len(controllers)} "
+                "runs done)",
+                file=sys.stderr,
+                flush=True,
+            )
 
     if jobs <= 1:
         for s, c in pairs:
@@ -312,17 +341,35 @@ def _smooth(values: np.ndarray) -> np.ndarray:
 
 
 def plot_seeds(summaries: list[dict[str, Any]], path: Path, title: str | None = None) -> None:
-    """Fig. 7 over seeds: per run and controller, the mean across its seeds of the 25-trial averages
-    of the final evaluation, the success rate and the insertion time.
+    """Draw :func:`seeds_figure` into the PNG ``path``."""
+    from hil.experiments.plots import _pyplot
+
+    fig = seeds_figure(summaries, title)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    _pyplot().close(fig)
+
+
+def seeds_figure(summaries: list[dict[str, Any]], title: str | None = None) -> Any:
+    """Fig. 7 over seeds (a matplotlib Figure): per run and controller, the mean across its seeds of
+    the moving averages (over 25 trials, or all of a shorter run) of the final evaluation, the
+    success rate and the insertion time.
 
     A learner is labelled with its variant; baselines that every run shares (same seeds, same
-    trials) are drawn once. Baselines run only over the window start there.
+    trials) are drawn once. Baselines run only over the window start there. The reported window
+    (trials 400-800, or the last half of a shorter run) is shaded; the title, the window's label and
+    the axes follow the number of trials, so that a short run (``--trials 30``) is labelled for what
+    it is.
     """
     from hil.experiments.plots import _pyplot
 
     plt = _pyplot()
+    from matplotlib.ticker import MaxNLocator
+
     fig, (a, m, b) = plt.subplots(3, 1, figsize=(7.5, 8.5), sharex=True)
     drawn: set[tuple[str, tuple[int, ...]]] = set()
+    trials = max(int(summary["trials"]) for summary in summaries)
+    lowest = 0.5
     for summary in summaries:
         seeds = tuple(summary["seeds"])
         variant = summary.get("variant", {}).get("name", "?")
@@ -337,11 +384,18 @@ def plot_seeds(summaries: list[dict[str, Any]], path: Path, title: str | None = 
             ok = np.mean([_smooth(np.asarray(r["per_trial"]["success"])) for r in rows], axis=0)
             trial = rows[0]["first_trial"] + np.arange(1, ev.size + 1)
             style = "-" if c == "learner" else "--"
+            lowest = min(lowest, float(np.min(ev)))
             a.plot(trial, ev, style, label=label)
             m.plot(trial, ok, style, label=label)
             b.plot(trial, steps, style, label=label)
+    lo = window_start(trials)
+    window = f"window: trials {lo}-{trials}"  # as the summary line says (0-based lo: trial lo + 1 first)
+    for axes in (a, m, b):
+        axes.axvspan(lo + 0.5, trials + 0.5, color="0.92", zorder=0, label=window if axes is m else None)
+    a.set_xlim(0.5, trials + 0.5)
+    a.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))  # whole trials, also a few
     a.set_ylabel("final evaluation")
-    a.set_ylim(0.5, 1.02)
+    a.set_ylim(min(0.5, np.floor(lowest * 10) / 10), 1.02)
     m.legend(loc="upper left", fontsize="small", ncol=2)  # the success panel has room above its curves
     m.set_ylabel("success rate")
     m.set_ylim(0, 1.02)
@@ -350,10 +404,9 @@ def plot_seeds(summaries: list[dict[str, Any]], path: Path, title: str | None = 
     b.set_xlabel("trial")
     seeds = summaries[0]["seeds"]
     span = f"seed {seeds[0]}" if len(seeds) == 1 else f"averaged over seeds {seeds[0]}-{seeds[-1]}"
-    fig.suptitle(title or f"peg-in-hole, seed 000 Fig. 7: 25-trial means, {span}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    means = f"{min(SMOOTH, trials)}-trial means" if trials > 1 else "one trial"
+    fig.suptitle(title or f"peg-in-hole, seed 000 Fig. 7: {means}, {span}")
+    return fig
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -386,7 +439,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--baselines-window-only",
         action="store_true",
-        help="controllers that do not learn run only the window's trials (400-800), the same trials",
+        help="controllers that do not learn run only the window's trials (400-800, or the last half of a "
+        "shorter run), the same trials",
     )
     parser.add_argument("--jobs", type=int, default=2, help="processes (default 2)")
     parser.add_argument("--summary", type=Path, metavar="PATH", help="write the summary JSON here")

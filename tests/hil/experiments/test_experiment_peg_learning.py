@@ -184,3 +184,59 @@ def test_the_paper_network_learns_what_the_evaluation_rewards_at_once() -> None:
     assert np.mean([steps for _, steps in learner[-4:]]) < 40
     untrained = _fixed_trials("untrained", 4)
     assert not any(ok for ok, _ in untrained)
+
+
+def test_trials_show_progress_as_plain_lines_off_a_terminal(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """stderr captured (not a terminal): plain lines, the trial and the time left, and a line per run."""
+    import functools
+
+    from hil.common.progress import ProgressLine
+
+    monkeypatch.setattr(peg_learning, "ProgressLine", functools.partial(ProgressLine, every_s=1e-9))
+    variant = VARIANTS[DEFAULT_VARIANT]
+    peg_learning.run_experiment([2], 3, ["open-loop"], variant, jobs=1, progress=True)
+    err = capsys.readouterr().err
+    assert "\r" not in err
+    lines = err.splitlines()
+    assert [line for line in lines if "seed 2 open-loop: trial 1/3" in line and "s left" in line], err
+    assert not [line for line in lines if "trial 3/3" in line]  # the run's own line says it is done
+    assert [line for line in lines if "seed 2 open-loop: done in" in line and "(1/1 runs done)" in line]
+
+
+@pytest.mark.parametrize("trials", [1, 6, 30, 800])
+def test_the_summary_plot_is_labelled_for_the_trials_it_shows(trials: int) -> None:
+    """A short run (--trials under 800) is labelled for what it is: the means' window in the title,
+    the reported window shaded and named as the summary line names it, whole trials on the x axis."""
+    rng = np.random.default_rng(0)
+    per_trial = {
+        "final_evaluation": rng.uniform(0.3, 1.0, trials).tolist(),  # below the full run's 0.5 floor
+        "success": rng.integers(0, 2, trials).astype(float).tolist(),
+        "steps": rng.integers(10, 101, trials).astype(float).tolist(),
+    }
+    summary = {
+        "seeds": [0],
+        "trials": trials,
+        "controllers": ["learner", "open-loop"],
+        "variant": {"name": DEFAULT_VARIANT},
+        "per_seed": {"0": {c: {"first_trial": 0, "per_trial": per_trial} for c in ("learner", "open-loop")}},
+    }
+    fig = peg_learning.seeds_figure([summary])
+    try:
+        title = fig.get_suptitle()
+        evaluation, success, steps = fig.axes
+        window = peg_learning.window_start(trials)
+        means = "one trial" if trials == 1 else f"{min(trials, peg_learning.SMOOTH)}-trial means"
+        assert means in title, title
+        labels = [t.get_text() for t in success.get_legend().get_texts()]
+        assert f"window: trials {window}-{trials}" in labels
+        assert evaluation.get_xlim() == (0.5, trials + 0.5)
+        assert all(float(t).is_integer() for t in evaluation.get_xticks())
+        lowest = min(float(np.min(line.get_ydata())) for line in evaluation.get_lines())
+        assert evaluation.get_ylim()[0] <= lowest  # no curve cut off below
+        assert steps.get_xlabel() == "trial"
+    finally:
+        import matplotlib.pyplot as plt
+
+        plt.close(fig)
