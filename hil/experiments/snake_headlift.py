@@ -37,7 +37,9 @@
    fraction of the maximum.
 
 The summary reports the maximum, the final greedy ("learned") height, their ratio against the 90 %
-acceptance target, the baselines and wall times. Progress goes to stderr.
+acceptance target, the baselines and wall times. Progress goes to stderr: the search's poses and
+the learning's episodes with the time left, on a line redrawn in place on a terminal (plain lines
+every few seconds elsewhere), and a line of its own after each stage.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ from typing import Any
 
 import numpy as np
 
+from hil.common.progress import ProgressLine
 from sim_backends.bullet.snake import JOINT_LIMIT_RAD, MODULE_HEIGHT_M
 
 GRID_DEG = (-75.0, -37.5, 0.0, 37.5, 75.0)
@@ -90,13 +93,23 @@ def hold_pose(snake: Any, pitch_rad: np.ndarray) -> tuple[float, bool, float]:
     return after, bool(abs(after - before) < STATIC_TOL_M and reached), tail_z
 
 
+def _left(t0: float, done: int, total: int) -> str:
+    """The elapsed and the remaining time, ``", N s, about M s left"``, after ``done`` of ``total``
+    items started at ``t0`` (time.monotonic)."""
+    elapsed = time.monotonic() - t0
+    return f", {elapsed:.0f} s, about {elapsed / max(done, 1) * (total - done):.0f} s left"
+
+
 def _refine(
     snake: Any,
     starts: list[tuple[float, tuple[float, ...]]],
     admissible: Any,
     low_deg: float = -math.degrees(JOINT_LIMIT),
+    progress: ProgressLine | None = None,
+    what: str = "",
 ) -> tuple[float, tuple[float, ...], int]:
-    """Coordinate-wise hill climbing from each start, angles kept in [``low_deg``, 75] deg.
+    """Coordinate-wise hill climbing from each start, angles kept in [``low_deg``, 75] deg; with
+    ``progress``, the start, the step and the best height so far (``what``: which maximum).
 
     Returns:
         (height m, pose deg, poses evaluated).
@@ -104,7 +117,8 @@ def _refine(
     limit = math.degrees(JOINT_LIMIT)
     best_h, best_pose = starts[0]
     evaluated = 0
-    for h0, start in starts[:REFINE_STARTS]:
+    n_starts = min(len(starts), REFINE_STARTS)
+    for k, (h0, start) in enumerate(starts[:REFINE_STARTS], 1):
         h, pose = h0, list(start)
         for step in REFINE_STEPS_DEG:
             improved = True
@@ -120,17 +134,24 @@ def _refine(
                         evaluated += 1
                         if ok and admissible(tail_z) and hc > h + 1e-4:
                             h, pose, improved = hc, cand, True
+                        if progress is not None and progress.due():
+                            progress.show(
+                                f"snake-headlift: refining ({what}) from start {k}/{n_starts}, step "
+                                f"{step:g} deg: {evaluated} poses, best {max(h, best_h):.4f} m"
+                            )
         if h > best_h:
             best_h, best_pose = h, tuple(pose)
     return best_h, tuple(best_pose), evaluated
 
 
-def search_maximum(snake: Any, log: Any = None) -> dict[str, Any]:
+def search_maximum(snake: Any, log: Any = None, progress: ProgressLine | None = None) -> dict[str, Any]:
     """Coarse grid + local refinement over the four pitch joints (see the module docstring).
 
     Three maxima: any statically reached pose (the reference for the learner), the poses that keep
     the tail module on the ground (its centre below ``TAIL_GROUND_M``), and the poses with upward
     bends only (every angle >= 0, the learner's default action range), the last two for comparison.
+    ``log`` gets a line after each stage; ``progress`` shows the poses tried, the best height so
+    far and (on the grid) the time left.
     """
     from sim_backends.bullet.snake import N_JOINTS
 
@@ -138,23 +159,35 @@ def search_maximum(snake: Any, log: Any = None) -> dict[str, Any]:
     scored: list[tuple[float, tuple[float, ...]]] = []
     grounded: list[tuple[float, tuple[float, ...]]] = []
     evaluated = 0
+    total = len(GRID_DEG) ** N_JOINTS
+    best = -math.inf
     for pose in itertools.product(GRID_DEG, repeat=N_JOINTS):
         h, ok, tail_z = hold_pose(snake, np.radians(pose))
         evaluated += 1
         if ok:
             scored.append((h, pose))
+            best = max(best, h)
             if tail_z < TAIL_GROUND_M:
                 grounded.append((h, pose))
+        if progress is not None and evaluated < total and progress.due():
+            progress.show(
+                f"snake-headlift: grid {evaluated}/{total} poses, {len(scored)} static, best "
+                f"{best:.4f} m{_left(t0, evaluated, total)}"
+            )
     scored.sort(reverse=True)
     grounded.sort(reverse=True)
     if log:
         log(f"grid: {evaluated} poses, {len(scored)} static, best {scored[0][0]:.4f} m at {scored[0][1]}")
-    best_h, best_pose, n = _refine(snake, scored, lambda _z: True)
+    best_h, best_pose, n = _refine(snake, scored, lambda _z: True, progress=progress, what="any pose")
     evaluated += n
-    g_h, g_pose, n = _refine(snake, grounded, lambda z: z < TAIL_GROUND_M)
+    g_h, g_pose, n = _refine(
+        snake, grounded, lambda z: z < TAIL_GROUND_M, progress=progress, what="tail on the ground"
+    )
     evaluated += n
     upward = [(h, pose) for h, pose in scored if min(pose) >= 0.0]
-    u_h, u_pose, n = _refine(snake, upward, lambda _z: True, low_deg=0.0)
+    u_h, u_pose, n = _refine(
+        snake, upward, lambda _z: True, low_deg=0.0, progress=progress, what="upward bends only"
+    )
     evaluated += n
     _, _, tail_z = hold_pose(snake, np.radians(best_pose))
     if log:
@@ -200,7 +233,13 @@ def run_open_loop(task: Any, action: Any) -> float:
 
 
 def baselines(
-    task: Any, agent: Any, *, seed: int, maximum: float | None, random_episodes: int = RANDOM_EPISODES
+    task: Any,
+    agent: Any,
+    *,
+    seed: int,
+    maximum: float | None,
+    random_episodes: int = RANDOM_EPISODES,
+    progress: ProgressLine | None = None,
 ) -> dict[str, Any]:
     """Head heights at the end of an episode of the controllers that do not learn (module docstring).
 
@@ -210,6 +249,7 @@ def baselines(
         seed: seeds the random actions (a stream separate from the learner's).
         maximum: the searched maximum head height, m, or None; each baseline's fraction of it.
         random_episodes: episodes of random actions (>= 1).
+        progress: shows the random episodes run and the time left.
 
     Returns:
         {name: {"head_height_m": m, "fraction_of_max": float | None}, ...}; ``random`` also has
@@ -229,7 +269,14 @@ def baselines(
         "untrained": run_episode(task, agent, learn=False),
         "curl_max": run_open_loop(task, lambda _s: high),
     }
-    random_h = [run_open_loop(task, lambda _s: rng.uniform(low, high)) for _ in range(random_episodes)]
+    random_h: list[float] = []
+    for i in range(1, random_episodes + 1):
+        random_h.append(run_open_loop(task, lambda _s: rng.uniform(low, high)))
+        if progress is not None and i < random_episodes and progress.due():
+            progress.show(
+                f"snake-headlift: baselines: random episode {i}/{random_episodes}"
+                f"{_left(t0, i + 3, random_episodes + 3)}"
+            )
 
     def frac(h: float) -> float | None:
         return None if maximum is None else h / maximum
@@ -257,9 +304,11 @@ def learn(
     maximum: float | None = None,
     random_episodes: int = RANDOM_EPISODES,
     log: Any = None,
+    progress: ProgressLine | None = None,
 ) -> dict[str, Any]:
     """CACLA + RBF over ``episodes`` episodes, after the baselines (:func:`baselines`, against
     ``maximum`` m). Returns heights per episode, greedy evaluations and the baselines (``baselines``).
+    ``log`` gets the baselines and each greedy evaluation; ``progress`` the episodes and time left.
 
     ``hyper``: alpha, beta, gamma, sigma, sigma_min, spacing, and optionally alpha_min (None or
     absent: a constant actor rate).
@@ -298,7 +347,9 @@ def learn(
         action_low=task.action_low,
         action_high=task.action_high,
     )
-    base = baselines(task, agent, seed=seed, maximum=maximum, random_episodes=random_episodes)
+    base = baselines(
+        task, agent, seed=seed, maximum=maximum, random_episodes=random_episodes, progress=progress
+    )
     if log:
         log(
             "baselines (end head height): "
@@ -315,6 +366,11 @@ def learn(
     evals: list[tuple[int, float]] = []
     for ep in range(1, episodes + 1):
         heights.append(run_episode(task, agent, learn=True))
+        if progress is not None and ep < episodes and progress.due():
+            progress.show(
+                f"snake-headlift: episode {ep}/{episodes}, explore {heights[-1]:.4f} m, sigma "
+                f"{agent.sigma:.3f}{_left(t0, ep, episodes)}"
+            )
         if ep % eval_every == 0 or ep == episodes:
             evals.append((ep, run_episode(task, agent, learn=False)))
             if log:
@@ -403,8 +459,10 @@ def run(args: argparse.Namespace) -> int:
     from sim_backends.bullet.snake import BulletSnake
     from sim_backends.tasks.snake import HeadLiftConfig
 
+    progress = ProgressLine(sys.stderr)
+
     def log(msg: str) -> None:
-        print(f"snake-headlift: {msg}", file=sys.stderr, flush=True)
+        progress.note(f"snake-headlift: {msg}")
 
     t0 = time.monotonic()
     config = HeadLiftConfig(
@@ -423,11 +481,11 @@ def run(args: argparse.Namespace) -> int:
         "spacing": args.spacing,
     }
     with BulletSnake() as snake:
-        search = None if args.no_search else search_maximum(snake, log)
+        search = None if args.no_search else search_maximum(snake, log, progress)
         maximum = None if search is None else search["max_head_height_m"]
         result = learn(
             snake, seed=args.seed, episodes=args.episodes, eval_every=args.eval_every, config=config,
-            hyper=hyper, maximum=maximum, random_episodes=args.random_episodes, log=log,
+            hyper=hyper, maximum=maximum, random_episodes=args.random_episodes, log=log, progress=progress,
         )  # fmt: skip
     base = result.pop("baselines")  # reported once, at the top level of the summary
     learned = result["learned_head_height_m"]

@@ -262,3 +262,26 @@ def test_search_reports_the_maximum_and_the_restricted_maxima() -> None:
     assert found["max_upward_only_m"] < found["max_head_height_m"]
     # a bent-down first joint keeps this tail on the ground: the grounded maximum is the top
     assert found["max_tail_on_ground_m"] == pytest.approx(found["max_head_height_m"], abs=1e-3)
+
+
+def test_the_search_shows_its_progress_as_plain_lines_off_a_terminal() -> None:
+    """The grid's poses with the time left, then each refinement's start and step (every line here:
+    a line is due at every check), on a stream that is not a terminal: plain lines only."""
+    import io
+
+    from hil.common.progress import ProgressLine
+    from hil.experiments import snake_headlift
+
+    out = io.StringIO()
+    logged: list[str] = []
+    snake_headlift.search_maximum(_BowlSnake(), logged.append, ProgressLine(out, every_s=1e-9))
+    text = out.getvalue()
+    assert "\r" not in text
+    lines = text.splitlines()
+    total = len(snake_headlift.GRID_DEG) ** 4
+    first = f"snake-headlift: grid 1/{total} poses"
+    assert any(line.startswith(first) and "s left" in line for line in lines)
+    assert not any(f"grid {total}/{total}" in line for line in lines)  # the log line says it is done
+    for what in ("any pose", "tail on the ground", "upward bends only"):
+        assert any(f"refining ({what}) from start 1/" in line for line in lines), what
+    assert logged[0].startswith(f"grid: {total} poses") and logged[-1].startswith("refined: ")
