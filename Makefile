@@ -4,6 +4,8 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 CONFIG ?= deploy/beam-sim.toml
+# Extra options for the hil run of `make run` and `make emulate`, e.g. ARGS="--fresh --no-api".
+ARGS   ?=
 
 .PHONY: run test lint venv clean experiment emulate bench-wire
 
@@ -21,7 +23,7 @@ TOKEN ?= var/dashboard.token
 ## (tcp/127.0.0.1:7447) and the dashboard on http://127.0.0.1:8080/ (Ctrl-C stops it cleanly)
 run: $(STAMP) $(TOKEN)
 	@echo "dashboard: http://127.0.0.1:8080/  (e-stop/clear token: $$(cat $(TOKEN)))"
-	$(BIN)/hil run $(CONFIG) --token-file $(TOKEN) --summary var/run-summary.json
+	$(BIN)/hil run $(CONFIG) --token-file $(TOKEN) --summary var/run-summary.json $(ARGS)
 
 $(TOKEN):
 	mkdir -p $(dir $(TOKEN))
@@ -41,13 +43,16 @@ experiment: $(STAMP)
 	$(BIN)/hil experiment beam-learning --seeds 10 --summary var/beam-learning.json --plots var/plots
 
 ## emulate: the beam rig emulated behind slcan on a pty, and the daemon running against it over the wire
+## (Ctrl-C stops the daemon first, safe command and checkpoint, then the emulator)
 emulate: $(STAMP)
 	mkdir -p var/emulator
+	@# The emulator runs in the background, where the shell ignores SIGINT for it (and hil emulate keeps
+	@# it ignored): Ctrl-C reaches the daemon, which stops cleanly; then the EXIT trap stops the emulator.
 	$(BIN)/hil emulate deploy/beam-sim.toml --transport can:slcan:pty --link var/emulator/beam-slcan \
 		--summary var/emulator/emulator.json & emu=$$!; \
-	trap 'kill -TERM $$emu; wait $$emu' EXIT INT TERM; \
+	trap 'kill -TERM $$emu 2>/dev/null; wait $$emu' EXIT; trap 'exit 130' INT TERM; \
 	for i in $$(seq 1 500); do [ -e var/emulator/beam-slcan ] && break; sleep 0.02; done; \
-	$(BIN)/hil run deploy/beam-emulated.toml --summary var/emulator/run-summary.json
+	$(BIN)/hil run deploy/beam-emulated.toml --summary var/emulator/run-summary.json $(ARGS)
 
 ## bench-wire: command-to-sensor round trip over slcan-pty, udp-multicast (in a network namespace), serial-pty
 bench-wire: $(STAMP)

@@ -617,7 +617,12 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     def on_signal(signum: int, frame: FrameType | None) -> None:
         stop.set()
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    # SIGINT ignored from the start (a background job of a shell script, as in `make emulate`): the
+    # firmware outlives a Ctrl-C to the process group until the daemon is gone and SIGTERM comes.
+    stops_on = [signal.SIGTERM]
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        stops_on.append(signal.SIGINT)
+    previous = {s: signal.signal(s, on_signal) for s in stops_on}
     try:
         summary = emulator.run(duration_s=args.duration, stop=stop, announce=sys.stdout)
     finally:
