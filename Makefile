@@ -1,19 +1,31 @@
-# Two commands: `make run` and `make test`. Both create .venv and install the project first.
+# Two commands: `make run` and `make test`. Both create .venv and install the project first: `make run`
+# the daemon alone (what a rig needs), `make test` also the extras the tests use (pybullet, Gymnasium,
+# the test tools). pip shows what it downloads and installs.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+STAMP_TEST := $(VENV)/.installed-test
 CONFIG ?= deploy/beam-sim.toml
 # Extra options for the hil run of `make run` and `make emulate`, e.g. ARGS="--fresh --no-api".
 ARGS   ?=
 
 .PHONY: run test lint venv clean experiment emulate bench-wire
 
-$(STAMP): pyproject.toml
+$(VENV)/bin/python:
+	@echo "make: creating $(VENV) with $(PYTHON)"
 	$(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m pip install --upgrade pip
+
+$(STAMP): pyproject.toml | $(VENV)/bin/python
+	@echo "make: installing hil into $(VENV) (the daemon and its dependencies)"
+	$(BIN)/python -m pip install -e .
 	touch $(STAMP)
+
+$(STAMP_TEST): $(STAMP) pyproject.toml
+	@echo "make: installing the extras the tests use: bullet (pybullet, about 280 MB installed), gym, test"
+	$(BIN)/python -m pip install -e '.[bullet,gym,test]'
+	touch $(STAMP_TEST)
 
 venv: $(STAMP)
 
@@ -30,11 +42,11 @@ $(TOKEN):
 	umask 077 && $(BIN)/python -c 'import secrets; print(secrets.token_urlsafe(24))' > $(TOKEN)
 
 ## test: lint and the whole test suite
-test: $(STAMP)
+test: $(STAMP_TEST)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
-lint: $(STAMP)
+lint: $(STAMP_TEST)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 

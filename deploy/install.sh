@@ -176,6 +176,7 @@ if ((MAKE_VENV)); then
         run "$PYTHON" -m venv "$VENV"
     fi
     run "$VENV/bin/python" -m pip install --quiet --upgrade pip
+    # The daemon's dependencies only: no extras (pybullet, Gymnasium, the test tools); a rig needs none.
     run "$VENV/bin/python" -m pip install --quiet --upgrade "$SOURCE"
 else
     note "skipped (--no-venv): venv $VENV"

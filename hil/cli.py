@@ -50,6 +50,9 @@ EXIT_OK = 0
 EXIT_ERROR = 1
 EXIT_CONFIG = 2
 
+#: Modules that come with an optional extra of the distribution, not with the daemon's dependencies.
+EXTRA_OF_MODULE = {"pybullet": "bullet", "pybullet_data": "bullet", "gymnasium": "gym"}
+
 
 def _positive_int(text: str) -> int:
     value = int(text)
@@ -395,6 +398,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_CONFIG
     except HilError as exc:
         print(f"hil: error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    except ModuleNotFoundError as exc:
+        extra = EXTRA_OF_MODULE.get((exc.name or "").partition(".")[0])
+        if extra is None:
+            raise
+        what = " ".join(str(w) for w in (args.command, getattr(args, "experiment", None)) if w)
+        print(
+            f"hil: {what} needs {exc.name}, which comes with the '{extra}' extra: pip install "
+            f"'hil[{extra}]' (in a checkout: pip install -e '.[{extra}]')",
+            file=sys.stderr,
+        )
         return EXIT_ERROR
     return EXIT_CONFIG
 

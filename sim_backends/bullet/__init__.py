@@ -13,6 +13,10 @@ if TYPE_CHECKING:
     from hil.core.clock import Clock
 
 
+INSTALL_BULLET = "pip install 'hil[bullet]' (or pip install -e '.[bullet]' in a checkout)"
+"""How to get pybullet, which the daemon's dependencies leave out (a CAN or serial rig needs none of it)."""
+
+
 def create_bullet(config: Any, *, clock: Clock, seed: int = 0) -> SimulatedBackend:
     """The pybullet simulator named by ``config.model``.
 
@@ -25,12 +29,12 @@ def create_bullet(config: Any, *, clock: Clock, seed: int = 0) -> SimulatedBacke
         try:
             from sim_backends.bullet.beam import BulletBeam
         except ImportError as exc:
-            raise BackendError(f"bullet backend needs pybullet: {exc}") from exc
+            raise BackendError(f"bullet backend needs pybullet ({exc}): {INSTALL_BULLET}") from exc
         return BulletBeam(config, clock=clock, seed=seed)
     if config.model == "gripper":
         try:
             from sim_backends.bullet.gripper import BulletGripper
         except ImportError as exc:
-            raise BackendError(f"bullet backend needs pybullet: {exc}") from exc
+            raise BackendError(f"bullet backend needs pybullet ({exc}): {INSTALL_BULLET}") from exc
         return BulletGripper(config, clock=clock, seed=seed)
     raise BackendError(f"no pybullet simulator for model {config.model!r}")
