@@ -497,7 +497,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                 if problem is not None:  # fail closed: the remote e-stop path would not be there
                     rig.learner.close()
                     print(
-                        f"hil: {args.config}: telemetry.listen: {problem}; free it or set "
+                        f"hil: {args.config}: telemetry.listen: {problem}; free it, give this rig an "
+                        'endpoint of its own ([telemetry] listen = ["tcp/127.0.0.1:PORT"]) or set '
                         "[telemetry] enabled = false",
                         file=sys.stderr,
                     )
@@ -526,9 +527,11 @@ def cmd_run(args: argparse.Namespace) -> int:
             if telemetry is not None:
                 telemetry.close()
             rig.learner.close()
+            why = os.strerror(exc.errno) if isinstance(exc, OSError) and exc.errno else str(exc)
             print(
                 f"hil: {args.config}: api.port: cannot serve the HTTP API on {config.api.host}:"
-                f"{config.api.port} ({exc}); free the port or set [api] enabled = false",
+                f"{config.api.port}: {why}; free the port, give this rig a port of its own ([api] port "
+                "= N, or 0 for any free one) or set [api] enabled = false",
                 file=sys.stderr,
             )
             return EXIT_CONFIG

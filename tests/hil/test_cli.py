@@ -245,6 +245,8 @@ def test_a_taken_api_port_stops_the_daemon_with_one_line_exit_2(tmp_path: Path) 
                            "\n[telemetry]\nenabled = false\n")  # fmt: skip
         line = refused_start(cfg)
     assert "api.port" in line and str(port) in line, line
+    assert "Address already in use" in line and "Errno" not in line, line  # the reason, plainly
+    assert "[api] port" in line, line  # what a second daemon on this host changes
     assert not list((tmp_path / "ckpt").glob("*.ckpt"))  # the loop never ran
 
 
@@ -273,6 +275,7 @@ def test_a_taken_zenoh_listen_endpoint_stops_the_daemon_with_one_line_exit_2(tmp
                            f'listen = ["tcp/127.0.0.1:{port}"]\n')  # fmt: skip
         line = refused_start(cfg, "--no-api")
     assert "telemetry.listen" in line and str(port) in line, line
+    assert "[telemetry] listen" in line, line
 
 
 def test_listen_problem_names_bad_endpoints() -> None:
