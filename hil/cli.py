@@ -1,7 +1,8 @@
 """The ``hil`` command line.
 
     hil run CONFIG [--lockstep] [--seed N] [--ticks N | --duration S] [--stop-when-balanced N]
-                   [--max-failures N] [--fresh | --resume] [--summary PATH] [--record-can FILE] [--quiet]
+                   [--max-failures N] [--fresh | --resume] [--summary PATH] [--record-can FILE]
+                   [--quiet | --progress-every S]
     hil emulate CONFIG --transport can:slcan:pty|can:INTERFACE:CHANNEL|serial:pty|serial:PATH
                    [--link PATH] [--fault KIND[:k=v,...]] [--duration S] [--summary PATH] [--echo]
     hil teach CONFIG --out DIR [--seed N] [--trials N]
@@ -48,6 +49,9 @@ from hil.common.files import write_json_atomic
 EXIT_OK = 0
 EXIT_ERROR = 1
 EXIT_CONFIG = 2
+
+#: Modules that come with an optional extra of the distribution, not with the daemon's dependencies.
+EXTRA_OF_MODULE = {"pybullet": "bullet", "pybullet_data": "bullet", "gymnasium": "gym"}
 
 
 def _positive_int(text: str) -> int:
@@ -101,6 +105,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="record every CAN frame received and sent (.blf, .asc, .log, .csv: python-can's Logger)",
     )
     run.add_argument("--quiet", action="store_true", help="no progress line")
+    run.add_argument(
+        "--progress-every",
+        type=_positive_float,
+        metavar="S",
+        help="seconds between progress lines (default 0.5, redrawn in place, on a terminal; 5 as plain "
+        "lines otherwise)",
+    )
     tel = run.add_mutually_exclusive_group()
     tel.add_argument("--no-telemetry", action="store_true", help="do not publish over Zenoh")
     tel.add_argument("--telemetry", action="store_true", help="publish over Zenoh in lockstep too")
@@ -388,6 +399,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except HilError as exc:
         print(f"hil: error: {exc}", file=sys.stderr)
         return EXIT_ERROR
+    except ModuleNotFoundError as exc:
+        extra = EXTRA_OF_MODULE.get((exc.name or "").partition(".")[0])
+        if extra is None:
+            raise
+        what = " ".join(str(w) for w in (args.command, getattr(args, "experiment", None)) if w)
+        print(
+            f"hil: {what} needs {exc.name}, which comes with the '{extra}' extra: pip install "
+            f"'hil[{extra}]' (in a checkout: pip install -e '.[{extra}]')",
+            file=sys.stderr,
+        )
+        return EXIT_ERROR
     return EXIT_CONFIG
 
 
@@ -459,6 +481,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         max_failures=args.max_failures,
         resume=resume,
         progress=progress,
+        progress_every_s=args.progress_every,
         announce=sys.stderr,
     )
     from hil.core.control import LiveFeed
@@ -475,7 +498,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                 if problem is not None:  # fail closed: the remote e-stop path would not be there
                     rig.learner.close()
                     print(
-                        f"hil: {args.config}: telemetry.listen: {problem}; free it or set "
+                        f"hil: {args.config}: telemetry.listen: {problem}; free it, give this rig an "
+                        'endpoint of its own ([telemetry] listen = ["tcp/127.0.0.1:PORT"]) or set '
                         "[telemetry] enabled = false",
                         file=sys.stderr,
                     )
@@ -504,9 +528,11 @@ def cmd_run(args: argparse.Namespace) -> int:
             if telemetry is not None:
                 telemetry.close()
             rig.learner.close()
+            reason = os.strerror(exc.errno) if isinstance(exc, OSError) and exc.errno else str(exc)
             print(
                 f"hil: {args.config}: api.port: cannot serve the HTTP API on {config.api.host}:"
-                f"{config.api.port} ({exc}); free the port or set [api] enabled = false",
+                f"{config.api.port}: {reason}; free the port, give this rig a port of its own ([api] port "
+                "= N, or 0 for any free one) or set [api] enabled = false",
                 file=sys.stderr,
             )
             return EXIT_CONFIG
@@ -559,7 +585,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         try:
             write_json_atomic(args.summary, summary)
         except OSError as exc:  # disk full, read-only: one line, and the exit code says it
-            why = exc.strerror or exc
+            why = exc.strerror or str(exc)
             print(f"hil: error: summary not written to {args.summary}: {why}", file=sys.stderr)
             summary_failed = True
     loop = summary["loop"]
@@ -609,7 +635,12 @@ def cmd_emulate(args: argparse.Namespace) -> int:
     def on_signal(signum: int, frame: FrameType | None) -> None:
         stop.set()
 
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    # SIGINT ignored from the start (a background job of a shell script, as in `make emulate`): the
+    # firmware outlives a Ctrl-C to the process group until the daemon is gone and SIGTERM comes.
+    stops_on = [signal.SIGTERM]
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        stops_on.append(signal.SIGINT)
+    previous = {s: signal.signal(s, on_signal) for s in stops_on}
     try:
         summary = emulator.run(duration_s=args.duration, stop=stop, announce=sys.stdout)
     finally:
