@@ -39,7 +39,7 @@ ALLOWED: dict[str, set[str]] = {
         "hil.service",
     },
 }
-TOP = "hil (cli)"  # hil/__init__.py, hil/__main__.py and hil/cli.py: may import every room
+TOP = "hil (cli)"  # hil/__init__.py, hil/__main__.py and hil/cli/: may import every room
 
 
 def module_files() -> dict[str, Path]:

@@ -307,11 +307,24 @@ def test_plain_hil_prints_help_and_version_works(capsys: pytest.CaptureFixture[s
     assert proc.returncode == 0 and proc.stdout.startswith("hil "), proc.stderr
 
 
-def test_help_does_not_import_filterpy() -> None:
-    """hil --help stays quick: filterpy (and scipy under it, about a second) load only with a filter."""
-    code = "import sys, hil.cli; hil.cli.build_parser(); print('filterpy' in sys.modules)"
+def test_help_imports_no_library_of_a_subcommand() -> None:
+    """hil --help stays quick (~0.1 s): filterpy (and scipy, about a second), numpy, Zenoh, rich and
+    matplotlib load only when a sub-command that uses them runs; its own help loads its module."""
+    heavy = ("filterpy", "numpy", "zenoh", "rich", "matplotlib", "hil.telemetry.monitor", "hil.experiments")
+    code = (
+        "import sys, hil.cli; hil.cli.build_parser().format_help(); "
+        f"print([m for m in {heavy!r} if m in sys.modules])"
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert proc.stdout.strip() == "False", proc.stderr
+    assert proc.stdout.strip() == "[]", proc.stdout + proc.stderr
+    code = (
+        "import contextlib, io, sys, hil.cli\n"
+        "with contextlib.suppress(SystemExit), contextlib.redirect_stdout(io.StringIO()) as out:\n"
+        "    hil.cli.main(['monitor', '--help'])\n"
+        "print('hil.telemetry.monitor' in sys.modules, '--connect' in out.getvalue())"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.stdout.strip() == "True True", proc.stdout + proc.stderr
 
 
 def test_hil_rules_reads_a_teach_rule_base_says_how_to_make_one_and_survives_a_closed_pipe(
@@ -342,7 +355,7 @@ def test_hil_rules_reads_a_teach_rule_base_says_how_to_make_one_and_survives_a_c
 
 
 def test_print_rules_ends_quietly_when_the_reader_has_gone(monkeypatch: pytest.MonkeyPatch) -> None:
-    from hil.cli import _print_rules
+    from hil.cli.rules import _print_rules
     from hil.config import GARICConfig
     from learners.fuzzy import NeurofuzzyNetwork
 
