@@ -26,16 +26,15 @@ from mcap.reader import make_reader
 from support import free_port
 
 from hil.telemetry import record
-from hil.telemetry.record import (
+from hil.telemetry.mcap_schema import (
     LOG_LEVELS,
     SCHEMAS,
-    McapSink,
-    Recorder,
     alive_payload,
     event_as_log,
     schema_kind,
     telemetry_schema,
 )
+from hil.telemetry.record import McapSink, Recorder
 
 ROOT = Path(__file__).resolve().parents[3]
 RIG = "rig-a"
