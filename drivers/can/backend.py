@@ -12,6 +12,9 @@ Threads (none of them is the loop's):
 Back-off delays are real-time waits of the supervisor thread (``threading.Event.wait``): a bus comes
 back in wall-clock time whatever clock the loop runs on. Everything the loop sees (frame ages,
 staleness, heartbeat timeouts) is measured on the injected clock.
+
+Why one module of ~700 lines: :class:`CanBackend`'s receiver, supervisor and loop-facing methods
+share one cache, one lock and one bus handle; the frame encoding is :mod:`drivers.can.codec`.
 """
 
 from __future__ import annotations

@@ -28,6 +28,9 @@ the dataclass's key path, with the subkey appended for the tuple form.
 Mistakes in the dataclasses themselves (an unsupported annotation, a dataclass that is not frozen,
 range metadata on a string field, ...) are programming errors, not config errors: they raise
 ``TypeError`` / ``ValueError`` the first time the type is built, whatever the config holds.
+
+Why one module of ~680 lines: it is one compiler from annotations to converters; its public part is
+the protocol and six functions of ``__all__``, and everything else is private to it.
 """
 
 from __future__ import annotations

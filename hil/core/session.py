@@ -8,12 +8,16 @@ Per tick (each stage timed)::
             then the next request: the task's recovery voltage or learner.act(state) * gain
     safety  decision = safety.check(request, state)
     write   backend.write(command)
-    publish (telemetry: nothing subscribes yet; the stage is timed so later issues slot in)
+    publish telemetry.publish_tick(...) into a bounded queue (and the dashboard's live feed)
 
 A failure (eq. 19) ends an episode: its length in ticks is recorded (seed 000 Fig. 12), the learner
 ends its episode, and the task's recovery drives the ball out of the failure zone before the
 learner takes over again. The run is "balanced" once the learner has kept the ball off the ends
 for ``stop_when_balanced`` consecutive ticks.
+
+Why one module of ~800 lines: :class:`Session` is one object, the run's owner on the loop thread;
+its mode, e-stop latch, checkpoint schedule, counters and summary are one state that every method
+reads or writes. Split into mixins it would still be that object, with its state in no single file.
 """
 
 from __future__ import annotations
