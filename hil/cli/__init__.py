@@ -31,6 +31,7 @@ before the loop started.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import os
 import sys
@@ -61,6 +62,24 @@ def entry() -> NoReturn:
                 stream.flush()
         os._exit(code)
     sys.exit(code)
+
+
+def _excite(args: argparse.Namespace) -> int:
+    """``hil experiment excite``: ``hil run`` with the identification signal as the command source."""
+    from hil.cli.run import cmd_run
+    from hil.config import load_config
+    from hil.experiments.excite import signal_from_args
+
+    if args.duration is None and args.ticks is None:
+        print("hil: experiment excite needs --duration S or --ticks N", file=sys.stderr)
+        return EXIT_CONFIG
+    period = load_config(args.config).rig.period_s
+    try:
+        signal = signal_from_args(args, period)
+    except ValueError as exc:
+        print(f"hil: experiment excite: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    return cmd_run(args, command_source=signal)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -103,6 +122,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.telemetry import record
 
             return record.run(args)
+        if args.command == "identify":
+            from hil.experiments.identify import command as identify
+
+            return identify.run(args)
         if args.command == "plot":
             from hil.telemetry import plot_mcap
 
@@ -115,6 +138,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.experiments import bench as bench_all
 
             return bench_all.run(args)
+        if args.command == "experiment" and args.experiment == "excite":
+            return _excite(args)
         if args.command == "experiment" and args.experiment == "beam-learning":
             from hil.experiments.beam_learning import cmd_beam_learning
 

@@ -55,72 +55,83 @@ def arguments_of(module: str) -> Fill:
     return fill
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = LazyParser(prog="hil", description="Hardware-in-the-loop learning control service.")
-    parser.add_argument("--version", action="version", version=f"hil {_version()}")
-    sub = parser.add_subparsers(dest="command")
-
-    run = sub.add_parser("run", help="run a rig from its config file")
-    run.add_argument("config", type=Path, help="rig config (TOML), e.g. deploy/beam-sim.toml")
-    run.add_argument(
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """The arguments of ``hil run`` (``hil experiment excite`` takes them too: it is a run)."""
+    parser.add_argument("config", type=Path, help="rig config (TOML), e.g. deploy/beam-sim.toml")
+    parser.add_argument(
         "--lockstep", action="store_true", help="virtual time, as fast as the CPU allows (simulated backends)"
     )
-    run.add_argument(
+    parser.add_argument(
         "--seed", type=int, default=0, help="seed of the simulated rig and the learner (default 0)"
     )
-    limit = run.add_mutually_exclusive_group()
+    limit = parser.add_mutually_exclusive_group()
     limit.add_argument("--ticks", type=positive_int, help="stop after N ticks")
     limit.add_argument(
         "--duration", type=positive_float, metavar="S", help="stop after S seconds of loop time"
     )
-    run.add_argument(
+    parser.add_argument(
         "--stop-when-balanced", type=positive_int, metavar="N", help="stop after N ticks without a failure"
     )
-    run.add_argument("--max-failures", type=positive_int, metavar="N", help="stop after N failures")
-    fresh = run.add_mutually_exclusive_group()
+    parser.add_argument("--max-failures", type=positive_int, metavar="N", help="stop after N failures")
+    fresh = parser.add_mutually_exclusive_group()
     fresh.add_argument(
         "--fresh", action="store_true", help="start learning from scratch (old checkpoints are archived)"
     )
     fresh.add_argument(
         "--resume", action="store_true", help="in lockstep, continue from this seed's checkpoint"
     )
-    run.add_argument("--summary", type=Path, metavar="PATH", help="write the run summary JSON here")
-    run.add_argument(
+    parser.add_argument("--summary", type=Path, metavar="PATH", help="write the run summary JSON here")
+    parser.add_argument(
+        "--record",
+        type=Path,
+        metavar="FILE.mcap",
+        help="record every tick, event and the status to MCAP (as hil record writes; hil identify reads it)",
+    )
+    parser.add_argument(
         "--record-can",
         type=Path,
         metavar="FILE",
         help="record every CAN frame received and sent (.blf, .asc, .log, .csv: python-can's Logger)",
     )
-    run.add_argument("--quiet", action="store_true", help="no progress line")
-    run.add_argument(
+    parser.add_argument("--quiet", action="store_true", help="no progress line")
+    parser.add_argument(
         "--progress-every",
         type=positive_float,
         metavar="S",
         help="seconds between progress lines (default 0.5, redrawn in place, on a terminal; 5 as plain "
         "lines otherwise)",
     )
-    tel = run.add_mutually_exclusive_group()
+    tel = parser.add_mutually_exclusive_group()
     tel.add_argument("--no-telemetry", action="store_true", help="do not publish over Zenoh")
     tel.add_argument("--telemetry", action="store_true", help="publish over Zenoh in lockstep too")
-    run.add_argument("--no-api", action="store_true", help="no HTTP API and dashboard")
-    run.add_argument(
+    parser.add_argument("--no-api", action="store_true", help="no HTTP API and dashboard")
+    parser.add_argument(
         "--sched-fifo",
         type=int,
         metavar="PRIO",
         help="SCHED_FIFO priority 1-99 of the loop thread (overrides [realtime] sched_fifo_priority; 0: off)",
     )
-    run.add_argument(
+    parser.add_argument(
         "--cpu",
         type=lambda s: tuple(int(c) for c in s.split(",") if c),
         metavar="LIST",
         help="CPUs the loop thread runs on, e.g. 1 or 0,1 (overrides [realtime] cpu_affinity)",
     )
-    run.add_argument(
+    parser.add_argument(
         "--token-file",
         type=Path,
         metavar="PATH",
         help="the command token (mode 0600); overrides [telemetry] token_file",
     )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = LazyParser(prog="hil", description="Hardware-in-the-loop learning control service.")
+    parser.add_argument("--version", action="version", version=f"hil {_version()}")
+    sub = parser.add_subparsers(dest="command")
+
+    run = sub.add_parser("run", help="run a rig from its config file")
+    add_run_arguments(run)
 
     teach = sub.add_parser(
         "teach", help="record the scripted teacher's dataset and train the rules (seed 001)"
@@ -223,6 +234,11 @@ def build_parser() -> argparse.ArgumentParser:
         fill=arguments_of("hil.telemetry.record"),
     )
     sub.add_parser(
+        "identify",
+        help="fit a rig's model (motor, ball, sensor offsets, noise) from a recording of its ticks",
+        fill=arguments_of("hil.experiments.identify.command"),
+    )
+    sub.add_parser(
         "plot",
         help="draw learning curves and time series from an MCAP recording",
         fill=arguments_of("hil.telemetry.plot_mcap"),
@@ -271,6 +287,27 @@ def build_parser() -> argparse.ArgumentParser:
         help="seed 002: CACLA with an RBF network lifts the PIKo's head",
         fill=arguments_of("hil.experiments.snake_headlift"),
     )
+    ex = exp_sub.add_parser(
+        "excite",
+        help="drive a rig with an identification signal through its safety supervisor, recording every tick",
+        description="A run of CONFIG (real, emulated or simulated rig) whose commands come from a PRBS, "
+        "chirp or step signal instead of the learner (which neither acts nor learns); the task's "
+        "recovery, limits, bumpers, slew limit and e-stop stay. --record keeps every tick for hil identify.",
+    )
+    add_run_arguments(ex)
+    ex.add_argument("--signal", choices=("prbs", "chirp", "steps"), default="prbs", help="default prbs")
+    ex.add_argument(
+        "--amplitude", type=positive_float, default=3.0, metavar="V", help="peak voltage (default 3 V)"
+    )
+    ex.add_argument(
+        "--hold",
+        type=positive_float,
+        default=0.2,
+        metavar="S",
+        help="prbs: shortest time between switches; steps: shortest step (default 0.2 s)",
+    )
+    ex.add_argument("--f0", type=positive_float, default=0.1, metavar="HZ", help="chirp start (0.1 Hz)")
+    ex.add_argument("--f1", type=positive_float, default=3.0, metavar="HZ", help="chirp end (3 Hz)")
     gs = exp_sub.add_parser("gripper-sensor-failure", help="seed 001 Figs. 9-12: the force-sensor failure")
     gs.add_argument("--seed", type=int, default=0, help="seed of the teacher, the tests and the learners")
     gs.add_argument("--seeds", metavar="A-B", help="several seeds (10-19, or 1,4,7): per seed and medians")

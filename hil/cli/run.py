@@ -8,16 +8,17 @@ import os
 import resource
 import signal
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from types import FrameType
 from typing import Any
 
 from hil.cli.common import EXIT_CONFIG, EXIT_ERROR, EXIT_OK
-from hil.common.errors import ConfigError
+from hil.common.errors import ConfigError, HilError
 from hil.common.files import write_json_atomic
 
 
-def cmd_run(args: argparse.Namespace) -> int:
+def cmd_run(args: argparse.Namespace, command_source: Callable[[float], float] | None = None) -> int:
     from hil.config import load_config
     from hil.core.clock import VirtualClock
     from hil.core.rig import build_rig
@@ -87,6 +88,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         progress=progress,
         progress_every_s=args.progress_every,
         announce=sys.stderr,
+        # An excitation run teaches the learner nothing: its checkpoints are left as they are.
+        checkpoints=command_source is None,
     )
     from hil.core.control import LiveFeed
     from hil.service.sdnotify import SystemdNotifier
@@ -112,9 +115,27 @@ def cmd_run(args: argparse.Namespace) -> int:
     # The live feed serves the dashboard, which lockstep runs never start: no per-tick copy there.
     feed = None if args.lockstep else LiveFeed(sensor_names=tuple(c.name for c in rig.backend.spec.sensors))
     notifier = SystemdNotifier()
+    recorder = None
+    record_error: str | None = None
+    sink: Any = telemetry
+    if args.record is not None:
+        from hil.telemetry.run_recorder import RunRecorder, TeeSink
+
+        recorder = RunRecorder(args.record, config.rig.id, lockstep=args.lockstep)
+        sink = recorder if telemetry is None else TeeSink(telemetry, recorder)
     session = Session(
-        rig, clock, options, checkpoint_dir=checkpoint_dir, telemetry=telemetry, feed=feed, notifier=notifier
+        rig,
+        clock,
+        options,
+        checkpoint_dir=checkpoint_dir,
+        telemetry=sink,
+        feed=feed,
+        notifier=notifier,
+        command_source=command_source,
     )
+    if recorder is not None:
+        recorder.status_provider = session.telemetry_status
+        recorder.start()
     if telemetry is not None:
         telemetry.stats_provider = session.telemetry_stats
         telemetry.status_provider = session.telemetry_status
@@ -171,6 +192,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         if telemetry is not None:
             telemetry.close()
         notifier.close()
+        if recorder is not None:
+            try:
+                recorder.close()
+            except HilError as exc:  # a full disk: said after the summary, and in the exit code
+                record_error = str(exc)
     if realtime is not None and spin is not None:  # (both or neither)
         summary["realtime"] = {
             **realtime.to_dict(),
@@ -180,6 +206,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             # of milliseconds; mlockall keeps them resident.
             "major_page_faults": resource.getrusage(resource.RUSAGE_SELF).ru_majflt - faults_before,
         }
+    if recorder is not None:
+        summary["record"] = recorder.stats()
     if telemetry is not None:
         summary["telemetry"] = telemetry.stats()
         if not telemetry.stats()["published"]:
@@ -200,7 +228,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"lateness p99 {loop['lateness_us']['p99']} us, overruns {loop['overruns']}",
         file=sys.stderr,
     )
-    return EXIT_OK if summary["fault"] is None and not summary_failed else EXIT_ERROR
+    if record_error is not None:
+        print(f"hil: error: {record_error}", file=sys.stderr)
+    ok = summary["fault"] is None and not summary_failed and record_error is None
+    return EXIT_OK if ok else EXIT_ERROR
 
 
 def archive_checkpoints(directory: Path) -> Path | None:

@@ -34,6 +34,11 @@ class KalmanConfig:
     """Where the ball is when an end-contact switch closes, m (the estimate is put there)."""
     position_sigma_m: float = field(default=0.002, metadata=field_range(1e-6, 1.0))
     """Measurement noise assumed for the ball position (R)."""
+    position_offset_m: float = field(default=0.0, metadata=field_range(-0.1, 0.1))
+    """What the position sensor reads with the ball at the centre, m (subtracted; ``hil identify``
+    measures it at the end stops)."""
+    angle_offset_rad: float = field(default=0.0, metadata=field_range(-0.2, 0.2))
+    """What the angle sensor reads with the beam level, rad (subtracted)."""
     angle_sigma_rad: float = field(default=math.radians(0.2), metadata=field_range(1e-7, 1.0))
     """Measurement noise assumed for the beam angle (R), rad."""
     ball_accel_sigma_m_s2: float = field(default=0.3, metadata=field_range(1e-6, 100.0))

@@ -274,18 +274,21 @@ class BeamKalmanFilter(_GatedKalman):
         self.reset()
 
     def _initialise(self, reading: Reading) -> None:
-        pos, ang = float(reading.values[0]), float(reading.values[1])
+        c = self.config
+        pos = float(reading.values[0]) - c.position_offset_m
+        ang = float(reading.values[1]) - c.angle_offset_rad
         kf = self.kf
         kf.x = np.array(
             [[pos if math.isfinite(pos) else 0.0], [0.0], [ang if math.isfinite(ang) else 0.0], [0.0]]
         )
-        c = self.config
         kf.P = np.diag([c.position_sigma_m**2 * 4, 0.25, c.angle_sigma_rad**2 * 4, 1.0])
         self._initialised = True
 
     def update(self, reading: Reading, command_V: float) -> State:
         kf = self.kf
         values = reading.values.tolist()  # Python floats: scalar numpy indexing costs ~0.1 us each
+        values[0] -= self.config.position_offset_m  # the sensors' offsets ([filter], hil identify)
+        values[1] -= self.config.angle_offset_rad
         if not self._initialised:
             self._initialise(reading)
         else:

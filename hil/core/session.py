@@ -146,6 +146,9 @@ class Session:
         options: stop conditions and extras.
         checkpoint_dir: where checkpoints go (None: no checkpoints).
         on_event: called with (kind, detail) for failures, trips, checkpoints, mode changes.
+        telemetry: where ticks and events are published (and remote commands come from).
+        command_source: the request (V) at rig time t (s) instead of the learner's (an
+            identification signal): the learner neither acts nor learns; task and safety stay.
     """
 
     def __init__(
@@ -156,6 +159,7 @@ class Session:
         checkpoint_dir: Path | None = None,
         on_event: Callable[[str, dict[str, Any]], None] | None = None,
         telemetry: TelemetrySink | None = None,
+        command_source: Callable[[float], float] | None = None,
         feed: LiveFeed | None = None,
         notifier: Notifier | None = None,
     ) -> None:
@@ -167,6 +171,9 @@ class Session:
         self._latch_faults = rig.config.lifecycle.resume_after_fault == "clear"
         self._fault_latched = False
         self.telemetry = telemetry
+        # An identification signal (hil experiment excite): the request at rig time t, V, instead of
+        # the learner's action; the learner neither acts nor learns, the task and safety stay.
+        self.command_source = command_source
         self.feed = feed
         spec = rig.backend.spec
         # (name, unit) of the reading's values and of the estimate: telemetry names each by them.
@@ -599,7 +606,7 @@ class Session:
         self._reward = evaluation.reinforcement
         self._failure = evaluation.failure
         if self._pending:
-            if self.learning:
+            if self.learning and self.command_source is None:
                 rig.learner.learn(evaluation.reinforcement, observation, evaluation.failure)
             self._pending = False
             self._episode_return += evaluation.reinforcement
@@ -646,9 +653,10 @@ class Session:
             self.event("recovered", t=state.t)
         if rig.safety.estopped:
             return 0.0
-        action = rig.learner.act(observation)
         self._pending = True
-        return task.command_from_action(action)
+        if self.command_source is not None:
+            return self.command_source(state.t)
+        return task.command_from_action(rig.learner.act(observation))
 
     def _record(self, state: State, request: float, command: float) -> None:
         """One trace row: time, request, command, recovering, then the backend's truth, the
@@ -711,8 +719,11 @@ class Session:
     @property
     def control_label(self) -> str:
         """The control mode as the progress line names it: ``learning`` or ``frozen`` (remote
-        "learning off") while active, else the mode (``inactive``, ``fault``, ``estop``)."""
+        "learning off") while active, ``exciting`` while an identification signal drives the rig,
+        else the mode (``inactive``, ``fault``, ``estop``)."""
         if self.mode == "active":
+            if self.command_source is not None:
+                return "exciting"
             return "learning" if self.learning else "frozen"
         return self.mode
 

@@ -36,9 +36,9 @@ from typing import Any
 
 from hil.common.errors import ConfigError
 from hil.common.jsonsafe import jsonable
-from hil.common.tick_fields import channel_name_problem
 from hil.core.control import COMMANDS, CommandInbox
 from hil.telemetry.command_auth import CommandVerifier
+from hil.telemetry.tick_message import checked_names, tick_message
 
 COMMAND_TIMEOUT_S = 2.0  # a command the loop has not applied by then is answered as not applied
 STATS_PERIOD_S = 1.0
@@ -108,26 +108,6 @@ def token_bits(token: str) -> float:
         alphabet += 32
     distinct = len(set(token))
     return min(len(token), 4 * distinct) * math.log2(max(alphabet, 2))
-
-
-def _named(names: tuple[str, ...], values: list[float], spare: str) -> dict[str, float | None]:
-    """``values`` by name (JSON has no NaN: a missing value goes out as null). Values beyond the
-    names (a backend or filter that did not say what they are) are named ``<spare>_<index>``."""
-    if len(values) != len(names):
-        names = names[: len(values)] + tuple(f"{spare}_{i}" for i in range(len(names), len(values)))
-    return {name: v if math.isfinite(v) else None for name, v in zip(names, values, strict=True)}
-
-
-def _checked_names(channels: Sequence[tuple[str, str]], what: str) -> tuple[str, ...]:
-    """The names of ``channels``, refused (ValueError) unless each can be a field of the tick."""
-    names = tuple(name for name, _unit in channels)
-    for name in names:
-        problem = channel_name_problem(name)
-        if problem is not None:
-            raise ValueError(f"telemetry: {what} name {problem}")
-    if len(set(names)) != len(names):
-        raise ValueError(f"telemetry: duplicate {what} names in {list(names)}")
-    return names
 
 
 class Telemetry:
@@ -204,8 +184,8 @@ class Telemetry:
             ValueError: a name that is no plain identifier, is one of the tick's own fields
                 (:data:`hil.common.tick_fields.TICK_FIELDS`) or comes twice.
         """
-        self._sensor_names = _checked_names(sensors, "sensor")
-        self._state_names = _checked_names(state, "estimate")
+        self._sensor_names = checked_names(sensors, "sensor")
+        self._state_names = checked_names(state, "estimate")
 
     # -- the loop side (cheap, never blocks) ---------------------------------------------------
     def publish_tick(
@@ -381,26 +361,9 @@ class Telemetry:
         window = self._window
         sensor_names, state_names = self._sensor_names, self._state_names
         while ticks:
-            t, tick, obs, filtered, action, command, reward, failure, safety, lateness, compute, mode = (
-                ticks.popleft()
-            )
-            window.append((lateness, compute))
-            self._put(
-                "telemetry",
-                {
-                    "t": t,
-                    "tick": tick,
-                    **_named(sensor_names, obs, "sensor"),
-                    "filtered": _named(state_names, filtered, "x"),
-                    "action": action if math.isfinite(action) else None,
-                    "command": command,
-                    "reward": reward if math.isfinite(reward) else None,
-                    "failure": failure,
-                    "safety": list(safety),
-                    "lateness_us": round(lateness, 1),
-                    "mode": mode,
-                },
-            )
+            row = ticks.popleft()
+            window.append((row[9], row[10]))  # lateness, compute
+            self._put("telemetry", tick_message(row, sensor_names, state_names))
 
     def _publish_stats(self) -> None:
         if self.stats_provider is None:

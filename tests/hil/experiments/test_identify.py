@@ -1,0 +1,118 @@
+"""Record, excite, identify: the daemon records its own ticks, an excitation run drives the rig
+through its supervisor, and hil identify recovers a perturbed beam that the nominal model is not.
+
+CI-sized: the perturbed beam (deploy/beam-sim-perturbed.toml) in lockstep; docs/identification.md
+has the same behind the wire, in real time.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from hil.cli import main
+from hil.experiments.identify.recording import read_recording
+
+ROOT = Path(__file__).resolve().parents[3]
+PERTURBED = ROOT / "deploy" / "beam-sim-perturbed.toml"
+TRUTH = {"tau_s": 0.13, "motor_gain": 0.17, "position_sigma_m": 0.003, "offset_m": 0.002}
+NOMINAL = {"tau_s": 0.10, "motor_gain": 0.20}
+
+
+@pytest.fixture(scope="module")
+def excited(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """90 s of PRBS on the perturbed beam, recorded tick by tick."""
+    out = tmp_path_factory.mktemp("excite")
+    code = main(
+        ["experiment", "excite", str(PERTURBED), "--lockstep", "--duration", "120", "--seed", "3",
+         "--signal", "prbs", "--amplitude", "3", "--quiet", "--record", str(out / "beam.mcap"),
+         "--summary", str(out / "summary.json")]
+    )  # fmt: skip
+    assert code == 0
+    return out
+
+
+def test_run_record_keeps_every_tick_with_the_sensors_units(excited: Path) -> None:
+    summary = json.loads((excited / "summary.json").read_text())
+    assert summary["record"]["dropped"] == 0 and summary["record"]["error"] is None
+    rec = read_recording(excited / "beam.mcap")
+    assert len(rec) == summary["ticks"] == 2400
+    assert rec.units["ball_position_m"] == "m" and rec.units["beam_angle_rad"] == "rad"
+    # The commands are the signal's (through the supervisor), not a learner's: they span the amplitude.
+    assert rec.command.min() <= -2.9 and rec.command.max() >= 2.9
+    assert (
+        summary["failures"] > 0
+    )  # the ball reached the ends: the task's recovery ran and the rig stayed safe
+
+
+def test_identify_recovers_the_perturbed_beam_the_nominal_model_is_not(excited: Path) -> None:
+    out = excited / "beam-id.toml"
+    report = excited / "beam-id.json"
+    code = main(
+        ["identify", str(excited / "beam.mcap"), "--config", str(PERTURBED), "--out", str(out),
+         "--report", str(report), "--hold-out", "30"]
+    )  # fmt: skip
+    assert code == 0
+    params = json.loads(report.read_text())["params"]
+    found = {
+        "tau_s": params["tau_s"]["value"],
+        "motor_gain": params["motor_gain_rad_s_per_V"]["value"],
+        "position_sigma_m": params["position_sigma_m"]["value"],
+    }
+    for name, value in found.items():
+        assert abs(value / TRUTH[name] - 1) < 0.05, (name, value)
+    assert abs(params["position_offset_m"]["value"] - TRUTH["offset_m"]) < 0.0005
+    for name, value in NOMINAL.items():  # the world differs from the nominal model by more than that
+        assert abs(value / TRUTH[name] - 1) > 0.1
+    fit = json.loads(report.read_text())["fit"]
+    # On data it was not fitted on, the identified model runs open loop far closer than the nominal one.
+    assert fit["held_out"]["angle_rms_rad"] < 0.5 * fit["held_out_nominal_model"]["angle_rms_rad"]
+    table = tomllib.loads(out.read_text())
+    assert table["filter"]["model_tau_s"] == pytest.approx(found["tau_s"])
+    assert table["backend"]["physics"]["rate_at_full_rad_s"] == pytest.approx(10 * found["motor_gain"])
+    assert table["backend"]["faults"][0]["magnitude"] == pytest.approx(params["position_offset_m"]["value"])
+
+
+def test_a_recording_that_never_moved_the_command_is_not_identifiable(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The untrained SRV learner sends 0 V until its critic has learned: nothing to identify."""
+    rec = tmp_path / "still.mcap"
+    assert main(["run", str(PERTURBED), "--lockstep", "--ticks", "300", "--quiet", "--fresh",
+                 "--record", str(rec)]) == 0  # fmt: skip
+    capsys.readouterr()
+    assert main(["identify", str(rec), "--config", str(PERTURBED), "--out", str(tmp_path / "x.toml")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("hil identify: not identifiable") and "\n" not in err
+    assert not (tmp_path / "x.toml").exists()
+
+
+def test_a_truncated_recording_is_used_as_far_as_it_reads(excited: Path, tmp_path: Path) -> None:
+    data = (excited / "beam.mcap").read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    rec = read_recording(cut)
+    assert 0 < len(rec) < 2400
+    assert "truncated" in rec.note
+
+
+def test_a_recording_of_another_rig_kind_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rec = tmp_path / "gripper.mcap"
+    assert main(["run", str(ROOT / "deploy" / "gripper-sim.toml"), "--lockstep", "--ticks", "100", "--quiet",
+                 "--fresh", "--record", str(rec)]) == 0  # fmt: skip
+    capsys.readouterr()
+    assert main(["identify", str(rec), "--config", str(PERTURBED), "--out", str(tmp_path / "x.toml")]) == 2
+    err = capsys.readouterr().err
+    assert "another rig kind" in err and err.count("\n") == 1
+
+
+def test_not_a_recording_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"\x89MCAP0\r\n" + b"\xff" * 100)
+    assert main(["identify", str(junk), "--config", str(PERTURBED), "--out", str(tmp_path / "x.toml")]) == 2
+    assert capsys.readouterr().err.count("\n") == 1
