@@ -80,6 +80,13 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     fresh.add_argument(
         "--resume", action="store_true", help="in lockstep, continue from this seed's checkpoint"
     )
+    fresh.add_argument(
+        "--init-from",
+        type=Path,
+        metavar="CHECKPOINT",
+        help="start the learner from another run's checkpoint (a file, or the newest in a folder), e.g. "
+        "learned in lockstep on the identified simulator; this rig's own checkpoints are archived",
+    )
     parser.add_argument("--summary", type=Path, metavar="PATH", help="write the run summary JSON here")
     parser.add_argument(
         "--record",

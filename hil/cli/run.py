@@ -72,6 +72,9 @@ def cmd_run(args: argparse.Namespace, command_source: Callable[[float], float] |
         resume = bool(args.resume)
     else:
         resume = not args.fresh
+    init_from = getattr(args, "init_from", None)
+    if init_from is not None:
+        resume = False  # the transferred state replaces this rig's own (which is archived, not lost)
     if args.fresh:
         archived = archive_checkpoints(checkpoint_dir)
         if archived is not None:
@@ -133,6 +136,18 @@ def cmd_run(args: argparse.Namespace, command_source: Callable[[float], float] |
         notifier=notifier,
         command_source=command_source,
     )
+    if init_from is not None:
+        try:
+            session.transfer_from(init_from)
+        except HilError:
+            rig.learner.close()
+            if recorder is not None:
+                recorder.close()
+            raise
+        # Only once the state is known to load: this rig's own checkpoints go (archived, not lost).
+        archived = archive_checkpoints(checkpoint_dir)
+        if archived is not None:
+            print(f"hil: --init-from: previous checkpoints moved to {archived}", file=sys.stderr)
     if recorder is not None:
         recorder.status_provider = session.telemetry_status
         recorder.start()

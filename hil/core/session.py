@@ -290,7 +290,54 @@ class Session:
             )
         return True
 
-    def _validate_payload(self, payload: dict[str, Any]) -> None:
+    def transfer_from(self, path: Path) -> None:
+        """Start the learner from another run's checkpoint (a file, or the newest ``*.ckpt`` in a
+        folder): e.g. one learned in lockstep on the identified simulator, moved to the rig. Only
+        the learner's state comes over (the filter keeps this rig's model; the counts start at 0);
+        the summary's ``checkpoint.transferred_from`` says where it came from.
+
+        Raises:
+            CheckpointError: no checkpoint there, or it fails its checksum or content checks.
+            LearnerStateError: it is another learner's, or of another layout (boxes, rules).
+        """
+        from hil.core.checkpoint import read_checkpoint
+
+        path = Path(path)
+        if path.is_dir():
+            files = sorted(path.glob("*.ckpt"))
+            if not files:
+                raise CheckpointError(f"{path}: no checkpoint (*.ckpt) in this folder to start from")
+            path = files[-1]
+        payload = read_checkpoint(path)
+        try:
+            self._validate_payload(payload, learner_only=True)
+        except ValueError as exc:
+            raise CheckpointError(f"{path}: cannot start from it: {exc}") from exc
+        try:
+            self.rig.learner.load_state_dict(payload["learner"])
+        except _LearnerStateMismatch as exc:
+            raise LearnerStateError(f"{path}: {exc}") from exc
+        meta_raw = payload.get("meta")
+        meta: dict[str, Any] = meta_raw if isinstance(meta_raw, dict) else {}
+        progress = payload["progress"]
+        origin = {
+            "path": str(path),
+            "rig": meta.get("rig"),
+            "config": meta.get("config"),
+            "ticks": progress.get("ticks"),
+            "failures": progress.get("failures"),
+        }
+        self.checkpoint_info["transferred_from"] = origin
+        self.event("transferred", **origin)
+        if self.options.announce is not None:
+            print(
+                f"hil: learner from {path} (rig {origin['rig']}, {origin['ticks']} ticks, "
+                f"{origin['failures']} failures)",
+                file=self.options.announce,
+                flush=True,
+            )
+
+    def _validate_payload(self, payload: dict[str, Any], *, learner_only: bool = False) -> None:
         """Refuse (``ValueError``) a checkpoint whose checksum is right but whose content this rig
         cannot use: a missing section, a NaN or infinity anywhere, learner arrays of other shapes
         than this learner's, a filter state or progress that does not load. A checkpoint of another
@@ -311,7 +358,8 @@ class Session:
             if wrong is not None:
                 raise ValueError(wrong)
         try:
-            copy.deepcopy(self.rig.filter).load_state_dict(payload["filter"])
+            if not learner_only:  # a transfer takes the learner alone: the filter is this rig's own
+                copy.deepcopy(self.rig.filter).load_state_dict(payload["filter"])
             Progress.from_dict(payload["progress"])
         except (KeyError, ValueError, TypeError, IndexError) as exc:
             raise ValueError(f"does not load: {type(exc).__name__}: {exc}") from None

@@ -55,10 +55,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="leave the last S seconds out of the fit and measure the open-loop error there (default 30)",
     )
     parser.add_argument("--report", type=Path, metavar="PATH.json", help="estimates, fit and open-loop error")
+    parser.add_argument(
+        "--sim-out",
+        type=Path,
+        metavar="PATH.toml",
+        help="also a whole config of the identified simulator: --config's rig with [backend] the "
+        "analytic beam on the identified physics and noise and [filter] the identified model (to learn "
+        "on in lockstep)",
+    )
 
 
-def sections(fit: BeamFit, voltage_max_V: float) -> tuple[dict[str, Any], list[str]]:
-    """The TOML tables of ``fit`` and one comment line per value (its confidence half-width)."""
+def sections(fit: BeamFit, voltage_max_V: float, end_m: float) -> tuple[dict[str, Any], list[str]]:
+    """The TOML tables of ``fit`` and one comment line per value (its confidence half-width).
+
+    The end stops are written only where the data show them elsewhere than ``end_m`` (the config's),
+    beyond their interval: a task's failure line at the nominal end must stay reachable."""
     p = fit.params
     k, tau = p["motor_gain_rad_s_per_V"], p["tau_s"]
     g_eff, c = p["ball_gain_m_s2"], p["ball_damping_per_s"]
@@ -71,7 +82,6 @@ def sections(fit: BeamFit, voltage_max_V: float) -> tuple[dict[str, Any], list[s
                 "rate_at_full_rad_s": k.value * voltage_max_V,
                 "g_m_s2": g_equiv,
                 "ball_damping_per_s": c.value,
-                "end_m": p["end_m"].value,
             },
             "noise": {
                 "position_sigma_m": p["position_sigma_m"].value,
@@ -86,16 +96,44 @@ def sections(fit: BeamFit, voltage_max_V: float) -> tuple[dict[str, Any], list[s
             "model_motor_gain_rad_s_per_V": k.value,
             "model_tau_s": tau.value,
             "model_g_m_s2": g_equiv,
-            "model_end_m": p["end_m"].value,
             "position_sigma_m": p["position_sigma_m"].value,
             "position_offset_m": offset.value,
         },
     }
+    end = p["end_m"]
+    if abs(end.value - end_m) > end.ci95:
+        table["backend"]["physics"]["end_m"] = end.value
+        table["filter"]["model_end_m"] = end.value
     angle = p.get("angle_offset_rad")
     if angle is not None and abs(angle.value) > angle.ci95:  # only an offset the data shows
         table["filter"]["angle_offset_rad"] = angle.value
     notes = [f"# {name} = {e.value:.6g} +- {e.ci95:.2g} {e.unit} (95 %)" for name, e in p.items()]
     return table, notes
+
+
+def write_sim_config(base: Path, out: Path, identified: dict[str, Any], rig: str) -> None:
+    """``base``'s config with the identified simulator as its backend and the identified model in
+    its filter; its rig id gets ``-identified`` (checkpoints of its own). Checked by loading it.
+
+    Raises:
+        ConfigError: if the result does not load (it names the file).
+    """
+    import tomllib
+
+    from hil.config import load_config
+
+    with base.open("rb") as f:
+        table = tomllib.load(f)
+    table.setdefault("rig", {})
+    table["rig"]["id"] = f"{table['rig'].get('id', rig)}-identified"
+    backend = identified["backend"]
+    table["backend"] = {"kind": "sim", "model": "beam", **backend}
+    table["filter"] = {**table.get("filter", {}), **identified["filter"]}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(
+        f"# The simulator hil identify made of {base} ({rig}): learn on it in lockstep.\n" + dump_toml(table)
+    )
+    load_config(out)
 
 
 def non_physical(params: dict[str, Estimate]) -> str | None:
@@ -145,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"hil identify: non-physical fit: {problem}; nothing written", file=sys.stderr)
         return EXIT_USAGE
     voltage_max = getattr(physics, "voltage_max_V", 10.0)
-    table, notes = sections(fit, voltage_max)
+    table, notes = sections(fit, voltage_max, getattr(physics, "end_m", model.model_end_m))
     span = rec.t[-1] - rec.t[0]
     header = [
         f"# hil identify {args.recording} (rig {rec.rig}, {len(rec)} ticks over {span:.1f} s"
@@ -158,6 +196,8 @@ def run(args: argparse.Namespace) -> int:
     ]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(header) + dump_toml(table))
+    if args.sim_out is not None:
+        write_sim_config(args.config, args.sim_out, table, rec.rig)
     report = {
         "recording": str(args.recording),
         "rig": rec.rig,

@@ -116,3 +116,38 @@ def test_not_a_recording_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixtu
     junk.write_bytes(b"\x89MCAP0\r\n" + b"\xff" * 100)
     assert main(["identify", str(junk), "--config", str(PERTURBED), "--out", str(tmp_path / "x.toml")]) == 2
     assert capsys.readouterr().err.count("\n") == 1
+
+
+def test_a_learner_moves_to_another_rig_with_init_from(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--init-from loads the learner another run checkpointed, says where it came from in the
+    summary, and refuses another learner's state with one line."""
+    from hil.core.checkpoint import read_checkpoint
+
+    monkeypatch.chdir(tmp_path)  # the configs' checkpoints go to var/checkpoints under it
+    assert (
+        main(["run", str(ROOT / "deploy" / "beam-sim.toml"), "--lockstep", "--ticks", "3000", "--quiet"]) == 0
+    )
+    source_dir = tmp_path / "var" / "checkpoints" / "beam-sim" / "lockstep-seed0"
+    learned = read_checkpoint(sorted(source_dir.glob("*.ckpt"))[-1])["learner"]["arrays"]
+    summary = tmp_path / "s.json"
+    capsys.readouterr()
+    run = ["run", str(PERTURBED), "--lockstep", "--ticks", "1", "--quiet"]
+    assert main([*run, "--init-from", str(source_dir), "--summary", str(summary)]) == 0
+    origin = json.loads(summary.read_text())["checkpoint"]["transferred_from"]
+    assert origin["rig"] == "beam-sim" and origin["ticks"] == 3000
+    assert "learner from" in capsys.readouterr().err
+    target_dir = tmp_path / "var" / "checkpoints" / "beam-sim-perturbed" / "lockstep-seed0"
+    moved = read_checkpoint(sorted(target_dir.glob("*.ckpt"))[-1])["learner"]["arrays"]
+    # One tick later the arrays are the source's but for that tick's own small update.
+    change = sum(float(abs(moved[n] - a).sum()) for n, a in learned.items())
+    total = sum(float(abs(a).sum()) for a in learned.values())
+    assert total > 0 and change < 0.01 * total
+    gripper = ROOT / "deploy" / "gripper-sim.toml"
+    assert (
+        main(["run", str(gripper), "--lockstep", "--ticks", "5", "--quiet", "--init-from", str(source_dir)])
+        == 1
+    )
+    err = capsys.readouterr().err
+    assert "state is for learner 'srv-boxes', not 'garic'" in err and err.count("\n") == 1
