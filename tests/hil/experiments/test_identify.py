@@ -151,3 +151,25 @@ def test_a_learner_moves_to_another_rig_with_init_from(
     )
     err = capsys.readouterr().err
     assert "state is for learner 'srv-boxes', not 'garic'" in err and err.count("\n") == 1
+
+
+def test_learning_on_the_identified_simulator_transfers_to_the_rig(
+    excited: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The workflow's point, seed 0 in lockstep: a learner trained on the simulator identified from
+    the perturbed beam needs far fewer failures on that beam than one learning there from scratch."""
+    monkeypatch.chdir(tmp_path)
+    sim = tmp_path / "identified.toml"
+    out = tmp_path / "id.toml"
+    assert main(["identify", str(excited / "beam.mcap"), "--config", str(PERTURBED), "--out", str(out),
+                 "--sim-out", str(sim)]) == 0  # fmt: skip
+    stop = ["--lockstep", "--stop-when-balanced", "12000", "--max-failures", "1000", "--quiet"]
+    assert main(["run", str(sim), *stop, "--summary", "learn.json"]) == 0
+    assert json.loads(Path("learn.json").read_text())["balanced"]
+    learned = tmp_path / "var" / "checkpoints" / "beam-sim-perturbed-identified" / "lockstep-seed0"
+    assert main(["run", str(PERTURBED), *stop, "--init-from", str(learned), "--summary", "moved.json"]) == 0
+    assert main(["run", str(PERTURBED), *stop, "--fresh", "--summary", "scratch.json"]) == 0
+    moved = json.loads(Path("moved.json").read_text())
+    scratch = json.loads(Path("scratch.json").read_text())
+    assert moved["balanced"] and scratch["balanced"]
+    assert 5 * moved["failures"] <= scratch["failures"], (moved["failures"], scratch["failures"])
