@@ -10,9 +10,11 @@ handle "anything hil refused to do" catches one class::
     ├── CheckpointError        a checkpoint could not be written or read
     │   └── CorruptCheckpointError  a checkpoint file failed its checksum or could not be decoded
     ├── LearnerStateError      a learner state_dict does not fit the learner (version, shapes, kind)
-    └── RecordingError         an MCAP recording to plot is missing, not MCAP, or has no hil channels
+    └── RecordingError         an MCAP recording to plot or replay is missing, not MCAP, or has no
+                               hil channels (no ticks of the rig, ticks of another rig kind)
 
-The CLI maps :class:`ConfigError` to exit code 2 and prints its one-line message.
+The CLI maps :class:`ConfigError` and :class:`RecordingError` to exit code 2 and prints their
+one-line message.
 """
 
 from __future__ import annotations
@@ -65,7 +67,8 @@ class LearnerStateError(HilError):
 
 
 class RecordingError(HilError):
-    """The file to plot is missing, not MCAP, or holds no ``hil/...`` channels."""
+    """The recording to plot or replay is missing, not MCAP, or holds no ``hil/...`` channels (for
+    a replay: no ticks of the rig, or ticks of another rig kind than the config's)."""
 
 
 class PluginError(HilError):

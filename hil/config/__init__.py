@@ -1,9 +1,9 @@
 """Rig configuration: one TOML file per rig, loaded into frozen dataclasses.
 
 This module holds ``[rig]``, the whole file (:class:`HilConfig`) and the loader; each section's
-dataclasses live in a module of their own (``beam``, ``gripper``, ``bullet``, ``drivers`` for
-``[backend]``; ``filter``, ``task``, ``learner``, ``safety``; ``service`` for the daemon's own
-sections) and are re-exported here, so ``hil.config.KalmanConfig`` names them all.
+dataclasses live in a module of their own (``beam``, ``gripper``, ``bullet``, ``drivers``,
+``replay`` for ``[backend]``; ``filter``, ``task``, ``learner``, ``safety``; ``service`` for the
+daemon's own sections) and are re-exported here, so ``hil.config.KalmanConfig`` names them all.
 
 Every section below is a table in the file (``[rig]``, ``[backend]``, ``[backend.physics]``, ...).
 Every key has a default except ``rig.id``, so a config only says what differs; unknown keys, wrong
@@ -49,6 +49,7 @@ from hil.config.learner import HybridConfig as HybridConfig
 from hil.config.learner import LearnerConfig as LearnerConfig
 from hil.config.learner import SRVBoxesConfig as SRVBoxesConfig
 from hil.config.plugins import PluginKinds, plugin_for
+from hil.config.replay import ReplayBackendConfig as ReplayBackendConfig
 from hil.config.safety import GripperSafetyConfig as GripperSafetyConfig
 from hil.config.safety import SafetyConfig as SafetyConfig
 from hil.config.service import ApiConfig as ApiConfig
@@ -240,6 +241,12 @@ def load_config(path: str | Path) -> HilConfig:
     backend = config.backend
     if isinstance(backend, CanBackendConfig) and not Path(backend.dbc).is_file():
         raise ConfigError(str(path), "backend.dbc", f"no DBC file at {backend.dbc}")
+    if isinstance(backend, ReplayBackendConfig) and not Path(backend.recording).is_absolute():
+        # As the DBC: a recording named next to its config is found from any working directory. Whether
+        # it exists and holds ticks is the backend's to say (one line, exit 2), when the rig is built.
+        config = replace(
+            config, backend=replace(backend, recording=str(Path(path).parent / backend.recording))
+        )
     return config
 
 
@@ -260,5 +267,6 @@ BackendConfig = (
     | SerialBackendConfig
     | BulletBeamConfig
     | BulletGripperConfig
+    | ReplayBackendConfig
 )
 SafetyConfigs = SafetyConfig | GripperSafetyConfig

@@ -189,6 +189,11 @@ class SimulatedBackend(Backend):
         """The true physical state, for tests and plots (never fed to a learner)."""
 
 
+class RecordingEnded(Exception):  # not a HilError: the normal end of a replay, not a failure
+    """Raised by ``read()`` of a backend that plays a recording (``sim_backends.replay``) once it has
+    played every tick: the session stops with the stop reason ``recording_ended``."""
+
+
 BackendFactory = Callable[..., Backend]
 
 # name -> "module:attribute" of a factory ``f(config, *, clock, seed) -> Backend``; resolved on use
@@ -198,6 +203,7 @@ BACKENDS: dict[str, str] = {
     "bullet": "sim_backends.bullet:create_bullet",
     "can": "drivers.can:create_can_backend",
     "serial": "drivers.serial:create_serial_backend",
+    "replay": "sim_backends.replay:create_replay",
 }
 
 
@@ -263,6 +269,7 @@ __all__ = [
     "Fault",
     "FaultKind",
     "Reading",
+    "RecordingEnded",
     "SimulatedBackend",
     "create_backend",
     "register_backend",

@@ -262,11 +262,15 @@ def build_rig(
 
     Raises:
         BackendError: if the backend cannot be created.
+        RecordingError: a replay's recording is unusable, or of another rig kind than ``config.rig.kind``.
     """
     backend_seed, learner_seed = seed_sequence(seed)
     backend = create_backend(
         config.backend.kind, config.backend, clock=clock, seed=backend_seed, **(backend_options or {})
     )
+    check_rig_kind = getattr(backend, "check_rig_kind", None)
+    if callable(check_rig_kind):  # a replay: its recording is of one rig kind, which must be this one
+        check_rig_kind(config.rig.kind)
     if isinstance(backend, SimulatedBackend):
         # The simulated backends' configs have faults; the wire backends' and a plugin's may not.
         for f in getattr(config.backend, "faults", ()):

@@ -38,7 +38,7 @@ import numpy as np
 
 from hil.common.errors import CheckpointError, CorruptCheckpointError, HilError, LearnerStateError
 from hil.common.progress import ProgressLine, TickRate
-from hil.core.backend import Command, Reading
+from hil.core.backend import Command, Reading, RecordingEnded
 from hil.core.checkpoint import CheckpointStore, first_nonfinite, layout_mismatch
 from hil.core.clock import Clock
 from hil.core.control import CommandInbox, LiveFeed, RemoteCommand
@@ -195,6 +195,8 @@ class Session:
         self.events: deque[tuple[float, str, dict[str, Any]]] = deque(maxlen=1000)
         self._on_event = on_event
         self._held_V = 0.0  # the voltage on the wire since the last write (the filter's input)
+        # A replay (sim_backends/replay.py) knows what the recorded rig held: the filter sees that.
+        self._recorded_hold: Callable[[], float] | None = getattr(rig.backend, "held_command_V", None)
         # A learner that wants the task's MDP state (the hybrid's "t_ok reaches 3 s") gets it.
         self._observe = getattr(rig.learner, "observe", None) if hasattr(rig.task, "mdp_state") else None
         self._pending = False  # the learner acted last tick and awaits its reinforcement
@@ -337,6 +339,8 @@ class Session:
             self._apply_command(self.inbox.take(), k)  # type: ignore[arg-type]
         t0 = ns()
         reading = rig.backend.read()
+        if self._recorded_hold is not None:
+            self._held_V = self._recorded_hold()
         t1 = ns()
         state = rig.filter.update(reading, self._held_V)
         t2 = ns()
@@ -514,6 +518,7 @@ class Session:
         return {
             "mode": self.mode,
             "config_digest": self.rig.config.digest(),
+            "rig_kind": self.rig.config.rig.kind,
             "learning": self.learning,
             # The names and units of the tick's sensor fields and of its "filtered" entries, in order.
             "sensors": [{"name": name, "unit": unit} for name, unit in self.sensor_channels],
@@ -747,7 +752,10 @@ class Session:
             if opts.progress is not None:
                 self._progress_line = ProgressLine(opts.progress, every_s=opts.progress_every_s)
                 self._tick_rate.mark(self.session_ticks)
-            self.loop.run(self.tick)
+            try:
+                self.loop.run(self.tick)
+            except RecordingEnded:  # a replay has played its whole recording
+                self.stop_reason = "recording_ended"
             if self.loop.stopping and not self.stop_reason:
                 self.stop_reason = "signal"
         except HilError as exc:

@@ -162,6 +162,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "rig": _STRING,
             "mode": {"type": "string", "enum": _MODES},
             "config_digest": _STRING,
+            "rig_kind": {
+                "type": "string",
+                "description": "the rig kind (beam, gripper): what a replay needs",
+            },
             "uptime_s": _NUMBER,
             # properties/required apply only to objects in JSON Schema, so this also admits null
             "stats": {"type": ["object", "null"], "properties": _STATS_PROPERTIES, "required": []},
