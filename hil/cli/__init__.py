@@ -22,11 +22,13 @@
     hil router [--listen ENDPOINT] [--config FILE.json5]
     hil record [--connect ENDPOINT] --out FILE.mcap [--duration S]
     hil plot FILE.mcap --out DIR
+    hil replay run CONFIG --out OUT.mcap [--recording FILE.mcap] [--seed N] [--checkpoint FILE]
+    hil replay diff A.mcap B.mcap [--tol 1e-9] [--rig ID]
     hil bench [--json PATH] [--duration S] [--periods 17,50] [--sched-fifo PRIO] [--cpu N]
     hil bench wire-roundtrip [--transport slcan-pty|udp-multicast|serial-pty] [--n N] [--summary PATH]
 
-Exit codes: 0 done, 1 runtime error (backend, checkpoint), 2 bad config or usage, 130 interrupted
-before the loop started.
+Exit codes: 0 done, 1 runtime error (backend, checkpoint), 2 bad config, recording or usage, 130
+interrupted before the loop started.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from typing import NoReturn
 
 from hil.cli.common import EXIT_CONFIG, EXIT_ERROR, EXIT_OK, EXTRA_OF_MODULE
 from hil.cli.parser import build_parser
-from hil.common.errors import ConfigError, HilError
+from hil.common.errors import ConfigError, HilError, RecordingError
 
 __all__ = ["build_parser", "entry", "main"]
 
@@ -103,6 +105,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.telemetry import record
 
             return record.run(args)
+        if args.command == "replay":
+            from hil.cli import replay
+
+            return replay.run(args)
         if args.command == "plot":
             from hil.telemetry import plot_mcap
 
@@ -143,7 +149,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.experiments.gripper_sensor_failure import cmd_gripper_sensor_failure
 
             return cmd_gripper_sensor_failure(args)
-    except ConfigError as exc:
+    except (ConfigError, RecordingError) as exc:
         print(f"hil: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     except HilError as exc:

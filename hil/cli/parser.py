@@ -227,6 +227,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="draw learning curves and time series from an MCAP recording",
         fill=arguments_of("hil.telemetry.plot_mcap"),
     )
+    sub.add_parser(
+        "replay",
+        help="play a recording's readings through a rig's filter, task, learner and safety; compare replays",
+        description="hil replay run: a recording's sensor readings, tick by tick and open loop, through "
+        'the filter, task, learner and safety supervisor of a config with [backend] kind = "replay". '
+        "hil replay diff: two replays or recordings compared tick by tick.",
+        fill=arguments_of("hil.cli.replay"),
+    )
     bench = sub.add_parser(
         "bench",
         help="measure the product's own numbers (docs/BENCHMARKS.md)",

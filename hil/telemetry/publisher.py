@@ -118,7 +118,41 @@ def _named(names: tuple[str, ...], values: list[float], spare: str) -> dict[str,
     return {name: v if math.isfinite(v) else None for name, v in zip(names, values, strict=True)}
 
 
-def _checked_names(channels: Sequence[tuple[str, str]], what: str) -> tuple[str, ...]:
+def tick_payload(
+    sensor_names: tuple[str, ...],
+    state_names: tuple[str, ...],
+    t: float,
+    tick: int,
+    obs: list[float],
+    filtered: list[float],
+    action: float,
+    command: float,
+    reward: float,
+    failure: bool,
+    safety: tuple[str, ...],
+    lateness_us: float,
+    mode: str,
+) -> dict[str, Any]:
+    """The ``hil/<rig>/telemetry`` message of one tick (docs/icd.md "The tick"): the readings
+    ``obs`` as fields named by ``sensor_names``, the estimate as ``filtered`` keyed by
+    ``state_names``; NaN as null. The numbers are not rounded (but the lateness): JSON written by
+    Python's json (repr) reads back as the same float, so a replay sees what the filter saw."""
+    return {
+        "t": t,
+        "tick": tick,
+        **_named(sensor_names, obs, "sensor"),
+        "filtered": _named(state_names, filtered, "x"),
+        "action": action if math.isfinite(action) else None,
+        "command": command,
+        "reward": reward if math.isfinite(reward) else None,
+        "failure": failure,
+        "safety": list(safety),
+        "lateness_us": round(lateness_us, 1),
+        "mode": mode,
+    }
+
+
+def checked_names(channels: Sequence[tuple[str, str]], what: str) -> tuple[str, ...]:
     """The names of ``channels``, refused (ValueError) unless each can be a field of the tick."""
     names = tuple(name for name, _unit in channels)
     for name in names:
@@ -204,8 +238,8 @@ class Telemetry:
             ValueError: a name that is no plain identifier, is one of the tick's own fields
                 (:data:`hil.common.tick_fields.TICK_FIELDS`) or comes twice.
         """
-        self._sensor_names = _checked_names(sensors, "sensor")
-        self._state_names = _checked_names(state, "estimate")
+        self._sensor_names = checked_names(sensors, "sensor")
+        self._state_names = checked_names(state, "estimate")
 
     # -- the loop side (cheap, never blocks) ---------------------------------------------------
     def publish_tick(
@@ -387,19 +421,21 @@ class Telemetry:
             window.append((lateness, compute))
             self._put(
                 "telemetry",
-                {
-                    "t": t,
-                    "tick": tick,
-                    **_named(sensor_names, obs, "sensor"),
-                    "filtered": _named(state_names, filtered, "x"),
-                    "action": action if math.isfinite(action) else None,
-                    "command": command,
-                    "reward": reward if math.isfinite(reward) else None,
-                    "failure": failure,
-                    "safety": list(safety),
-                    "lateness_us": round(lateness, 1),
-                    "mode": mode,
-                },
+                tick_payload(
+                    sensor_names,
+                    state_names,
+                    t,
+                    tick,
+                    obs,
+                    filtered,
+                    action,
+                    command,
+                    reward,
+                    failure,
+                    safety,
+                    lateness,
+                    mode,
+                ),
             )
 
     def _publish_stats(self) -> None:
