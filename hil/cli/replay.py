@@ -87,6 +87,8 @@ def run(args: argparse.Namespace) -> int:
 # -- hil replay run --------------------------------------------------------------------------------
 def cmd_replay_run(args: argparse.Namespace) -> int:
     import dataclasses
+    import signal
+    from types import FrameType
 
     from hil.common.errors import CheckpointError, ConfigError
     from hil.common.files import write_json_atomic
@@ -163,11 +165,19 @@ def cmd_replay_run(args: argparse.Namespace) -> int:
         return EXIT_ERROR
     session = Session(rig, clock, options, checkpoint_dir=None, telemetry=out)
     out.status_provider = session.telemetry_status
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        session.stop()  # after the tick in progress: the output is finished, not left a .part
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         summary = session.run()
     except BaseException:
         out.abort()
         raise
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
     metadata = {
         "replay_of": str(replay.path),
         "rig": recording.rig,
