@@ -34,7 +34,7 @@ from mcap.records import Message as McapMessage
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from hil.common.errors import RecordingError
-from hil.common.tick_fields import TICK_FIELDS, channel_name_problem
+from hil.common.tick_fields import channel_name_problem
 
 MAX_RECORD_BYTES = 64 * 2**20  # an MCAP record (hil record writes chunks of 256 KiB) is at most this
 MAX_CHUNK_BYTES = 64 * 2**20  # a chunk's uncompressed size is at most this (checked while inflating)
@@ -42,6 +42,7 @@ MAX_MESSAGE_BYTES = 2**20  # a tick is ~400 bytes, a status ~2 KB: larger messag
 MAX_CHANNELS = 4096  # channels remembered; later ones are ignored (a recording of a fleet has ~10/rig)
 MAX_RIGS = 64  # rigs whose ticks are counted by a scan
 MAX_SENSORS = 256  # sensor fields of a tick
+MAX_NAME_CHARS = 128  # of a sensor's name
 MAX_TEXT = 512  # characters kept of a text field (a checkpoint path in an event)
 
 KINDS = ("telemetry", "status", "event")
@@ -229,13 +230,17 @@ def tick_time(payload: dict[str, Any]) -> tuple[float, int | None] | None:
 
 def sensor_fields(tick: dict[str, Any]) -> list[str]:
     """The sensor fields of a tick: its fields other than the tick's own whose values are numbers
-    or null, in the tick's order (the order of the daemon's sensors)."""
-    return [
+    or null and whose names could name a sensor (plain identifiers of at most
+    :data:`MAX_NAME_CHARS`), in the tick's order (the order of the daemon's sensors); at most
+    :data:`MAX_SENSORS`."""
+    names = [
         name
         for name, value in tick.items()
-        if name not in TICK_FIELDS
-        and (value is None or (isinstance(value, int | float) and not isinstance(value, bool)))
+        if (value is None or (isinstance(value, int | float) and not isinstance(value, bool)))
+        and len(name) <= MAX_NAME_CHARS
+        and channel_name_problem(name) is None
     ]
+    return names[:MAX_SENSORS]
 
 
 def _channels(value: Any) -> list[tuple[str, str]] | None:
@@ -247,7 +252,9 @@ def _channels(value: Any) -> list[tuple[str, str]] | None:
         if not isinstance(item, dict):
             return None
         name, unit = item.get("name"), item.get("unit", "")
-        if not isinstance(name, str) or not isinstance(unit, str) or channel_name_problem(name) is not None:
+        if not isinstance(name, str) or not isinstance(unit, str) or len(name) > MAX_NAME_CHARS:
+            return None
+        if channel_name_problem(name) is not None:
             return None
         out.append((name, unit[:40]))
     return out
@@ -263,8 +270,11 @@ class RigRecording:
             daemon restarted); these are what a replay plays.
         ticks_total: ticks of the rig in the whole file.
         runs: runs of the daemon seen (1 + restarts).
-        first: the first tick's payload.
+        first_t: the first tick's ``t`` (s on the recorded loop clock), NaN before a tick.
         second_t: the second tick's ``t`` (s), or NaN with a single tick.
+        tick_fields: the sensor fields of the first tick (:func:`sensor_fields`).
+        status_sensors: the ``sensors`` of the rig's first status, or None (none, or no such list).
+        status_rig_kind: the ``rig_kind`` of the rig's first status, or None.
         sensors: (name, unit) of each sensor field, in the ticks' order.
         units_from: where the units came from: ``status`` or ``ticks`` (unknown, empty).
         rig_kind: the rig kind (``beam``, ``gripper``) or None if the recording does not tell it.
@@ -276,9 +286,12 @@ class RigRecording:
     ticks: int = 0
     ticks_total: int = 0
     runs: int = 0
-    first: dict[str, Any] = field(default_factory=dict)
+    first_t: float = math.nan
     second_t: float = math.nan
-    status: dict[str, Any] | None = None
+    tick_fields: list[str] = field(default_factory=list)
+    status_sensors: list[tuple[str, str]] | None = None
+    status_rig_kind: str | None = None
+    has_status: bool = False
     sensors: list[tuple[str, str]] = field(default_factory=list)
     units_from: str = "ticks"
     rig_kind: str | None = None
@@ -286,20 +299,14 @@ class RigRecording:
     resumed_from: str | None = None
     _last: tuple[float, int | None] | None = field(default=None, repr=False)
 
-    @property
-    def first_t(self) -> float:
-        """The first tick's ``t``, s on the recorded loop clock."""
-        found = tick_time(self.first)
-        return math.nan if found is None else found[0]
-
     def _count(self, payload: dict[str, Any]) -> None:
         when = tick_time(payload)
         if when is None:
             return
         self.ticks_total += 1
         if self._last is None:
-            self.first = payload
-            self.runs = 1
+            # Only names are kept of the first tick, not the tick: a scan holds little per rig.
+            self.first_t, self.tick_fields, self.runs = when[0], sensor_fields(payload), 1
         elif goes_back(self._last, when):
             self.runs += 1
         if self.runs == 1:
@@ -311,15 +318,14 @@ class RigRecording:
     def _settle(self) -> None:
         """Names and units of the sensors, the rig kind: from the status where it agrees with the
         ticks (the status of a daemon restarted with another config may not), else the ticks."""
-        names = sensor_fields(self.first)[:MAX_SENSORS]
-        status = self.status or {}
-        named = _channels(status.get("sensors"))
+        names = self.tick_fields
+        named = self.status_sensors
         if named is not None and [n for n, _ in named] == names:
             self.sensors, self.units_from = named, "status"
         else:
             self.sensors, self.units_from = [(n, "") for n in names], "ticks"
-        kind = status.get("rig_kind")
-        if isinstance(kind, str) and kind in _RIG_KINDS:
+        kind = self.status_rig_kind
+        if kind in _RIG_KINDS:
             self.rig_kind, self.rig_kind_from = kind, "status"
         elif {"ball_position_m", "beam_angle_rad"} <= set(names):
             self.rig_kind, self.rig_kind_from = "beam", "sensors"
@@ -382,8 +388,11 @@ def scan(path: Path) -> Scan:
         payload = message.payload
         if message.kind == "telemetry":
             info._count(payload)
-        elif message.kind == "status" and info.status is None:
-            info.status = {k: payload.get(k) for k in ("sensors", "state", "rig_kind", "config_digest")}
+        elif message.kind == "status" and not info.has_status:
+            info.has_status = True
+            info.status_sensors = _channels(payload.get("sensors"))
+            kind = payload.get("rig_kind")
+            info.status_rig_kind = kind if isinstance(kind, str) and kind in _RIG_KINDS else None
         elif message.kind == "event" and info.resumed_from is None and payload.get("kind") == "resumed":
             detail = payload.get("detail")
             where = detail.get("path") if isinstance(detail, dict) else None

@@ -152,3 +152,13 @@ def test_a_mangled_recording_never_raises_anything_but_one_recording_error(tmp_p
             assert "\n" not in str(exc)
             outcomes["refused"] += 1
     assert outcomes["read"] > 0
+
+
+def test_fields_that_cannot_name_a_sensor_are_no_sensors(tmp_path: Path) -> None:
+    first = tick(0, **{"bad.name": 1.0, "x" * 200: 2.0, "mode": 3.0, "nested": {"a": 1}, "ok_2": None})
+    status = Channel(id=2, topic="hil/r/status", message_encoding="json", metadata={}, schema_id=0)
+    lying = json.dumps({"rig_kind": "tractor", "sensors": [{"name": "x" * 200, "unit": "m"}]}).encode()
+    path = recording(tmp_path / "names.mcap", message(first), status, Message(2, 0, lying, 0, 0))
+    info = scan(path).select(None)
+    assert info.sensors == [("force_mN", ""), ("ok_2", "")]  # the status names none of them: no units
+    assert (info.rig_kind, info.rig_kind_from) == (None, "unknown")  # no rig kind of hil's
