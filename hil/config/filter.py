@@ -8,6 +8,25 @@ from typing import Literal
 
 from hil.config.tomlconf import field_range
 
+# The drift watch's keys (hil.core.drift), the same in every filter with a model. The thresholds
+# are not numbers to tune but tail probabilities: each bound is the quantile of what a fitting
+# model's window gives (chi-square for the NIS mean, normal for the bias), for its sample count.
+DRIFT_WINDOW_S = 5.0
+DRIFT_FALSE_ALARM = 1e-6
+DRIFT_FITS_LEVEL = 0.01
+
+
+def _check_drift(false_alarm: float, fits_level: float) -> None:
+    """The ``model_fits`` bounds must lie below the ``model_drift`` ones (the hysteresis)."""
+    if not fits_level > false_alarm:
+        raise ValueError(
+            (
+                "drift_fits_level",
+                f"must be larger than drift_false_alarm ({false_alarm:g}): the bounds for "
+                f"model_fits lie below those for model_drift, got {fits_level:g}",
+            )
+        )
+
 
 @dataclass(frozen=True)
 class KalmanConfig:
@@ -44,6 +63,19 @@ class KalmanConfig:
     """Innovations beyond this many standard deviations are rejected as outliers."""
     gate_max_rejects: int = field(default=4, metadata=field_range(0, 1000))
     """After this many consecutive rejections a measurement is accepted to re-synchronise."""
+    drift_window_s: float = field(default=DRIFT_WINDOW_S, metadata=field_range(1.0, 3600.0))
+    """The drift watch's sliding window, s (``round(drift_window_s / period_s)`` ticks): the
+    normalised innovation squared (NIS) mean and the bias of each measured channel over it."""
+    drift_false_alarm: float = field(default=DRIFT_FALSE_ALARM, metadata=field_range(1e-12, 0.1))
+    """Event ``model_drift`` when a window's NIS mean (or bias) is beyond what a fitting model's
+    window exceeds with this probability (one window in 10^6: about one false alarm in two months
+    of 5 s windows)."""
+    drift_fits_level: float = field(default=DRIFT_FITS_LEVEL, metadata=field_range(1e-9, 0.5))
+    """Event ``model_fits`` once both are back within what a fitting model's window exceeds with
+    this probability (0.01: a model that fits again is told so within about one window)."""
+
+    def validate(self) -> None:
+        _check_drift(self.drift_false_alarm, self.drift_fits_level)
 
 
 @dataclass(frozen=True)
@@ -81,6 +113,15 @@ class GripperKalmanConfig:
     """Innovations beyond this many standard deviations are rejected ..."""
     gate_max_rejects: int = field(default=1, metadata=field_range(0, 1000))
     """... for at most this many consecutive ticks; then the filter re-centres on the reading."""
+    drift_window_s: float = field(default=DRIFT_WINDOW_S, metadata=field_range(1.0, 3600.0))
+    """The drift watch's sliding window, s (as :class:`KalmanConfig`'s)."""
+    drift_false_alarm: float = field(default=DRIFT_FALSE_ALARM, metadata=field_range(1e-12, 0.1))
+    """Tail probability of the ``model_drift`` bounds (as :class:`KalmanConfig`'s)."""
+    drift_fits_level: float = field(default=DRIFT_FITS_LEVEL, metadata=field_range(1e-9, 0.5))
+    """Tail probability of the ``model_fits`` bounds (as :class:`KalmanConfig`'s)."""
+
+    def validate(self) -> None:
+        _check_drift(self.drift_false_alarm, self.drift_fits_level)
 
 
 FilterConfig = KalmanConfig | RawFilterConfig | GripperKalmanConfig

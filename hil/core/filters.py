@@ -22,7 +22,7 @@ from __future__ import annotations
 import abc
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -45,6 +45,36 @@ BEAM_STATE_CHANNELS: tuple[tuple[str, str], ...] = (
 GRIPPER_STATE_CHANNELS: tuple[tuple[str, str], ...] = (("slip_mm_s", "mm/s"), ("force_mN", "mN"))
 """(name, unit) of the gripper's estimate handed to its controller, in ``State.x`` order."""
 
+# What the innovation gate says of one measured component (:meth:`_GatedKalman._gate`): taken into
+# the update, rejected as an outlier, or taken after ``gate_max_rejects`` rejections in a row (a
+# re-synchronisation). :class:`Innovation` reports that, or that there was no value to compare, or
+# that the prediction left the region where the linear model holds (beyond an end stop or a
+# bumper, or an end switch closed: an impact the model does not describe, whatever its fit).
+GATE_USE, GATE_REJECT, GATE_RESYNC, GATE_MISSING, GATE_OUTSIDE = 0, 1, 2, 3, 4
+
+
+class Innovation(NamedTuple):
+    """One measured channel's innovation in one tick: the reading against the filter's one-step
+    prediction of it, before the update (a NamedTuple: two are built every tick).
+
+    For a filter whose model fits, ``value`` is zero-mean with variance ``variance`` (and
+    ``value**2 / variance``, the normalised innovation squared, has mean 1); a model that no longer
+    fits shows as larger normalised innovations or a bias (:mod:`hil.core.drift`).
+
+    Attributes:
+        value: measurement minus predicted measurement, z - H x_prior, in the channel's unit (NaN
+            when the reading is missing).
+        variance: its predicted variance S = H P_prior H' + R (this channel's diagonal entry), unit^2.
+        status: ``GATE_USE`` (taken into the update), ``GATE_REJECT`` (gated as an outlier: not
+            taken), ``GATE_RESYNC`` (taken after ``gate_max_rejects`` rejections in a row),
+            ``GATE_MISSING`` (no reading) or ``GATE_OUTSIDE`` (the prediction is outside the region
+            the linear model holds in, whatever the gate did).
+    """
+
+    value: float
+    variance: float
+    status: int
+
 
 @dataclass(slots=True)
 class State:
@@ -56,6 +86,8 @@ class State:
         variance: estimate variances (diagonal of the covariance), NaN where unknown.
         reading: the raw reading, for the task (contact switches) and safety (plausibility).
         rejected: measurement components rejected this tick (gated outliers or missing values).
+        innovation: one :class:`Innovation` per entry of the filter's ``MEASURED_CHANNELS``; empty
+            for a filter without a model (nothing is predicted) and on the tick that initialises one.
     """
 
     t: float
@@ -63,6 +95,7 @@ class State:
     variance: np.ndarray
     reading: Reading
     rejected: int = 0
+    innovation: tuple[Innovation, ...] = ()
 
 
 class Filter(abc.ABC):
@@ -89,6 +122,10 @@ class Filter(abc.ABC):
 
     #: (name, unit) of each entry of ``State.x``, in order (telemetry names its ``filtered`` by them)
     STATE_CHANNELS: tuple[tuple[str, str], ...] = ()
+
+    #: (name, unit) of each measured channel whose innovation ``State.innovation`` reports, in its
+    #: order; empty for a filter without a model (differencing, raw), which predicts nothing
+    MEASURED_CHANNELS: tuple[tuple[str, str], ...] = ()
 
     def state_channels(self, sensors: Sequence[ChannelSpec]) -> tuple[tuple[str, str], ...]:
         """(name, unit) of each entry of the estimate ``State.x``, given the backend's ``sensors``."""
@@ -150,10 +187,6 @@ def beam_model(
     a[3, 4] = motor_gain_rad_s_per_V / tau_s
     phi = _expm(a * dt_s)
     return phi[:4, :4].copy(), phi[:4, 4:5].copy()
-
-
-# What the innovation gate says of one measured component (:meth:`_GatedKalman._gate`).
-GATE_USE, GATE_REJECT, GATE_RESYNC = 0, 1, 2
 
 
 class _GatedKalman(Filter):
@@ -243,6 +276,7 @@ class BeamKalmanFilter(_GatedKalman):
 
     kind = "kalman"
     STATE_CHANNELS = BEAM_STATE_CHANNELS
+    MEASURED_CHANNELS = (("ball_position_m", "m"), ("beam_angle_rad", "rad"))
     dim = 4
 
     def __init__(self, config: KalmanConfig, period_s: float) -> None:
@@ -286,7 +320,8 @@ class BeamKalmanFilter(_GatedKalman):
     def update(self, reading: Reading, command_V: float) -> State:
         kf = self.kf
         values = reading.values.tolist()  # Python floats: scalar numpy indexing costs ~0.1 us each
-        if not self._initialised:
+        predicted = self._initialised
+        if not predicted:
             self._initialise(reading)
         else:
             self._u[0, 0] = command_V
@@ -294,8 +329,11 @@ class BeamKalmanFilter(_GatedKalman):
         z0, z1 = values[0], values[1]
         x0, _, x2, _ = kf.x[:, 0].tolist()
         p0, _, p2, _ = kf.P.diagonal().tolist()
-        ok0 = self._gate(0, z0, z0 - x0, p0 + self._r0) != GATE_REJECT  # a resync is taken as is
-        ok1 = self._gate(1, z1, z1 - x2, p2 + self._r1) != GATE_REJECT
+        nu0, s0, nu1, s1 = z0 - x0, p0 + self._r0, z1 - x2, p2 + self._r1
+        gate0 = self._gate(0, z0, nu0, s0)
+        gate1 = self._gate(1, z1, nu1, s1)
+        ok0 = gate0 != GATE_REJECT  # a resync is taken as is
+        ok1 = gate1 != GATE_REJECT
         if ok0 and ok1:
             z = self._z
             z[0, 0] = z0
@@ -311,7 +349,17 @@ class BeamKalmanFilter(_GatedKalman):
             kf.x[:, 0] = estimate
         rejected = (not ok0) + (not ok1)
         self.rejected_total += rejected
-        return State(reading.t, np.array(estimate), kf.P.diagonal().copy(), reading, rejected)
+        innovation: tuple[Innovation, ...] = ()  # the initialising tick predicted nothing
+        if predicted:
+            # The linear model knows no end stops or bumpers: a prior beyond them (the ball hit an
+            # end between two samples, the beam rests on a bumper) or a closed end switch is an
+            # impact, not a measure of the model's fit.
+            contact = len(values) > 3 and (values[2] > 0.5 or values[3] > 0.5)
+            innovation = (
+                _innovation(nu0, s0, gate0, contact or abs(x0) >= self._end),
+                _innovation(nu1, s1, gate1, abs(x2) >= self._bumper),
+            )
+        return State(reading.t, np.array(estimate), kf.P.diagonal().copy(), reading, rejected, innovation)
 
     def _project(self, x: list[float], values: list[float]) -> bool:
         """Enforce what the rig's geometry makes certain (bumpers and end stops) on estimate ``x``.
@@ -394,6 +442,7 @@ class GripperKalmanFilter(_GatedKalman):
 
     kind = "gripper-kalman"
     STATE_CHANNELS = GRIPPER_STATE_CHANNELS
+    MEASURED_CHANNELS = GRIPPER_STATE_CHANNELS
     dim = 3
 
     def __init__(self, config: GripperKalmanConfig, period_s: float) -> None:
@@ -445,12 +494,20 @@ class GripperKalmanFilter(_GatedKalman):
             self._centre(slip if math.isfinite(slip) else 0.0, force if math.isfinite(force) else 0.0)
             self._initialised = True
             rejected = (not math.isfinite(slip)) + (not math.isfinite(force))
+            innovation: tuple[Innovation, ...] = ()  # nothing was predicted
         else:
             kf.predict()
             x_force, _, x_slip = kf.x[:, 0].tolist()
             p_force, _, p_slip = kf.P.diagonal().tolist()
-            gate_slip = self._gate(0, slip, slip - x_slip, p_slip + self._r[0])
-            gate_force = self._gate(1, force, force - x_force, p_force + self._r[1])
+            nu_slip, s_slip = slip - x_slip, p_slip + self._r[0]
+            nu_force, s_force = force - x_force, p_force + self._r[1]
+            gate_slip = self._gate(0, slip, nu_slip, s_slip)
+            gate_force = self._gate(1, force, nu_force, s_force)
+            innovation = (
+                _innovation(nu_slip, s_slip, gate_slip, False),
+                # A force predicted below zero is a contact lost (a drop), which no rate model holds.
+                _innovation(nu_force, s_force, gate_force, not 0.0 <= x_force <= self.config.force_max_mN),
+            )
             ok_slip, resync_slip = gate_slip == GATE_USE, gate_slip == GATE_RESYNC
             ok_force, resync_force = gate_force == GATE_USE, gate_force == GATE_RESYNC
             if ok_slip and ok_force:
@@ -473,7 +530,15 @@ class GripperKalmanFilter(_GatedKalman):
         self.rejected_total += rejected
         estimate = np.array((x[2, 0], x[0, 0]))
         variance = np.array((kf.P[2, 2], kf.P[0, 0]))
-        return State(reading.t, estimate, variance, reading, rejected)
+        return State(reading.t, estimate, variance, reading, rejected, innovation)
+
+
+def _innovation(value: float, variance: float, gate: int, outside: bool) -> Innovation:
+    """The :class:`Innovation` of a gated component: a missing reading is told from an outlier, and
+    a prediction ``outside`` the model's region from both."""
+    if not math.isfinite(value):  # no reading (NaN), or one no prediction is compared with
+        return Innovation(value, variance, GATE_MISSING)
+    return Innovation(value, variance, GATE_OUTSIDE if outside else gate)
 
 
 class RawFilter(Filter):

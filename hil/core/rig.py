@@ -30,6 +30,7 @@ from hil.config import (
 from hil.config.plugins import create_from_plugin, plugin_for
 from hil.core.backend import Backend, Fault, FaultKind, SimulatedBackend, create_backend
 from hil.core.clock import Clock
+from hil.core.drift import DriftMonitor
 from hil.core.filters import (
     BeamKalmanFilter,
     DifferencingFilter,
@@ -241,6 +242,8 @@ class Rig:
     task: Task
     learner: Learner
     safety: SafetySupervisor
+    drift: DriftMonitor | None = None
+    """Watches the filter's innovations for a model that no longer fits (None: a filter without a model)."""
 
     @property
     def simulated(self) -> bool:
@@ -303,4 +306,5 @@ def build_rig(
     learner = build_learner(config.learner, np.random.default_rng(learner_seed))
     if hasattr(learner, "deterministic"):
         learner.deterministic = lockstep
-    return Rig(config, backend, filt, task, learner, safety)
+    drift = DriftMonitor.for_filter(filt, config.filter, period)
+    return Rig(config, backend, filt, task, learner, safety, drift)

@@ -339,6 +339,10 @@ class Session:
         reading = rig.backend.read()
         t1 = ns()
         state = rig.filter.update(reading, self._held_V)
+        drift = rig.drift
+        if drift is not None:  # the model's fit, from this tick's innovations (hil/core/drift.py)
+            for kind, detail in drift.update(state):
+                self.event(kind, **detail)
         t2 = ns()
         request = self._decide(state)
         t3 = ns()
@@ -507,6 +511,7 @@ class Session:
             "loop": {"overruns": loop.overruns},  # lateness and compute: the telemetry thread's window
             "frames_rejected": rejected,
             "learner": learner_stats() if callable(learner_stats) else {},
+            "model": self.rig.drift.stats() if self.rig.drift is not None else None,
         }
 
     def telemetry_status(self) -> dict[str, Any]:

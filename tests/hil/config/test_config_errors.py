@@ -329,6 +329,11 @@ def test_a_section_that_is_not_a_table(
             "filter.kind",
             "a filter of the gripper rig, not 'beam'",
         ),
+        (
+            '[rig]\nid = "x"\n[filter]\ndrift_false_alarm = 0.01\ndrift_fits_level = 0.001\n',
+            "filter.drift_fits_level",
+            "must be larger than drift_false_alarm (0.01)",
+        ),
     ],
 )
 def test_wrong_types_and_cross_field_checks(

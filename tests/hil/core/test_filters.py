@@ -14,7 +14,16 @@ import scipy.linalg
 from hil.config import BeamInitial, BeamNoise, BeamPhysics, KalmanConfig, SimBackendConfig
 from hil.core.backend import Command, Fault, Reading
 from hil.core.clock import VirtualClock
-from hil.core.filters import BeamKalmanFilter, DifferencingFilter, beam_model
+from hil.core.filters import (
+    GATE_MISSING,
+    GATE_OUTSIDE,
+    GATE_REJECT,
+    GATE_RESYNC,
+    GATE_USE,
+    BeamKalmanFilter,
+    DifferencingFilter,
+    beam_model,
+)
 from sim_backends.beam import BeamSim
 
 PERIOD_S = 0.05
@@ -467,3 +476,60 @@ def test_lean_kalman_filter_equals_filterpy_step_for_step() -> None:
         lean, ref = filters
         np.testing.assert_allclose(lean.x, ref.x, rtol=1e-12, atol=1e-15)
         np.testing.assert_allclose(lean.P, ref.P, rtol=1e-12, atol=1e-18)
+
+
+# ---------------------------------------------------------------------- innovations (the drift watch)
+
+
+def test_the_innovation_is_the_reading_against_the_one_step_prediction() -> None:
+    readings = _readings(7, 40)
+    kf = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
+    assert kf.update(readings[0], 0.0).innovation == ()  # the initialising tick predicts nothing
+    c = KalmanConfig()
+    r = np.diag([c.position_sigma_m**2, c.angle_sigma_rad**2])
+    h = kf.kf.H
+    for k, reading in enumerate(readings[1:]):
+        u = 0.5 * (k % 3 - 1)
+        x = kf.kf.F @ kf.kf.x + kf.kf.B * u
+        p = kf.kf.F @ kf.kf.P @ kf.kf.F.T + kf.kf.Q
+        s = kf.update(reading, u)
+        nu = reading.values[:2] - (h @ x)[:, 0]
+        assert [i.value for i in s.innovation] == pytest.approx(nu.tolist(), abs=1e-15)
+        assert [i.variance for i in s.innovation] == pytest.approx(np.diag(h @ p @ h.T + r).tolist())
+        assert [i.status for i in s.innovation] == [GATE_USE, GATE_USE]
+    assert BeamKalmanFilter.MEASURED_CHANNELS == (("ball_position_m", "m"), ("beam_angle_rad", "rad"))
+
+
+def test_a_step_shows_as_rejections_then_a_resync() -> None:
+    sim, clock = still_sim(2, Fault("offset", "ball_position_m", start_s=STEP_AT_S, magnitude=0.05))
+    kf = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
+    statuses = []
+    for _ in range(60):
+        clock.advance(PERIOD_S)
+        s = kf.update(sim.read(), 0.0)
+        if clock.now() > STEP_AT_S and len(statuses) < 6:
+            statuses.append(s.innovation[0].status)
+    assert statuses == [GATE_REJECT] * 4 + [GATE_RESYNC, GATE_USE]
+
+
+def test_missing_readings_and_impacts_are_told_apart_from_the_gate() -> None:
+    kf = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
+    kf.update(Reading(0.0, np.array([0.0, 0.0, 0.0, 0.0])), 0.0)
+    s = kf.update(Reading(0.05, np.array([math.nan, 0.0, 0.0, 0.0])), 0.0)
+    assert [i.status for i in s.innovation] == [GATE_MISSING, GATE_USE]
+    # An end switch closed: the ball is at an end stop, which the linear model knows nothing of.
+    s = kf.update(Reading(0.1, np.array([0.185, 0.0, 0.0, 1.0])), 0.0)
+    assert s.innovation[0].status == GATE_OUTSIDE
+    # The beam driven into its bumper: the prediction runs past it.
+    kf = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
+    bumper = math.radians(KalmanConfig().model_bumper_deg)
+    kf.update(Reading(0.0, np.array([0.0, bumper, 0.0, 0.0])), 10.0)
+    s = kf.update(Reading(0.05, np.array([0.0, bumper, 0.0, 0.0])), 10.0)
+    assert s.innovation[1].status == GATE_OUTSIDE
+
+
+def test_the_differencing_filter_reports_no_innovation() -> None:
+    df = DifferencingFilter(PERIOD_S)
+    for reading in _readings(1, 3):
+        assert df.update(reading, 0.0).innovation == ()
+    assert DifferencingFilter.MEASURED_CHANNELS == ()

@@ -14,7 +14,14 @@ from hil.config import GripperKalmanConfig
 from hil.config.gripper import DisturbanceConfig, GripperInitial, GripperSimConfig
 from hil.core.backend import Command, Reading
 from hil.core.clock import VirtualClock
-from hil.core.filters import GripperKalmanFilter
+from hil.core.filters import (
+    GATE_MISSING,
+    GATE_OUTSIDE,
+    GATE_REJECT,
+    GATE_RESYNC,
+    GATE_USE,
+    GripperKalmanFilter,
+)
 from sim_backends.gripper import GripperSim
 
 PERIOD = 0.017
@@ -119,3 +126,30 @@ def test_state_dict_round_trip_and_refusals() -> None:
         b.load_state_dict({**state, "x": np.full(3, math.nan)})
     with pytest.raises(ValueError):
         b.load_state_dict({**state, "P": np.zeros(5)})
+
+
+def test_innovations_of_slip_and_force() -> None:
+    readings, _ = _run(_quiet(), [3.0] * 120)
+    kf = GripperKalmanFilter(GripperKalmanConfig(), PERIOD)
+    assert kf.update(readings[0], 0.0).innovation == ()
+    assert GripperKalmanFilter.MEASURED_CHANNELS == (("slip_mm_s", "mm/s"), ("force_mN", "mN"))
+    statuses = set()
+    for r in readings[1:]:
+        prior = kf.kf.F @ kf.kf.x  # [force, force rate, slip]
+        slip, force = kf.update(r, 0.0).innovation
+        assert slip.value == pytest.approx(r.values[0] - prior[2, 0])
+        assert force.value == pytest.approx(r.values[1] - prior[0, 0])
+        assert slip.variance > 0.0 and force.variance > 0.0
+        statuses |= {slip.status, force.status}
+    assert GATE_USE in statuses and statuses <= {GATE_USE, GATE_REJECT, GATE_RESYNC, GATE_OUTSIDE}
+    missing = kf.update(Reading(2.1, np.array([math.nan, math.inf, 60.0, 1.0, 0.0, 0.0])), 0.0)
+    assert [i.status for i in missing.innovation] == [GATE_MISSING, GATE_MISSING]
+    # A force predicted below zero (the grip released while the force was falling) is no fit test.
+    kf = GripperKalmanFilter(GripperKalmanConfig(), PERIOD)
+    ramp = [400.0 - 10.0 * i for i in range(40)] + [0.0, 0.0]  # 10 mN a tick down to 0, then 0
+    statuses = []
+    for i, f in enumerate(ramp):
+        s = kf.update(Reading(i * PERIOD, np.array([0.0, f, 60.0, 1.0, 0.0, 0.0])), 0.0)
+        statuses += [inn.status for inn in s.innovation[1:]]
+    assert statuses[:38] == [GATE_USE] * 38
+    assert statuses[-1] == GATE_OUTSIDE and s.innovation[1].value == pytest.approx(10.0)  # predicted -10 mN

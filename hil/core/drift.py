@@ -1,0 +1,280 @@
+"""The drift watch: whether the filter's model still fits the rig, from its one-step predictions.
+
+Each tick a Kalman filter predicts the next reading of every measured channel and says how far off
+it may be (:class:`hil.core.filters.Innovation`: the innovation nu = z - H x_prior and its
+predicted variance S). Where the model fits, nu / sqrt(S) is zero-mean with unit variance, so the
+normalised innovation squared NIS = nu^2 / S has mean 1 and the mean of n of them is chi-square
+with n degrees of freedom, over n. A model that no longer fits (a motor changed, a load added, a
+sensor drifting) shows as a window whose NIS mean is larger than a fitting model's would be, or
+whose mean innovation (the bias) is off zero.
+
+:class:`DriftMonitor` keeps, per measured channel, the last ``drift_window_s`` of ticks and over the
+samples among them the NIS mean and the bias, and compares them with bounds that a fitting model's
+window crosses with a set probability:
+
+* ``model_drift`` when the NIS mean exceeds the chi-square quantile for the window's sample count n
+  at ``1 - drift_false_alarm`` (over n), or the bias in units of sqrt(S) exceeds the normal
+  quantile at ``1 - drift_false_alarm / 2`` over sqrt(n);
+* ``model_fits`` again once both are back within the same quantiles at ``drift_fits_level``: the
+  gap between the two is the hysteresis, so a statistic near a bound cannot chatter.
+
+What counts: an innovation the filter took (``GATE_USE``), and one taken after the gate had
+rejected ``gate_max_rejects`` in a row (``GATE_RESYNC``), since rejections that persist are no
+outliers but a prediction persistently off (a bias beyond the gate) - these count at the gate's
+value, as does every innovation beyond it (clipped to ``gate_sigma``), so that a single real step
+moves a window's mean by at most gate^2 / n while a persistent misfit still counts in full. What
+does not count, and is reported per channel instead: innovations the gate rejected as outliers,
+predictions outside the model's region (:data:`hil.core.filters.GATE_OUTSIDE`: impacts at the end
+stops and bumpers), and missing or stale readings (older than half a period: the reading is not
+this tick's, so the one-step prediction does not apply to it).
+
+A channel with fewer than :data:`MIN_SAMPLES` samples in its window decides nothing (it keeps its
+state). The filters without a model (differencing, raw) predict nothing and have no monitor.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from statistics import NormalDist
+from typing import TYPE_CHECKING, Any
+
+from hil.core.filters import GATE_MISSING, GATE_OUTSIDE, GATE_REJECT, GATE_RESYNC, GATE_USE
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from hil.core.filters import Filter, State
+
+MIN_SAMPLES = 20
+"""Fewest samples a window decides on: from 20 on, the Wilson-Hilferty chi-square quantile of
+:func:`chi2_quantile` is within 1.2 % of the exact one at the tails used here (and above it, so the
+false-alarm probability is at most the configured one)."""
+
+RESUM_TICKS = 4096
+"""Ticks between recomputations of the running sums from the windows: 4096 additions and
+subtractions of numbers of at most gate^2 err by far less than the statistics resolve, and a
+recomputation costs a pass over the windows (not to be paid every tick)."""
+
+# What one tick of one channel is in the window, and what each gate status makes of it.
+SAMPLE, RESYNC, GATED, OUTSIDE, MISSING = range(5)
+_KIND_OF_GATE = {
+    GATE_USE: SAMPLE,
+    GATE_RESYNC: RESYNC,
+    GATE_REJECT: GATED,
+    GATE_OUTSIDE: OUTSIDE,
+    GATE_MISSING: MISSING,
+}
+
+
+def normal_quantile(p: float) -> float:
+    """The standard normal distribution's ``p`` quantile (0 < p < 1)."""
+    return NormalDist().inv_cdf(p)
+
+
+def chi2_quantile(p: float, k: int) -> float:
+    """The chi-square distribution's ``p`` quantile for ``k`` degrees of freedom, by Wilson and
+    Hilferty's cube-root normal approximation (no scipy at runtime; see :data:`MIN_SAMPLES`)."""
+    c = 2.0 / (9.0 * k)
+    return k * max(0.0, 1.0 - c + normal_quantile(p) * math.sqrt(c)) ** 3
+
+
+class _Channel:
+    """One measured channel's window: per tick (kind, z, innovation), both clipped to the gate, and
+    running sums over the samples of z^2 (the NIS), z and the innovation."""
+
+    __slots__ = ("counts", "drifting", "name", "sum_nis", "sum_nu", "sum_z", "unit", "window")
+
+    def __init__(self, name: str, unit: str) -> None:
+        self.name, self.unit = name, unit
+        self.window: deque[tuple[int, float, float]] = deque()
+        self.counts = [0, 0, 0, 0, 0]  # ticks of each kind in the window (SAMPLE .. MISSING)
+        self.sum_nis = self.sum_z = self.sum_nu = 0.0
+        self.drifting = False
+
+    @property
+    def samples(self) -> int:
+        return self.counts[SAMPLE] + self.counts[RESYNC]
+
+    def resum(self) -> None:
+        """Recompute the sums from the window (the running ones collect rounding error)."""
+        entries = [e for e in self.window if e[0] <= RESYNC]
+        self.sum_nis = math.fsum(e[1] * e[1] for e in entries)
+        self.sum_z = math.fsum(e[1] for e in entries)
+        self.sum_nu = math.fsum(e[2] for e in entries)
+
+
+class DriftMonitor:
+    """Per measured channel the NIS mean and bias over a sliding window; events when the model
+    stops fitting and when it fits again (see the module docstring).
+
+    Args:
+        channels: (name, unit) of each measured channel, in :attr:`State.innovation` order.
+        period_s: the loop period, s.
+        window_s: the window, s (``round(window_s / period_s)`` ticks, at least one).
+        gate_sigma: the filter's gate, in standard deviations: innovations count clipped to it.
+        false_alarm: tail probability of the ``model_drift`` bounds for a fitting model's window.
+        fits_level: tail probability of the ``model_fits`` bounds (larger than ``false_alarm``).
+
+    Raises:
+        ValueError: for ``fits_level`` not above ``false_alarm``, or either outside (0, 1).
+    """
+
+    def __init__(
+        self,
+        channels: Sequence[tuple[str, str]],
+        *,
+        period_s: float,
+        window_s: float,
+        gate_sigma: float,
+        false_alarm: float,
+        fits_level: float,
+    ) -> None:
+        if not 0.0 < false_alarm < fits_level < 1.0:
+            raise ValueError(f"need 0 < false_alarm < fits_level < 1, got {false_alarm}, {fits_level}")
+        self.period_s = period_s
+        self.window_ticks = max(1, round(window_s / period_s))
+        self.window_s = self.window_ticks * period_s
+        self.gate_sigma = gate_sigma
+        self.false_alarm = false_alarm
+        self.fits_level = fits_level
+        self._stale_s = 0.5 * period_s
+        self._channels = [_Channel(name, unit) for name, unit in channels]
+        self._pushes = 0
+        # Bounds for every sample count a window can hold (index n): NIS mean and |bias| / sqrt(S).
+        n_max = self.window_ticks
+        drift_z = normal_quantile(1.0 - false_alarm / 2.0)
+        fits_z = normal_quantile(1.0 - fits_level / 2.0)
+        self.nis_drift = [math.inf] + [chi2_quantile(1.0 - false_alarm, n) / n for n in range(1, n_max + 1)]
+        self.nis_fits = [math.inf] + [chi2_quantile(1.0 - fits_level, n) / n for n in range(1, n_max + 1)]
+        self.bias_drift = [math.inf] + [drift_z / math.sqrt(n) for n in range(1, n_max + 1)]
+        self.bias_fits = [math.inf] + [fits_z / math.sqrt(n) for n in range(1, n_max + 1)]
+
+    @classmethod
+    def for_filter(cls, filt: Filter, config: Any, period_s: float) -> DriftMonitor | None:
+        """The monitor of ``filt`` with the drift keys of its ``[filter]`` section ``config``, or None
+        for a filter that predicts nothing (no ``MEASURED_CHANNELS``) or a section without them (a
+        plugin's)."""
+        keys = ("drift_window_s", "drift_false_alarm", "drift_fits_level", "gate_sigma")
+        if not filt.MEASURED_CHANNELS or not all(hasattr(config, k) for k in keys):
+            return None
+        return cls(
+            filt.MEASURED_CHANNELS,
+            period_s=period_s,
+            window_s=config.drift_window_s,
+            gate_sigma=config.gate_sigma,
+            false_alarm=config.drift_false_alarm,
+            fits_level=config.drift_fits_level,
+        )
+
+    @property
+    def drifting(self) -> bool:
+        """True while any channel's model does not fit (from its ``model_drift`` to its ``model_fits``)."""
+        return any(ch.drifting for ch in self._channels)
+
+    # -- the tick --------------------------------------------------------------------------------
+    def update(self, state: State) -> list[tuple[str, dict[str, Any]]]:
+        """Take one tick's innovations; the events (kind, detail) it causes, usually none."""
+        innovation = state.innovation
+        if not innovation:
+            return []
+        stale = not state.reading.frame_age_s <= self._stale_s  # NaN age: unknown, so stale
+        gate = self.gate_sigma
+        n_max = self.window_ticks
+        sqrt = math.sqrt
+        events: list[tuple[str, dict[str, Any]]] = []
+        for ch, (value, variance, status) in zip(self._channels, innovation, strict=False):
+            kind = MISSING if stale or not variance > 0.0 else _KIND_OF_GATE[status]
+            window = ch.window
+            counts = ch.counts
+            counts[kind] += 1
+            if kind <= RESYNC:
+                sd = sqrt(variance)
+                z = value / sd
+                if z > gate:  # one real step weighs at most gate^2
+                    z = gate
+                elif z < -gate:
+                    z = -gate
+                window.append((kind, z, z * sd))
+                ch.sum_nis += z * z
+                ch.sum_z += z
+                ch.sum_nu += z * sd
+            else:
+                window.append((kind, 0.0, 0.0))
+            if len(window) > n_max:
+                old_kind, old_z, old_nu = window.popleft()
+                counts[old_kind] -= 1
+                if old_kind <= RESYNC:
+                    ch.sum_nis -= old_z * old_z
+                    ch.sum_z -= old_z
+                    ch.sum_nu -= old_nu
+            n = counts[SAMPLE] + counts[RESYNC]
+            if n < MIN_SAMPLES:
+                continue
+            nis = ch.sum_nis / n
+            bias = abs(ch.sum_z) / n
+            if not ch.drifting:
+                if nis > self.nis_drift[n] or bias > self.bias_drift[n]:
+                    ch.drifting = True
+                    events.append(("model_drift", self._detail(ch, n)))
+            elif nis <= self.nis_fits[n] and bias <= self.bias_fits[n]:
+                ch.drifting = False
+                events.append(("model_fits", self._detail(ch, n)))
+        self._pushes += 1
+        if self._pushes >= RESUM_TICKS:  # the running sums start afresh from the window's entries
+            self._pushes = 0
+            for ch in self._channels:
+                ch.resum()
+        return events
+
+    def _detail(self, ch: _Channel, n: int) -> dict[str, Any]:
+        """An event's detail: the channel, its window statistics and the bounds they were held to."""
+        drifting = ch.drifting
+        return {
+            "channel": ch.name,
+            "unit": ch.unit,
+            "nis_mean": ch.sum_nis / n,
+            "nis_bound": (self.nis_drift if drifting else self.nis_fits)[n],
+            "bias": ch.sum_nu / n,
+            "bias_sigma": ch.sum_z / n,
+            "bias_bound_sigma": (self.bias_drift if drifting else self.bias_fits)[n],
+            "samples": n,
+            "window_s": self.window_s,
+        }
+
+    # -- what is published -----------------------------------------------------------------------
+    def stats(self) -> dict[str, Any]:
+        """The window's statistics per channel (telemetry ``stats.model``, ``/status``, metrics).
+
+        Read from other threads while the loop updates: plain reads of numbers, never the window.
+        """
+        channels: dict[str, Any] = {}
+        for ch in self._channels:
+            counts = list(ch.counts)
+            n = counts[SAMPLE] + counts[RESYNC]
+            decided = n >= MIN_SAMPLES and n <= self.window_ticks
+            channels[ch.name] = {
+                "unit": ch.unit,
+                "samples": n,
+                "nis_mean": ch.sum_nis / n if n else None,
+                "nis_bound": self.nis_drift[n] if decided else None,
+                "bias": ch.sum_nu / n if n else None,
+                "bias_sigma": ch.sum_z / n if n else None,
+                "bias_bound_sigma": self.bias_drift[n] if decided else None,
+                "resynced": counts[RESYNC],
+                "gated": counts[GATED],
+                "outside": counts[OUTSIDE],
+                "missing": counts[MISSING],
+                "drift": ch.drifting,
+            }
+        return {
+            "window_s": self.window_s,
+            "window_ticks": self.window_ticks,
+            "false_alarm": self.false_alarm,
+            "fits_level": self.fits_level,
+            "drift": self.drifting,
+            "channels": channels,
+        }
+
+
+__all__ = ["MIN_SAMPLES", "DriftMonitor", "chi2_quantile", "normal_quantile"]
