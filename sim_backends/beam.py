@@ -8,7 +8,9 @@ Physics, integrated with fixed sub-steps of at most ``substep_s``:
 * ball rolling without slipping (solid sphere, hence 5/7): x'' = (5/7)(x th'^2 - g sin th) - c x',
   with the acceleration at the sub-step midpoint held over the sub-step, plus a small velocity
   random walk for the beam's surface irregularities (so the ball never rests perfectly still);
-* end bumpers at +-end_m, inelastic: the ball stops there (end-contact switch closes).
+* end bumpers at +-end_m, inelastic: the ball stops there (end-contact switch closes);
+* a ``gain`` fault multiplies K by its magnitude while it is active (a motor or amplifier changed
+  during the run), from the first integration that starts inside it.
 
 Sensors (what the firmware would report): pressure-strip ball position with Gaussian noise, a
 fraction of outliers uniformly spread over +-outlier_max_m (the ball jumps), quantised to the ADC
@@ -61,6 +63,7 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
         self.spec = beam_spec(p, self._bumper)
         self._opened = False
         self._injector = FaultInjector(self.spec, np.random.default_rng(seed))
+        self._gain_faults: list[Fault] = []  # the motor's: the injector handles the sensors' faults
         self.reset(seed)
 
     # -- contract ------------------------------------------------------------------------------
@@ -111,7 +114,20 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
         self._refill()
 
     def inject(self, fault: Fault) -> None:
+        if fault.kind == "gain":
+            if fault.sensor is not None or not fault.magnitude > 0.0:
+                raise ValueError(f"a gain fault needs no sensor and a magnitude > 0, got {fault}")
+            self._gain_faults.append(fault)
+            return
         self._injector.inject(fault)
+
+    def _motor_gain(self) -> float:
+        """K now, rad/s per V: the rig's, times every active gain fault's magnitude."""
+        k = self._k
+        for f in self._gain_faults:
+            if f.active(self._t):
+                k *= f.magnitude
+        return k
 
     @property
     def truth(self) -> dict[str, float]:
@@ -138,7 +154,8 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
         h = dt_s / n
         tau = self._tau
         e = math.exp(-h / tau)
-        w_ss = self._k * self._u  # steady-state beam rate for this voltage, rad/s
+        k = self._motor_gain() if self._gain_faults else self._k
+        w_ss = k * self._u  # steady-state beam rate for this voltage, rad/s
         drift = w_ss * h
         relax = tau * (1.0 - e)
         k_gravity = BALL_FACTOR * self._g

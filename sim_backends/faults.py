@@ -39,9 +39,12 @@ class FaultInjector:
         """Schedule ``fault``.
 
         Raises:
-            ValueError: if a per-sensor fault names no sensor.
+            ValueError: if a per-sensor fault names no sensor, or for a ``gain`` fault (the motor is
+                the simulator's own physics: a simulator that models one takes it before this).
             KeyError: if it names a sensor the backend does not have.
         """
+        if fault.kind == "gain":
+            raise ValueError("a gain fault changes the analytic beam's motor; this simulator has none")
         if fault.kind != "frame_loss":
             if fault.sensor is None:
                 raise ValueError(f"fault {fault.kind!r} needs a sensor name")

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from hil.config.beam import BeamInitial, BeamNoise, BeamPhysics
-from hil.config.fault import FaultConfig
+from hil.config.fault import FaultConfig, refuse_gain_faults
 from hil.config.gripper import DisturbanceConfig, GripperInitial, GripperNoise, GripperPhysics
 from hil.config.tomlconf import field_range
 
@@ -41,6 +41,9 @@ class BulletBeamConfig:
     """Coulomb friction of ball on beam (steel on aluminium); high enough that the ball rolls
     without slipping up to the bumpers' 20 deg (needs mu > (2/7) tan 20 deg = 0.10)."""
 
+    def validate(self) -> None:
+        refuse_gain_faults(self.faults, "pybullet beam")
+
 
 @dataclass(frozen=True)
 class BulletGripperConfig:
@@ -64,3 +67,6 @@ class BulletGripperConfig:
     """Open the pybullet GUI (needs a display). False: headless DIRECT."""
     timestep_s: float = field(default=1.0 / 1000.0, metadata=field_range(1e-4, 0.01))
     """pybullet step, s (the physics advances in whole steps to the clock)."""
+
+    def validate(self) -> None:
+        refuse_gain_faults(self.faults, "pybullet gripper")

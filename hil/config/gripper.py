@@ -28,7 +28,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Literal
 
-from hil.config.fault import FaultConfig
+from hil.config.fault import FaultConfig, refuse_gain_faults
 from hil.config.tomlconf import field_range
 
 MAX_EXTRA_MASS_G = 40.0
@@ -250,6 +250,9 @@ class GripperSimConfig:
     """The paper's force-sensor failure (section 8.2): this offset is added to the force reading ..."""
     force_offset_from_s: float = field(default=math.inf, metadata=field_range(0.0, allow_nonfinite=True))
     """... from this trial time on, s (200 mN from 5.5 s reproduces section 8.2)."""
+
+    def validate(self) -> None:
+        refuse_gain_faults(self.faults, "gripper simulator")
 
 
 __all__ = [

@@ -93,8 +93,8 @@ class Command(NamedTuple):
     enable: bool = True
 
 
-FaultKind = Literal["offset", "stuck", "dropout", "noise_burst", "frame_loss"]
-FAULT_KINDS: tuple[str, ...] = ("offset", "stuck", "dropout", "noise_burst", "frame_loss")
+FaultKind = Literal["offset", "stuck", "dropout", "noise_burst", "frame_loss", "gain"]
+FAULT_KINDS: tuple[str, ...] = ("offset", "stuck", "dropout", "noise_burst", "frame_loss", "gain")
 
 
 @dataclass(frozen=True)
@@ -105,8 +105,10 @@ class Fault:
         kind: ``offset`` adds ``magnitude`` (sensor unit) to a sensor; ``stuck`` freezes it at the
             value it had when the fault began; ``dropout`` makes it NaN; ``noise_burst`` adds
             Gaussian noise of standard deviation ``magnitude``; ``frame_loss`` makes whole readings
-            stale with probability ``magnitude`` (0..1).
-        sensor: sensor name, or None for ``frame_loss`` (whole frames).
+            stale with probability ``magnitude`` (0..1); ``gain`` multiplies the simulated motor's
+            gain by ``magnitude`` (> 0; a motor or amplifier changed: the rig, not its sensors,
+            differs from the filter's model; the analytic beam only).
+        sensor: sensor name, or None for ``frame_loss`` and ``gain`` (whole frames, the motor).
         start_s: backend time at which the fault begins, s.
         duration_s: how long it lasts, s (``inf`` for the rest of the run).
         magnitude: see ``kind``.

@@ -398,6 +398,31 @@ def test_frame_loss_returns_stale_readings_with_growing_age() -> None:
     assert after[0].t == pytest.approx(0.8)
 
 
+def test_gain_fault_scales_the_motor_gain_from_its_start() -> None:
+    """A motor or amplifier change during the run: the beam turns 1.3 times as fast from 1 s on."""
+    sim, clock = make_sim(quiet_config())
+    sim.inject(Fault("gain", None, start_s=1.0, duration_s=2.0, magnitude=1.3))
+    sim.write(volts(0.3))  # 0.06 rad/s: 4 s later the beam is still off its bumper
+    run(sim, clock, 1.0)
+    assert sim.truth["beam_rate_rad_s"] == pytest.approx(K_RAD_S_PER_V * 0.3, rel=1e-4)
+    readings = run(sim, clock, 1.0)
+    assert sim.truth["beam_rate_rad_s"] == pytest.approx(1.3 * K_RAD_S_PER_V * 0.3, rel=1e-4)
+    assert all(r.faults == frozenset() for r in readings)  # the rig's firmware knows nothing of it
+    run(sim, clock, 2.0)  # the fault ended at 3 s
+    assert sim.truth["beam_rate_rad_s"] == pytest.approx(K_RAD_S_PER_V * 0.3, rel=1e-3)
+
+
+def test_gain_fault_needs_no_sensor_and_a_positive_factor_and_only_the_beam_has_it() -> None:
+    sim, _ = make_sim(SimBackendConfig())
+    for bad in (Fault("gain", "beam_angle_rad", magnitude=1.3), Fault("gain", None, magnitude=0.0)):
+        with pytest.raises(ValueError, match="gain fault"):
+            sim.inject(bad)
+    from sim_backends.faults import FaultInjector
+
+    with pytest.raises(ValueError, match="this simulator has none"):
+        FaultInjector(sim.spec, np.random.default_rng(0)).inject(Fault("gain", None, magnitude=1.3))
+
+
 def test_inject_unknown_sensor_raises_key_error() -> None:
     sim, _ = make_sim(SimBackendConfig())
     with pytest.raises(KeyError):

@@ -334,6 +334,22 @@ def test_a_section_that_is_not_a_table(
             "filter.drift_fits_level",
             "must be larger than drift_false_alarm (0.01)",
         ),
+        (
+            '[rig]\nid = "x"\n[[backend.faults]]\nkind = "gain"\nmagnitude = 0.0\n',
+            "backend.faults[0].magnitude",
+            "multiplies the motor gain by it: must be > 0",
+        ),
+        (
+            '[rig]\nid = "x"\n[[backend.faults]]\nkind = "gain"\nsensor = "beam_angle_rad"\n'
+            "magnitude = 1.3\n",
+            "backend.faults[0].sensor",
+            "changes the motor, not a sensor",
+        ),
+        (
+            '[rig]\nid = "x"\nkind = "gripper"\n[[backend.faults]]\nkind = "gain"\nmagnitude = 1.3\n',
+            "backend.faults",
+            "the gripper simulator has none",
+        ),
     ],
 )
 def test_wrong_types_and_cross_field_checks(
