@@ -9,7 +9,8 @@ Routes (documented by the OpenAPI 3.1 document served at ``GET /openapi.json``):
 
 =================  =======================================================================
 GET /health        200 when the loop ticked within 3 periods and the mode is ``active``, else 503
-GET /status        counters, loop timing summaries, safety trips, backend stats, config digest
+GET /status        counters, loop timing summaries, safety trips, backend stats, config digest,
+                   the drift watch's model fit
 GET /metrics       Prometheus text exposition (OpenMetrics when the scraper asks for it)
 GET /config        the effective config, secrets redacted
 POST /estop        latch the e-stop                          (bearer token)
@@ -325,6 +326,7 @@ class _Api:
             "trips": _snapshot(s.rig.safety.trips),
             "backend_stats": backend.stats() if hasattr(backend, "stats") else {},
             "config_digest": cfg.digest(),
+            "model": s.rig.drift.stats() if s.rig.drift is not None else None,
         }
         return web.json_response(jsonable(body))
 

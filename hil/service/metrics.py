@@ -14,7 +14,12 @@ scraping a fleet tells the rigs apart without relabelling.
 * ``hil_safety_trips_total{kind}``: safety trips by kind;
 * ``hil_frames_rejected_total``: frames the backend rejected (bad CRC, repeated counter);
 * ``hil_mode{mode}`` (gauge): 1 for the current control mode, 0 for the others;
-* ``hil_learning`` (gauge): 1 while learning is on.
+* ``hil_learning`` (gauge): 1 while learning is on;
+* ``hil_model_nis{channel}`` (gauge): the drift watch's NIS mean of each measured channel over its
+  window (1 for a model that fits), ``hil_model_innovation_bias{channel}`` (gauge): the mean
+  innovation over the window, in the channel's unit (its name's suffix), and ``hil_model_drift``
+  (gauge): 1 while any channel's model does not fit. Absent for a filter without a model; a channel
+  without samples in its window has no NIS and no bias sample.
 
 Before this layout the two histograms were ``hil_loop_lateness_us`` and ``hil_loop_compute_us``
 (microseconds) and no series carried a ``rig`` label.
@@ -25,6 +30,7 @@ from __future__ import annotations
 import platform
 from collections.abc import Iterator, Mapping
 from importlib import metadata
+from typing import Any
 
 from prometheus_client.metrics_core import (
     CounterMetricFamily,
@@ -46,7 +52,9 @@ OPENAPI_DESCRIPTION = (
     "each scrape; every series carries the label rig (the config's rig id): hil_build_info{version,python,"
     "rig_kind} (1), hil_loop_lateness_seconds and hil_loop_compute_seconds histograms, "
     "hil_loop_overruns_total, hil_ticks_total, hil_failures_total, hil_safety_trips_total{kind}, "
-    "hil_frames_rejected_total, hil_mode{mode} (1 for the current mode), hil_learning. Durations in seconds."
+    "hil_frames_rejected_total, hil_mode{mode} (1 for the current mode), hil_learning, and for a filter "
+    "with a model hil_model_nis{channel}, hil_model_innovation_bias{channel} (the channel's unit) and "
+    "hil_model_drift (1 while the model does not fit). Durations in seconds."
 )
 """What the OpenAPI document says of ``GET /metrics``."""
 
@@ -108,6 +116,9 @@ class SessionCollector(Collector):
             yield CounterMetricFamily(name, "")
         yield GaugeMetricFamily("hil_mode", "")
         yield GaugeMetricFamily("hil_learning", "")
+        if self.session.rig.drift is not None:
+            for name in ("hil_model_nis", "hil_model_innovation_bias", "hil_model_drift"):
+                yield GaugeMetricFamily(name, "")
 
     def collect(self) -> Iterator[Metric]:
         s = self.session
@@ -153,6 +164,29 @@ class SessionCollector(Collector):
         learning = GaugeMetricFamily("hil_learning", "1 while learning is on", labels=["rig"])
         learning.add_metric(rig, 1.0 if s.learning else 0.0)
         yield learning
+        if s.rig.drift is not None:
+            yield from model_families(s.rig.drift.stats(), rig)
+
+
+def model_families(model: Mapping[str, Any], rig: list[str]) -> Iterator[Metric]:
+    """The drift watch's gauges from its ``stats()`` (see the module docstring)."""
+    nis = GaugeMetricFamily(
+        "hil_model_nis", "NIS mean of the filter's innovations over the drift window (1: the model fits)",
+        labels=["rig", "channel"],
+    )  # fmt: skip
+    bias = GaugeMetricFamily(
+        "hil_model_innovation_bias", "Mean innovation over the drift window, in the channel's unit",
+        labels=["rig", "channel"],
+    )  # fmt: skip
+    for channel, ch in model["channels"].items():
+        if ch["nis_mean"] is not None:
+            nis.add_metric([*rig, channel], ch["nis_mean"])
+            bias.add_metric([*rig, channel], ch["bias"])
+    yield nis
+    yield bias
+    drift = GaugeMetricFamily("hil_model_drift", "1 while the filter's model does not fit", labels=["rig"])
+    drift.add_metric(rig, 1.0 if model["drift"] else 0.0)
+    yield drift
 
 
 def registry_for(session: Session) -> CollectorRegistry:

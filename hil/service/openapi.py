@@ -182,6 +182,44 @@ _SUMMARY_US = {
 }
 
 
+_NUMBER_OR_NULL = {"type": ["number", "null"]}
+_MODEL_CHANNEL = {
+    "type": "object",
+    "description": "one measured channel over the window: samples, the NIS mean and the bias (null "
+    "without samples), the model_drift bounds for this many samples (null below 20), and the ticks "
+    "that were no samples: gated outliers, predictions outside the model's region, missing readings",
+    "properties": {
+        "unit": {"type": "string"},
+        "samples": {"type": "integer"},
+        "nis_mean": _NUMBER_OR_NULL,
+        "nis_bound": _NUMBER_OR_NULL,
+        "bias": {**_NUMBER_OR_NULL, "description": "mean innovation, in the channel's unit"},
+        "bias_sigma": {**_NUMBER_OR_NULL, "description": "mean innovation over its predicted sigma"},
+        "bias_bound_sigma": _NUMBER_OR_NULL,
+        "resynced": {"type": "integer"},
+        "gated": {"type": "integer"},
+        "outside": {"type": "integer"},
+        "missing": {"type": "integer"},
+        "drift": {"type": "boolean"},
+    },
+    "required": ["unit", "samples", "nis_mean", "nis_bound", "bias", "drift"],
+}
+_MODEL = {
+    "type": ["object", "null"],
+    "description": "the drift watch (docs/icd.md): does the filter's model still fit; null for a filter "
+    "without a model",
+    "properties": {
+        "window_s": {"type": "number"},
+        "window_ticks": {"type": "integer"},
+        "false_alarm": {"type": "number"},
+        "fits_level": {"type": "number"},
+        "drift": {"type": "boolean", "description": "true while any channel's model does not fit"},
+        "channels": {"type": "object", "additionalProperties": _MODEL_CHANNEL},
+    },
+    "required": ["window_s", "window_ticks", "drift", "channels"],
+}
+
+
 def _health(healthy: bool) -> dict[str, Any]:
     props: dict[str, Any] = {
         "healthy": {"type": "boolean", "const": healthy},
@@ -247,6 +285,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "trips": {"type": "object", "additionalProperties": {"type": "integer"}},
             "backend_stats": {"type": "object"},
             "config_digest": {"type": "string"},
+            "model": _MODEL,
         },
         "required": [
             "rig",
@@ -267,6 +306,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "trips",
             "backend_stats",
             "config_digest",
+            "model",
         ],
     },
     "SummaryUs": _SUMMARY_US,

@@ -60,6 +60,11 @@ _STATS_PROPERTIES: dict[str, Any] = {
     },
     "frames_rejected": _INTEGER,
     "learner": {"type": "object", "description": "the learner's own statistics"},
+    "model": {
+        "type": ["object", "null"],
+        "description": "the drift watch: per measured channel the window's NIS mean and bias, and whether "
+        "the filter's model fits (null: a filter without a model)",
+    },
     "telemetry": {
         "type": "object",
         "properties": {"queued": _INTEGER, "published": _INTEGER, "dropped": _INTEGER},
@@ -98,7 +103,7 @@ LOG_LEVELS = ("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL")
 _ERROR_EVENTS = frozenset(
     {"fault", "checkpoint_failed", "checkpoint_corrupt", "estop_marker_failed", "command_thread_restarted"}
 )
-_WARNING_EVENTS = frozenset({"estop", "estop_restored", "command_refused"})
+_WARNING_EVENTS = frozenset({"estop", "estop_restored", "command_refused", "model_drift"})
 
 LOG_SCHEMA: dict[str, Any] = {
     "$schema": _JSON_SCHEMA_DIALECT,
@@ -153,7 +158,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         "hil.Stats",
         "hil/<rig>/stats: loop and learner statistics, 1 Hz",
         _STATS_PROPERTIES,
-        list(_STATS_PROPERTIES),
+        [k for k in _STATS_PROPERTIES if k != "model"],  # recordings from before the drift watch have none
     ),
     "status": _schema(
         "hil.Status",
@@ -201,8 +206,8 @@ def telemetry_schema(first: Any) -> dict[str, Any]:
 
 def log_level(kind: str, detail: Any) -> int:
     """The foxglove.LogLevel of an event: ERROR for faults, a corrupt checkpoint, what was not written
-    and a restarted command thread; WARNING for e-stops, refused commands and a mode change to fault
-    or estop; else INFO."""
+    and a restarted command thread; WARNING for e-stops, refused commands, a model that no longer
+    fits (``model_drift``) and a mode change to fault or estop; else INFO."""
     if kind in _ERROR_EVENTS:
         return LOG_LEVELS.index("ERROR")
     if kind in _WARNING_EVENTS or (

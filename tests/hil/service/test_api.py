@@ -247,6 +247,10 @@ def test_health_and_status_of_a_running_session(live: tuple[Session, ApiServer])
     assert set(body["lateness_us"]) == {"p50", "p99", "max", "mean"}
     assert body["lateness_us"]["p50"] is not None
     assert body["backend_stats"] == {}  # the simulator has no link statistics
+    model = body["model"]  # the drift watch of the beam's Kalman filter
+    assert model["window_s"] == pytest.approx(5.0) and model["drift"] is False
+    assert list(model["channels"]) == ["ball_position_m", "beam_angle_rad"]
+    assert model["channels"]["beam_angle_rad"]["unit"] == "rad"
 
 
 def test_health_is_503_before_the_first_tick_and_after_the_loop_stops() -> None:
@@ -302,6 +306,10 @@ def test_metrics_parse_as_prometheus_text(live: tuple[Session, ApiServer]) -> No
     modes = {s.labels["mode"]: s.value for s in families["hil_mode"].samples}
     assert modes == {"inactive": 0.0, "active": 1.0, "fault": 0.0, "estop": 0.0}
     assert families["hil_learning"].samples[0].value == 1.0
+    assert families["hil_model_drift"].type == "gauge" and families["hil_model_drift"].samples[0].value == 0.0
+    for name in ("hil_model_nis", "hil_model_innovation_bias"):
+        assert families[name].type == "gauge"
+        assert {s.labels["channel"] for s in families[name].samples} <= {"ball_position_m", "beam_angle_rad"}
 
     # A scraper asking for OpenMetrics gets it (and it parses too).
     om = call(server, "GET", "/metrics", headers={"Accept": "application/openmetrics-text; version=1.0.0"})
@@ -324,6 +332,7 @@ def test_metrics_name_the_rig_of_the_config() -> None:
     assert families["hil_build_info"].samples[0].labels["rig_kind"] == "gripper"
     lateness = {s.name: s.value for s in families["hil_loop_lateness_seconds"].samples}
     assert lateness["hil_loop_lateness_seconds_count"] == 0.0  # no ticks yet: empty, not absent
+    assert "hil_model_drift" not in families  # the raw filter has no model to watch
 
 
 def test_config_is_redacted(tmp_path: Path) -> None:

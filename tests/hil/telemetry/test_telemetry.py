@@ -156,6 +156,8 @@ def test_every_tick_and_the_keys_arrive(tmp_path: Path, port: int) -> None:
     stats = got["hil/rigT/stats"][-1]
     assert stats["loop"]["lateness_us"]["p99"] is not None and stats["telemetry"]["dropped"] == 0
     assert 15 < stats["tick_rate_hz"] < 25 or stats["tick_rate_hz"] == 0.0
+    assert set(stats["model"]["channels"]) == {"ball_position_m", "beam_angle_rad"}  # the drift watch
+    assert stats["model"]["drift"] is False
 
 
 def test_a_gripper_tick_names_its_sensors_and_its_estimate(tmp_path: Path, port: int) -> None:
