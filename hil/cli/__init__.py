@@ -11,6 +11,8 @@
                    [--baseline open-loop|untrained|search-only|lqr] --summary PATH --plots DIR
                    [--config PATH] [--jobs N]
     hil experiment faults [--rows A,B] [--quick] [--json PATH] | --soak S [--every S]
+    hil experiment drift-watch [--seeds A-B] [--commands learner,balanced,lqr,square] [--gain F]
+                   [--change-at S] [--after S] [--silent S] [--summary PATH] [--jobs N]
     hil experiment ppo-beam [--seed N] [--max-steps N] [--json PATH]   (the optional 'ppo' extra)
     hil experiment peg-learning [--seeds N] [--first-seed S] [--trials 800] [--controllers A,B]
                    [--variant NAME] [--baselines-window-only] [--jobs N] [--summary PATH] [--plots DIR]
@@ -127,6 +129,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.experiments import faults
 
             return faults.run(args)
+        if args.command == "experiment" and args.experiment == "drift-watch":
+            from hil.experiments import drift_watch
+
+            return drift_watch.run(args)
         if args.command == "experiment" and args.experiment == "ppo-beam":
             from hil.experiments import ppo_beam
 

@@ -257,6 +257,11 @@ def build_parser() -> argparse.ArgumentParser:
         fill=arguments_of("hil.experiments.faults"),
     )
     exp_sub.add_parser(
+        "drift-watch",
+        help="the drift watch on the simulated beam: a motor gain change seen, and nothing else",
+        fill=arguments_of("hil.experiments.drift_watch"),
+    )
+    exp_sub.add_parser(
         "ppo-beam",
         help="stable-baselines3 PPO on the simulated beam (optional 'ppo' extra), for comparison",
         fill=arguments_of("hil.experiments.ppo_beam"),
