@@ -1,13 +1,13 @@
 """A rig's ticks read back from an MCAP recording (``hil run --record`` or ``hil record``).
 
-The file is untrusted: it is streamed (never read whole), each message is capped, anything that
-is not a tick of the rig is skipped, and a truncated or damaged file yields the ticks before the
-damage with a note of how much was readable.
+The file is untrusted: it is streamed by the replay backend's reader
+(:class:`sim_backends.recording.RecordingReader`: every record, chunk and message size the file
+claims is capped, also while decompressing), anything that is not a tick of the rig is skipped, and a
+truncated or damaged file yields the ticks before the damage with a note of how much was readable.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,10 +16,11 @@ from typing import Any
 import numpy as np
 
 from hil.common.errors import HilError
+from hil.common.errors import RecordingError as HilRecordingError
 from hil.common.tick_fields import TICK_FIELDS
+from sim_backends.recording import RecordingReader
 
 MAX_TICKS = 2_000_000  # ~28 h of the beam at 20 Hz
-MAX_MESSAGE_BYTES = 64 * 1024  # a tick is ~400 bytes
 
 
 class RecordingError(HilError):
@@ -67,49 +68,25 @@ def read_recording(path: Path, rig: str | None = None) -> Recording:
         RecordingError: the file is missing or not MCAP, holds ticks of several rigs and ``rig`` is
             None, or holds no tick of the rig.
     """
-    from mcap.records import Channel, Message
-    from mcap.stream_reader import StreamReader
-
-    try:
-        stream = Path(path).open("rb")  # noqa: SIM115 (closed by the with below, after the error check)
-    except OSError as exc:
-        raise RecordingError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    reader = RecordingReader(Path(path))
     rows: dict[str, list[dict[str, Any]]] = {}
     status: dict[str, dict[str, Any]] = {}
     note = ""
-    with stream:
-        try:
-            # Record by record (not the summary at the end, which a cut file lacks): up to the damage.
-            topics: dict[int, str] = {}
-            for record in StreamReader(stream, skip_magic=False).records:
-                if isinstance(record, Channel):
-                    topics[record.id] = record.topic
-                    continue
-                if not isinstance(record, Message) or record.channel_id not in topics:
-                    continue
-                message = record
-                parts = topics[record.channel_id].split("/")
-                if len(parts) != 3 or parts[0] != "hil" or len(message.data) > MAX_MESSAGE_BYTES:
-                    continue
-                if parts[2] not in ("telemetry", "status"):
-                    continue
-                try:
-                    payload = json.loads(message.data)
-                except (ValueError, UnicodeDecodeError, RecursionError):
-                    continue
-                if not isinstance(payload, dict):
-                    continue
-                if parts[2] == "status":
-                    status.setdefault(parts[1], payload)
-                    continue
-                ticks = rows.setdefault(parts[1], [])
+    try:
+        for message in reader.messages():  # streamed, every size the file claims capped
+            if message.kind == "status":
+                status.setdefault(message.rig, message.payload)
+            elif message.kind == "telemetry":
+                ticks = rows.setdefault(message.rig, [])
                 if len(ticks) >= MAX_TICKS:
                     note = f"only the first {MAX_TICKS} ticks were read"
                     break
-                ticks.append(payload)
-        except Exception as exc:  # a damaged file may fail anywhere in the reader: keep what was read
-            n = sum(len(v) for v in rows.values())
-            note = f"damaged or truncated after {n} ticks ({type(exc).__name__}): used what was readable"
+                ticks.append(message.payload)
+    except HilRecordingError as exc:
+        raise RecordingError(str(exc)) from None
+    if reader.truncated is not None and not note:
+        n = sum(len(v) for v in rows.values())
+        note = f"damaged or truncated after {n} ticks ({reader.truncated}): used what was readable"
     if not rows:
         raise RecordingError(
             f"{path}: no hil/<rig>/telemetry ticks in it{(' (' + note + ')') if note else ''}"
