@@ -130,7 +130,9 @@ def test_only_the_rig_publishes_and_answers_under_its_keys(tls_router: int, cert
         assert len(answers) == 1 and "no telemetry.token_file" in answers[0]["reason"], answers
         with lock:
             kinds = {p.get("kind") for _, p in got}
-        assert kinds == {"real"}, kinds
+        # Only the rig's own events arrive: "real", and (racing the snapshot) the command_refused
+        # event the rig itself publishes for the unsigned estop above; never the impostors'.
+        assert "real" in kinds and kinds <= {"real", "command_refused"}, kinds
         sub.undeclare()
         fake.undeclare()
         fake2.undeclare()
