@@ -1,30 +1,28 @@
 """A rig's ticks read back from an MCAP recording (``hil run --record`` or ``hil record``).
 
-The file is untrusted: it is streamed by the replay backend's reader
-(:class:`sim_backends.recording.RecordingReader`: every record, chunk and message size the file
-claims is capped, also while decompressing), anything that is not a tick of the rig is skipped, and a
-truncated or damaged file yields the ticks before the damage with a note of how much was readable.
+The file is untrusted: it is read as the replay backend reads it (:mod:`sim_backends.recording`:
+streamed, every record, chunk and message size the file claims capped, also while decompressing;
+the rig chosen and its sensors named and united by one scan), anything that is not a tick of the rig
+is skipped, and a truncated or damaged file yields the ticks before the damage with a note.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from hil.common.errors import HilError
 from hil.common.errors import RecordingError as HilRecordingError
-from hil.common.tick_fields import TICK_FIELDS
-from sim_backends.recording import RecordingReader
+from sim_backends.recording import number, scan, ticks
 
 MAX_TICKS = 2_000_000  # ~28 h of the beam at 20 Hz
 
 
 class RecordingError(HilError):
-    """The recording cannot be used (missing, not MCAP, no ticks of the rig): one line."""
+    """The recording cannot be used for identification (missing, not MCAP, no ticks of the rig,
+    not exciting what a parameter needs): one line."""
 
 
 @dataclass
@@ -55,74 +53,46 @@ class Recording:
         return len(self.t)
 
 
-def _number(value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return math.nan
-    return float(value)
-
-
 def read_recording(path: Path, rig: str | None = None) -> Recording:
-    """The ticks of ``rig`` (or of the only rig) in the MCAP file ``path``.
+    """The ticks of ``rig`` (or of the only rig) in the MCAP file ``path``: its first run, as a
+    replay plays it (a daemon restarted within one recording starts its ticks and time again).
 
     Raises:
         RecordingError: the file is missing or not MCAP, holds ticks of several rigs and ``rig`` is
             None, or holds no tick of the rig.
     """
-    reader = RecordingReader(Path(path))
-    rows: dict[str, list[dict[str, Any]]] = {}
-    status: dict[str, dict[str, Any]] = {}
-    note = ""
     try:
-        for message in reader.messages():  # streamed, every size the file claims capped
-            if message.kind == "status":
-                status.setdefault(message.rig, message.payload)
-            elif message.kind == "telemetry":
-                ticks = rows.setdefault(message.rig, [])
-                if len(ticks) >= MAX_TICKS:
-                    note = f"only the first {MAX_TICKS} ticks were read"
-                    break
-                ticks.append(message.payload)
+        found = scan(Path(path))  # the replay's scan: each rig, its sensors and units, how far it read
+        info = found.select(rig)
+        names = [name for name, _unit in info.sensors]
+        t: list[float] = []
+        command: list[float] = []
+        columns: dict[str, list[float]] = {name: [] for name in names}
+        mode: list[str] = []
+        safety: list[tuple[str, ...]] = []
+        note = ""
+        for tick in ticks(found.reader, info.rig, first_run_only=True):
+            if len(t) >= MAX_TICKS:
+                note = f"only the first {MAX_TICKS} ticks were read"
+                break
+            t.append(number(tick.get("t")))
+            command.append(number(tick.get("command")))
+            for name in names:
+                columns[name].append(number(tick.get(name)))
+            mode.append(str(tick.get("mode", "")))
+            trips = tick.get("safety")
+            safety.append(tuple(str(s) for s in trips) if isinstance(trips, list) else ())
     except HilRecordingError as exc:
         raise RecordingError(str(exc)) from None
-    if reader.truncated is not None and not note:
-        n = sum(len(v) for v in rows.values())
-        note = f"damaged or truncated after {n} ticks ({reader.truncated}): used what was readable"
-    if not rows:
-        raise RecordingError(
-            f"{path}: no hil/<rig>/telemetry ticks in it{(' (' + note + ')') if note else ''}"
-        )
-    if rig is None:
-        if len(rows) > 1:
-            raise RecordingError(f"{path}: ticks of several rigs ({', '.join(sorted(rows))}): say which")
-        rig = next(iter(rows))
-    if rig not in rows:
-        raise RecordingError(f"{path}: no ticks of rig {rig!r} (it has {', '.join(sorted(rows))})")
-    ticks = sorted(rows[rig], key=lambda r: _number(r.get("t")))
-    names = _sensor_names(ticks[0], status.get(rig))
-    t = np.array([_number(r.get("t")) for r in ticks])
-    keep = np.isfinite(t)
-    ticks = [r for r, k in zip(ticks, keep, strict=True) if k]
-    units = {}
-    for entry in (status.get(rig) or {}).get("sensors", []) or []:
-        if isinstance(entry, dict) and isinstance(entry.get("name"), str):
-            units[entry["name"]] = str(entry.get("unit", ""))
+    if found.reader.truncated is not None and not note:
+        note = f"damaged or truncated after {len(t)} ticks ({found.reader.truncated}): used what was readable"
     return Recording(
-        rig=rig,
-        t=t[keep],
-        command=np.array([_number(r.get("command")) for r in ticks]),
-        sensors={name: np.array([_number(r.get(name)) for r in ticks]) for name in names},
-        units=units,
-        mode=[str(r.get("mode", "")) for r in ticks],
-        safety=[tuple(str(s) for s in r.get("safety", []) or []) for r in ticks],
+        rig=info.rig,
+        t=np.array(t),
+        command=np.array(command),
+        sensors={name: np.array(values) for name, values in columns.items()},
+        units={name: unit for name, unit in info.sensors if unit},
+        mode=mode,
+        safety=safety,
         note=note,
     )
-
-
-def _sensor_names(first: dict[str, Any], status: dict[str, Any] | None) -> list[str]:
-    """The sensors, in the status message's order when there is one, else the first tick's."""
-    if status is not None:
-        listed = [e.get("name") for e in status.get("sensors", []) or [] if isinstance(e, dict)]
-        names = [n for n in listed if isinstance(n, str)]
-        if names:
-            return names
-    return [k for k, v in first.items() if k not in TICK_FIELDS and (v is None or isinstance(v, int | float))]
