@@ -1,34 +1,31 @@
 """``hil run --record PATH.mcap``: the daemon's own ticks, events and status in MCAP, with no network.
 
 The file is what ``hil record`` writes for this rig (docs/icd.md: channels ``hil/<rig>/telemetry``
-every tick, ``hil/<rig>/event``, ``hil/<rig>/episode``, and ``hil/<rig>/status`` once at the start,
-which names every sensor and estimate with its unit), so ``hil plot``, Foxglove and
+every tick, ``hil/<rig>/event``, ``hil/<rig>/episode``, and ``hil/<rig>/status`` once, which names
+every sensor and estimate with its unit), so ``hil plot``, Foxglove, ``hil replay diff`` and
 ``hil identify`` read either. Every tick is recorded at full float precision (JSON floats are
 written with ``repr``).
 
-The loop only appends to a queue; a writer thread encodes and writes, into ``PATH.part``, renamed
-to ``PATH`` when the run ends (a killed run leaves the ``.part`` file with all but its open chunk
-of about 80 ticks).
-In real time a full queue drops ticks (counted: the loop never waits for a disk); in lockstep the
-loop waits for room instead, so a lockstep recording has every tick.
+The loop only appends to a queue; a writer thread hands it to a
+:class:`hil.telemetry.session_mcap.SessionFile` (the replay's writer, here with wall-clock
+``log_time``), into ``PATH.part``, renamed to ``PATH`` when the run ends (a killed run leaves the
+``.part`` file with all but its open chunk of about 80 ticks). In real time a full queue drops
+ticks (counted: the loop never waits for a disk); in lockstep the loop waits for room instead, so a
+lockstep recording has every tick.
 """
 
 from __future__ import annotations
 
-import json
-import os
 import threading
-import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 from hil.common.errors import HilError
-from hil.common.jsonsafe import jsonable
 from hil.core.control import CommandInbox
-from hil.telemetry.record import McapSink
-from hil.telemetry.tick_message import TickRow, checked_names, tick_message
+from hil.telemetry.session_mcap import SessionFile
+from hil.telemetry.tick_message import TickRow
 
 QUEUE_TICKS = 100_000  # ~1.5 h of the beam at 20 Hz; ~20 MB of tuples at most
 CHUNK_BYTES = 32 * 1024  # ~80 ticks: what a killed run loses (hil record's chunks are 256 KiB)
@@ -42,7 +39,7 @@ class RunRecorder:
         path: the MCAP file to write; its folder is made; ``path`` + ``.part`` while recording.
         rig_id: the rig's id (the ``hil/<rig>/...`` keys).
         lockstep: wait for room in the queue instead of dropping (no real-time deadline to keep).
-        status: called once by the writer thread before the first tick: the ``status`` message.
+        status: called by the writer thread before the first tick: the ``status`` message.
 
     Raises:
         HilError: if the file cannot be created (one line).
@@ -58,35 +55,40 @@ class RunRecorder:
         queue_ticks: int = QUEUE_TICKS,
     ) -> None:
         self.path = Path(path)
-        self.part = self.path.with_name(self.path.name + ".part")
         self.rig_id = rig_id
         self.lockstep = lockstep
         self.status_provider = status
         self.inbox = CommandInbox()  # never fed: a recording takes no commands
-        self._prefix = f"hil/{rig_id}/"
         self._ticks: deque[TickRow] = deque()
         self._other: deque[tuple[str, dict[str, Any]]] = deque()
         self._maxlen = queue_ticks
         self._room = threading.Condition()
-        self._sensor_names: tuple[str, ...] = ()
-        self._state_names: tuple[str, ...] = ()
         self.dropped = 0
-        self.written = 0
         self.error: str | None = None
         self._stop = threading.Event()
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = self.part.open("wb")
+            self._file = SessionFile(
+                self.path, rig_id, library="hil-run", chunk_size=CHUNK_BYTES, wall_clock=True
+            )
         except OSError as exc:
             raise HilError(f"cannot record to {self.path}: {exc.strerror or exc}") from exc
-        self._sink = McapSink(self._file, library="hil-run", chunk_size=CHUNK_BYTES)
         self._thread = threading.Thread(target=self._run, name="hil-run-record", daemon=True)
+
+    @property
+    def part(self) -> Path:
+        """The file being written."""
+        return self._file.part
+
+    @property
+    def written(self) -> int:
+        """Ticks written so far."""
+        return self._file.ticks
 
     # -- what the session calls (cheap) --------------------------------------------------------
     def describe(self, sensors: Sequence[tuple[str, str]], state: Sequence[tuple[str, str]]) -> None:
-        """Name the ticks' values as telemetry does (ValueError for a name a tick cannot carry)."""
-        self._sensor_names = checked_names(sensors, "sensor")
-        self._state_names = checked_names(state, "estimate")
+        """Name the ticks' values as telemetry does (ValueError for a name a tick cannot carry);
+        called before :meth:`start`, so the writer thread has not begun."""
+        self._file.describe(sensors, state)
 
     def publish_tick(
         self,
@@ -152,16 +154,13 @@ class RunRecorder:
             self._thread.join()
         else:
             self._drain()  # never started (a run that stopped before its first tick)
-        try:
-            if self.error is None:
-                self._sink.finish({"rig": self.rig_id, "dropped": str(self.dropped)})
-                self._file.flush()
-                os.fsync(self._file.fileno())
-            self._file.close()
-            if self.error is None:
-                os.replace(self.part, self.path)
-        except OSError as exc:
-            self.error = self.error or f"cannot write {self.part}: {exc.strerror or exc}"
+        if self.error is None:
+            try:
+                self._file.close({"rig": self.rig_id, "dropped": str(self.dropped)})
+            except OSError as exc:
+                self.error = f"cannot write {self.part}: {exc.strerror or exc}"
+        else:
+            self._file.abort()
         if self.error is not None:
             raise HilError(f"recording {self.path} incomplete: {self.error}")
 
@@ -169,24 +168,19 @@ class RunRecorder:
         return {"path": str(self.path), "ticks": self.written, "dropped": self.dropped, "error": self.error}
 
     # -- the writer thread -----------------------------------------------------------------------
-    def _write(self, kind: str, payload: dict[str, Any]) -> None:
-        now = time.time_ns()
-        self._sink.write(self._prefix + kind, json.dumps(jsonable(payload)).encode(), now)
-
     def _drain(self) -> None:
         if self.error is not None:
             self._ticks.clear()
             self._other.clear()
             return
+        file = self._file
+        file.status_provider = self.status_provider
         try:
             while self._other:
                 kind, payload = self._other.popleft()
-                self._write(kind, payload)
-            sensors, states = self._sensor_names, self._state_names
+                file.publish(kind, payload)
             while self._ticks:
-                row = self._ticks.popleft()
-                self._write("telemetry", tick_message(row, sensors, states))
-                self.written += 1
+                file.publish_tick(*self._ticks.popleft())
                 if self.lockstep and len(self._ticks) < self._maxlen // 2:
                     with self._room:
                         self._room.notify_all()
@@ -194,11 +188,6 @@ class RunRecorder:
             self.error = f"{exc.strerror or exc}"
 
     def _run(self) -> None:
-        if self.status_provider is not None:
-            try:
-                self._write("status", self.status_provider())
-            except OSError as exc:
-                self.error = f"{exc.strerror or exc}"
         while not self._stop.is_set():
             self._drain()
             self._stop.wait(WRITER_POLL_S)

@@ -9,8 +9,10 @@ and a recording alike.
 
 It writes on the loop's thread, synchronously: it is meant for lockstep runs, where a tick waits
 for nothing else (a rig's daemon publishes through :class:`hil.telemetry.publisher.Telemetry`,
-whose queue never blocks the loop). Each message's ``log_time`` is its rig time (the loop clock,
-ns), not a wall time, so that the same run writes the same messages. The file is written as
+whose queue never blocks the loop; ``hil run --record`` puts a queue and a writer thread in front
+of it, :class:`hil.telemetry.run_recorder.RunRecorder`). Each message's ``log_time`` is its rig
+time (the loop clock, ns), not a wall time, so that the same run writes the same messages (or,
+with ``wall_clock``, the time it is written). The file is written as
 ``OUT.part`` and renamed to ``OUT`` by :meth:`SessionFile.close`.
 """
 
@@ -18,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import IO, Any
@@ -37,15 +40,24 @@ class SessionFile:
         rig_id: the rig id of the channels, ``hil/<rig_id>/...``.
         library: the writer name in the MCAP header.
         chunk_size: bytes of messages per MCAP chunk (what a killed run loses).
+        wall_clock: each message's ``log_time`` is when it is written (ns since the epoch, as
+            ``hil record`` logs), not its rig time: for a daemon recording itself in real time.
 
     Raises:
         OSError: ``out.part`` cannot be created.
     """
 
     def __init__(
-        self, out: Path, rig_id: str, library: str = "hil-replay", chunk_size: int = CHUNK_SIZE
+        self,
+        out: Path,
+        rig_id: str,
+        library: str = "hil-replay",
+        chunk_size: int = CHUNK_SIZE,
+        *,
+        wall_clock: bool = False,
     ) -> None:
         self.out = Path(out)
+        self.wall_clock = wall_clock
         self.rig_id = rig_id
         self.prefix = f"hil/{rig_id}"
         self.inbox = CommandInbox()  # no remote commands reach a file
@@ -148,12 +160,14 @@ class SessionFile:
         self._write("status", jsonable(payload))
 
     def _write(self, kind: str, payload: dict[str, Any]) -> None:
-        ns = rig_time_ns(payload)
-        if ns is not None:
-            self._last_ns = ns
-        self._sink.write(
-            f"{self.prefix}/{kind}", json.dumps(payload, separators=(",", ":")).encode(), self._last_ns
-        )
+        if self.wall_clock:
+            log_ns = time.time_ns()  # publish_time stays the payload's rig time (McapSink)
+        else:
+            ns = rig_time_ns(payload)
+            if ns is not None:
+                self._last_ns = ns
+            log_ns = self._last_ns
+        self._sink.write(f"{self.prefix}/{kind}", json.dumps(payload, separators=(",", ":")).encode(), log_ns)
 
 
 __all__ = ["SessionFile"]
