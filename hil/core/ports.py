@@ -12,6 +12,14 @@ from typing import Any, Protocol
 
 from hil.core.control import CommandInbox
 
+TickRow = tuple[
+    float, int, list[float], list[float], float, float, float, bool, tuple[str, ...], float, float, str
+]
+"""One tick as the session hands it to its sinks: rig time t (s), tick index, the readings (the
+backend's sensors, in order), the estimate (the filter's state, in order), the requested action
+(V), the command written (V), the reinforcement, whether it failed, the supervisor's trips, the
+lateness (us), the previous tick's compute time (us), the control mode."""
+
 
 class TelemetrySink(Protocol):
     """Where a session publishes its ticks and events, and where remote commands arrive."""
@@ -22,22 +30,8 @@ class TelemetrySink(Protocol):
         """Name the entries of every later tick's ``obs`` (the backend's sensors) and ``filtered``
         (the estimate), each as (name, unit) in the lists' order; called once, before the first tick."""
 
-    def publish_tick(
-        self,
-        t: float,
-        tick: int,
-        obs: list[float],
-        filtered: list[float],
-        action: float,
-        command: float,
-        reward: float,
-        failure: bool,
-        safety: tuple[str, ...],
-        lateness_us: float,
-        compute_prev_us: float,
-        mode: str,
-    ) -> None:
-        """Queue one tick (rig time ``t`` in s, voltages in V, times in us); never blocks the loop."""
+    def publish_tick(self, row: TickRow) -> None:
+        """Queue one tick (see :data:`TickRow`); never blocks the loop."""
 
     def publish(self, kind: str, payload: dict[str, Any]) -> None:
         """Queue an ``episode`` or ``event`` message."""

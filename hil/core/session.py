@@ -424,18 +424,20 @@ class Session:
             feed.append(reading.t, k, obs, filtered, command, self._reward, self.mode)
         if tel is not None:
             tel.publish_tick(
-                reading.t,
-                k,
-                obs,
-                filtered,
-                request,
-                command,
-                self._reward,
-                self._failure,
-                decision.trips,
-                lateness_us,
-                self.loop.last_compute_us,
-                self.mode,
+                (
+                    reading.t,
+                    k,
+                    obs,
+                    filtered,
+                    request,
+                    command,
+                    self._reward,
+                    self._failure,
+                    decision.trips,
+                    lateness_us,
+                    self.loop.last_compute_us,
+                    self.mode,
+                )
             )
         stamps = self._stamps
         stamps.append((t0, t1, t2, t3, t4, t5, ns()))

@@ -37,6 +37,7 @@ from typing import Any
 from hil.common.errors import ConfigError
 from hil.common.jsonsafe import jsonable
 from hil.core.control import COMMANDS, CommandInbox
+from hil.core.ports import TickRow
 from hil.telemetry.command_auth import CommandVerifier
 from hil.telemetry.tick_message import checked_names, tick_message
 
@@ -188,42 +189,13 @@ class Telemetry:
         self._state_names = checked_names(state, "estimate")
 
     # -- the loop side (cheap, never blocks) ---------------------------------------------------
-    def publish_tick(
-        self,
-        t: float,
-        tick: int,
-        obs: list[float],
-        filtered: list[float],
-        action: float,
-        command: float,
-        reward: float,
-        failure: bool,
-        safety: tuple[str, ...],
-        lateness_us: float,
-        compute_prev_us: float,
-        mode: str,
-    ) -> None:
-        """Queue one tick's telemetry (``compute_prev_us``: the previous tick's compute time, for
-        ``stats``); dropped (and counted) when the queue is full."""
+    def publish_tick(self, row: TickRow) -> None:
+        """Queue one tick's telemetry (its compute time goes to ``stats``); dropped (and counted)
+        when the queue is full."""
         if len(self._ticks) >= self._maxlen:
             self.counters["dropped"] += 1
             return
-        self._ticks.append(
-            (
-                t,
-                tick,
-                obs,
-                filtered,
-                action,
-                command,
-                reward,
-                failure,
-                safety,
-                lateness_us,
-                compute_prev_us,
-                mode,
-            )
-        )
+        self._ticks.append(row)
         self.counters["queued"] += 1
 
     def publish(self, kind: str, payload: dict[str, Any]) -> None:

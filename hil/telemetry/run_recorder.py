@@ -24,8 +24,8 @@ from typing import Any
 
 from hil.common.errors import HilError
 from hil.core.control import CommandInbox
+from hil.core.ports import TickRow
 from hil.telemetry.session_mcap import SessionFile
-from hil.telemetry.tick_message import TickRow
 
 QUEUE_TICKS = 100_000  # ~1.5 h of the beam at 20 Hz; ~20 MB of tuples at most
 CHUNK_BYTES = 32 * 1024  # ~80 ticks: what a killed run loses (hil record's chunks are 256 KiB)
@@ -90,21 +90,7 @@ class RunRecorder:
         called before :meth:`start`, so the writer thread has not begun."""
         self._file.describe(sensors, state)
 
-    def publish_tick(
-        self,
-        t: float,
-        tick: int,
-        obs: list[float],
-        filtered: list[float],
-        action: float,
-        command: float,
-        reward: float,
-        failure: bool,
-        safety: tuple[str, ...],
-        lateness_us: float,
-        compute_prev_us: float,
-        mode: str,
-    ) -> None:
+    def publish_tick(self, row: TickRow) -> None:
         """Queue one tick; in real time a full queue drops it (counted), in lockstep it waits."""
         if len(self._ticks) >= self._maxlen:
             if not self.lockstep or not self._thread.is_alive():
@@ -113,20 +99,6 @@ class RunRecorder:
             with self._room:
                 while len(self._ticks) >= self._maxlen and self._thread.is_alive():
                     self._room.wait(WRITER_POLL_S)
-        row: TickRow = (
-            t,
-            tick,
-            obs,
-            filtered,
-            action,
-            command,
-            reward,
-            failure,
-            safety,
-            lateness_us,
-            compute_prev_us,
-            mode,
-        )
         self._ticks.append(row)
 
     def publish(self, kind: str, payload: dict[str, Any]) -> None:
@@ -180,7 +152,7 @@ class RunRecorder:
                 kind, payload = self._other.popleft()
                 file.publish(kind, payload)
             while self._ticks:
-                file.publish_tick(*self._ticks.popleft())
+                file.publish_tick(self._ticks.popleft())
                 if self.lockstep and len(self._ticks) < self._maxlen // 2:
                     with self._room:
                         self._room.notify_all()
@@ -207,24 +179,9 @@ class TeeSink:
         self.first.describe(sensors, state)
         self.second.describe(sensors, state)
 
-    def publish_tick(
-        self,
-        t: float,
-        tick: int,
-        obs: list[float],
-        filtered: list[float],
-        action: float,
-        command: float,
-        reward: float,
-        failure: bool,
-        safety: tuple[str, ...],
-        lateness_us: float,
-        compute_prev_us: float,
-        mode: str,
-    ) -> None:
-        row = (t, tick, obs, filtered, action, command, reward, failure, safety, lateness_us, compute_prev_us)
-        self.first.publish_tick(*row, mode)
-        self.second.publish_tick(*row, mode)
+    def publish_tick(self, row: TickRow) -> None:
+        self.first.publish_tick(row)
+        self.second.publish_tick(row)
 
     def publish(self, kind: str, payload: dict[str, Any]) -> None:
         self.first.publish(kind, payload)

@@ -27,6 +27,7 @@ from typing import IO, Any
 
 from hil.common.jsonsafe import jsonable
 from hil.core.control import CommandInbox
+from hil.core.ports import TickRow
 from hil.telemetry.mcap_schema import rig_time_ns
 from hil.telemetry.record import CHUNK_SIZE, McapSink
 from hil.telemetry.tick_message import checked_names, tick_message
@@ -84,38 +85,10 @@ class SessionFile:
         self._sensor_names = checked_names(sensors, "sensor")
         self._state_names = checked_names(state, "estimate")
 
-    def publish_tick(
-        self,
-        t: float,
-        tick: int,
-        obs: list[float],
-        filtered: list[float],
-        action: float,
-        command: float,
-        reward: float,
-        failure: bool,
-        safety: tuple[str, ...],
-        lateness_us: float,
-        compute_prev_us: float,
-        mode: str,
-    ) -> None:
-        """Write one tick (rig time ``t`` in s, voltages in V, ``lateness_us`` in us)."""
+    def publish_tick(self, row: TickRow) -> None:
+        """Write one tick (see :data:`hil.core.ports.TickRow`)."""
         if not self._status_written:
-            self._write_status(t)
-        row = (
-            t,
-            tick,
-            obs,
-            filtered,
-            action,
-            command,
-            reward,
-            failure,
-            safety,
-            lateness_us,
-            compute_prev_us,
-            mode,
-        )
+            self._write_status(row[0])
         payload = tick_message(row, self._sensor_names, self._state_names)
         self._write("telemetry", payload)
         self.ticks += 1

@@ -9,12 +9,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from hil.common.tick_fields import channel_name_problem
-
-# One tick as the session hands it over: t, tick, obs, filtered, action, command, reward, failure,
-# safety, lateness_us, compute_prev_us, mode.
-TickRow = tuple[
-    float, int, list[float], list[float], float, float, float, bool, tuple[str, ...], float, float, str
-]
+from hil.core.ports import TickRow
 
 
 def named(names: tuple[str, ...], values: list[float], spare: str) -> dict[str, float | None]:

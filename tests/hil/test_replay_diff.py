@@ -20,10 +20,10 @@ def write(path: Path, n: int = 10, rig: str = "beam-sim", **changed: dict[str, A
     sink.describe([("ball_position_m", "m")], [("ball_position_m", "m"), ("ball_velocity_m_s", "m/s")])
     for k in range(n):
         f = {**BASE, **changed.get(f"k{k}", {})}
-        sink.publish_tick(
+        sink.publish_tick((
             0.05 * k, k, [f["x"]], [f["x"], f["v"]], f["action"], f["command"], 0.0, False, f["safety"],
             12.0, 0.0, f["mode"],
-        )  # fmt: skip
+        ))  # fmt: skip
     sink.close()
     return path
 

@@ -126,7 +126,7 @@ def test_a_mangled_recording_never_raises_anything_but_one_recording_error(tmp_p
     sink.describe([("force_mN", "mN"), ("slip_mm_s", "mm/s")], [("force_mN", "mN")])
     for k in range(200):
         sink.publish_tick(
-            0.017 * k, k, [1.0 * k, 0.5], [1.0 * k], 0.1, 0.1, 0.0, False, (), 0.0, 0.0, "active"
+            (0.017 * k, k, [1.0 * k, 0.5], [1.0 * k], 0.1, 0.1, 0.0, False, (), 0.0, 0.0, "active")
         )
     sink.close()
     data = source.read_bytes()

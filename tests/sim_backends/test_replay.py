@@ -263,7 +263,7 @@ def test_a_recording_of_several_rigs_needs_the_rig(tmp_path: Path) -> None:
     sink = SessionFile(both, "a")
     sink.describe([("ball_position_m", "m"), ("beam_angle_rad", "rad")], [])
     for k in range(3):
-        sink.publish_tick(0.05 * k, k, [0.01, 0.0], [], 0.0, 0.0, 0.0, False, (), 0.0, 0.0, "active")
+        sink.publish_tick((0.05 * k, k, [0.01, 0.0], [], 0.0, 0.0, 0.0, False, (), 0.0, 0.0, "active"))
     sink._sink.write("hil/b/telemetry", json.dumps({"t": 0.0, "tick": 0, "force_mN": 1.0}).encode(), 0)
     sink.close()
     clock = VirtualClock()
@@ -282,7 +282,7 @@ def test_the_backend_plays_ticks_holds_the_recorded_command_and_ends(tmp_path: P
     t0 = 1234.5
     for k, (force, command) in enumerate([(1.5, 0.25), (math.nan, -1.0), (0.1 + 0.2, 3.0)]):
         sink.publish_tick(
-            t0 + 0.017 * k, k, [force], [force], 0.0, command, 0.0, False, (), 0.0, 0.0, "active"
+            (t0 + 0.017 * k, k, [force], [force], 0.0, command, 0.0, False, (), 0.0, 0.0, "active")
         )
     sink.close()
     clock = VirtualClock()
