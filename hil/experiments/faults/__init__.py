@@ -27,8 +27,6 @@ Where each part lives:
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import shutil
 import sys
 import time
@@ -36,6 +34,7 @@ import traceback
 from pathlib import Path
 from typing import Any
 
+from hil.common.files import write_json_atomic
 from hil.common.jsonsafe import jsonable
 from hil.experiments.faults.audit import ROOT, RowFunction
 from hil.experiments.faults.rows_daemon import row_disk_full, row_loop_stall, row_sigkill_checkpoint
@@ -139,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
         report = run_soak(args.workdir / "soak", seconds=args.soak, every_s=args.every, seed=args.seed,
                           out=sys.stdout)  # fmt: skip
         if args.json is not None:
-            _write_json(args.json, report)
+            write_json_atomic(args.json, jsonable(report))
         t = report["totals"]
         print(
             f"soak: {report['wall_s']:.0f} s, {t['cycles']} faults, {t['commands']} commands, "
@@ -162,15 +161,8 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr, flush=True)  # fmt: skip
     print(format_table(results))
     if args.json is not None:
-        _write_json(args.json, {"quick": args.quick, "rows": results})
+        write_json_atomic(args.json, jsonable({"quick": args.quick, "rows": results}))
     return 0 if all(r["passed"] for r in results) else 1
-
-
-def _write_json(path: Path, data: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(jsonable(data), indent=2) + "\n")
-    os.replace(tmp, path)
 
 
 def main(argv: list[str] | None = None) -> int:
