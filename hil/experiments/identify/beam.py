@@ -155,10 +155,7 @@ def fit_motor(
         k, tau, d = p
         parts = []
         for a, b in windows:
-            tw = t[a:b]
-            forced = _motor_response(tw, u[a:b], u[a - 1] if a > 0 else 0.0, k, tau, d)
-            dtw = tw - tw[0]
-            basis = np.column_stack([np.ones(b - a), tau * (1.0 - np.exp(-dtw / tau))])
+            forced, basis = _motor_window(t, u, a, b, k, tau, d)
             r, _ = _project(angle[a:b], forced, basis)
             parts.append(r)
         return np.concatenate(parts)
@@ -176,9 +173,7 @@ def fit_motor(
     ci = Z95 * np.sqrt(np.clip(np.diag(cov), 0.0, None))
     states = []
     for a, b in windows:
-        tw = t[a:b]
-        forced = _motor_response(tw, u[a:b], u[a - 1] if a > 0 else 0.0, k, tau, d)
-        basis = np.column_stack([np.ones(b - a), tau * (1.0 - np.exp(-(tw - tw[0]) / tau))])
+        forced, basis = _motor_window(t, u, a, b, k, tau, d)
         _, coef = _project(angle[a:b], forced, basis)
         states.append((a, b, float(coef[0]), float(coef[1])))
     sigma = float(np.sqrt(np.sum(result.fun**2) / max(dof, 1)))
@@ -228,6 +223,27 @@ def _ball_sim(
         v += acc * h
         out[i] = x
     return out
+
+
+def _motor_window(
+    t: np.ndarray, u: np.ndarray, a: int, b: int, k: float, tau: float, d: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The angle of window [a, b) forced from rest, and the columns its initial angle and rate add
+    (the free response: 1 and tau (1 - exp(-t / tau)))."""
+    tw = t[a:b]
+    forced = _motor_response(tw, u[a:b], u[a - 1] if a > 0 else 0.0, k, tau, d)
+    return forced, np.column_stack([np.ones(b - a), tau * (1.0 - np.exp(-(tw - tw[0]) / tau))])
+
+
+def _ball_window(
+    tf: np.ndarray, thf: np.ndarray, wf: np.ndarray, at: np.ndarray, g_eff: float, c: float, g: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ball at the fine-grid positions ``at`` forced from rest, and the columns its initial
+    position and velocity add (the ball's equation is linear in them for given G and c)."""
+    forced = _ball_sim(tf, thf, wf, g_eff, c, g, 0.0, 0.0, True)[at]
+    from_x = _ball_sim(tf, thf, wf, g_eff, c, g, 1.0, 0.0, False)[at]
+    from_v = _ball_sim(tf, thf, wf, g_eff, c, g, 0.0, 1.0, False)[at]
+    return forced, np.column_stack([from_x, from_v])
 
 
 def _outliers(y: np.ndarray, sigma: float) -> np.ndarray:
@@ -280,10 +296,8 @@ def fit_ball(
         g_eff, c = p
         parts = []
         for idx, tf, thf, wf, at in segments:
-            forced = _ball_sim(tf, thf, wf, g_eff, c, g, 0.0, 0.0, True)[at]
-            b1 = _ball_sim(tf, thf, wf, g_eff, c, g, 1.0, 0.0, False)[at]
-            b2 = _ball_sim(tf, thf, wf, g_eff, c, g, 0.0, 1.0, False)[at]
-            r, _ = _project(y[idx], forced, np.column_stack([b1, b2]))
+            forced, basis = _ball_window(tf, thf, wf, at, g_eff, c, g)
+            r, _ = _project(y[idx], forced, basis)
             parts.append(r)
         return np.concatenate(parts)
 
@@ -464,8 +478,7 @@ def open_loop_error(
         if b - a <= h + 2:
             continue
         tw = t[a:b]
-        forced = _motor_response(tw, u[a:b], u[a - 1] if a > 0 else 0.0, k, tau, d)
-        basis = np.column_stack([np.ones(b - a), tau * (1.0 - np.exp(-(tw - tw[0]) / tau))])
+        forced, basis = _motor_window(t, u, a, b, k, tau, d)
         _, coef = _project(angle[a : a + h], forced[:h], basis[:h])
         sim = forced + basis @ coef
         angle_err.append(angle[a + h : b] - sim[h:])
@@ -483,16 +496,12 @@ def open_loop_error(
             idx = np.arange(a + c0, a + c1)
             f0 = at[c0]
             pos = at[c0:c1] - f0
-            sims = [
-                _ball_sim(tf[f0:], thf[f0:], wf[f0:], g_eff, c, g, x0, v0, forcing)[pos]
-                for x0, v0, forcing in ((0.0, 0.0, True), (1.0, 0.0, False), (0.0, 1.0, False))
-            ]
             head = ~outlier[idx[:h]]
             if head.sum() < 3:
                 continue
-            basis2 = np.column_stack(sims[1:])
-            _, coef2 = _project(y[idx[:h]][head], sims[0][:h][head], basis2[:h][head])
-            err = (y[idx] - sims[0] - basis2 @ coef2)[h:]
+            forced2, basis2 = _ball_window(tf[f0:], thf[f0:], wf[f0:], pos, g_eff, c, g)
+            _, coef2 = _project(y[idx[:h]][head], forced2[:h][head], basis2[:h][head])
+            err = (y[idx] - forced2 - basis2 @ coef2)[h:]
             ball_err.append(err[~outlier[idx][h:]])
 
     def rms(parts: list[np.ndarray]) -> float | None:
