@@ -72,7 +72,7 @@ def cmd_run(args: argparse.Namespace, command_source: Callable[[float], float] |
         resume = bool(args.resume)
     else:
         resume = not args.fresh
-    init_from = getattr(args, "init_from", None)
+    init_from = args.init_from
     if init_from is not None:
         resume = False  # the transferred state replaces this rig's own (which is archived, not lost)
     if args.fresh:
