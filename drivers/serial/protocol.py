@@ -29,6 +29,8 @@ from drivers.cobs import CobsError, cobs_decode, cobs_encode
 from drivers.crc import crc16_ccitt_false
 
 SENSORS = 0x01
+SENSORS_PERIOD_S = 0.005
+"""The rig sends a SENSORS frame every 5 ms (the ICD); its slip is the roller's travel over that interval."""
 COMMAND = 0x02
 HEARTBEAT = 0x03
 

@@ -315,16 +315,27 @@ def build_parser() -> argparse.ArgumentParser:
         "recovery, limits, bumpers, slew limit and e-stop stay. --record keeps every tick for hil identify.",
     )
     add_run_arguments(ex)
-    ex.add_argument("--signal", choices=("prbs", "chirp", "steps"), default="prbs", help="default prbs")
+    ex.add_argument(
+        "--signal", choices=("prbs", "chirp", "steps", "ramps"), default="prbs", help="default prbs"
+    )
     ex.add_argument(
         "--amplitude", type=positive_float, default=3.0, metavar="V", help="peak voltage (default 3 V)"
+    )
+    ex.add_argument(
+        "--offset",
+        type=float,
+        default=0.0,
+        metavar="V",
+        help="added to the signal: it spans offset +- amplitude (default 0 V; the gripper's "
+        "-1.5..4.5 V is --offset 1.5 --amplitude 3)",
     )
     ex.add_argument(
         "--hold",
         type=positive_float,
         default=0.2,
         metavar="S",
-        help="prbs: shortest time between switches; steps: shortest step (default 0.2 s)",
+        help="prbs: shortest time between switches; steps: shortest step; ramps: a quarter of the "
+        "shortest cycle (default 0.2 s)",
     )
     ex.add_argument("--f0", type=positive_float, default=0.1, metavar="HZ", help="chirp start (0.1 Hz)")
     ex.add_argument("--f1", type=positive_float, default=3.0, metavar="HZ", help="chirp end (3 Hz)")

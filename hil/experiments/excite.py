@@ -9,6 +9,13 @@ bumpers, slew limit and e-stop all stay, so excitation is as safe as learning.
   sequence: flat spectrum up to about 1 / (2 hold), the band a first-order motor lives in).
 - ``chirp``: amplitude * sin of a phase whose frequency sweeps linearly from f0 to f1 Hz over the run.
 - ``steps``: random levels in [-amplitude, amplitude], each held between ``hold`` and 4 ``hold``.
+- ``ramps``: cycles of 4 to 8 ``hold`` each: a random high level in (0.2, 1] amplitude held for a
+  quarter of the cycle, a straight ramp down to -amplitude over half of it, and -amplitude for the
+  last quarter. Slow ramps pass through every level a threshold may lie at: the gripper's grip
+  force falls through the can's weight and the can slips at a range of speeds before it is let go
+  (and put back during the low quarter); a beam's ball stays free longer than under steps.
+
+``--offset`` adds a constant to any of them (the gripper's drive range is asymmetric: -1.5..5 V).
 """
 
 from __future__ import annotations
@@ -69,18 +76,58 @@ class Steps:
         return float(self._levels[min(max(i, 0), len(self._levels) - 1)])
 
 
-def signal_from_args(args: argparse.Namespace, period_s: float) -> Prbs | Chirp | Steps:
+class Offset:
+    """``offset_V`` + ``signal(t)``."""
+
+    def __init__(self, signal: Prbs | Chirp | Steps | Ramps, offset_V: float) -> None:
+        self.signal, self.offset_V = signal, offset_V
+
+    def __call__(self, t: float) -> float:
+        return self.offset_V + self.signal(t)
+
+
+class Ramps:
+    """Hold high, ramp down, hold low: cycles of ``4 hold_s`` .. ``8 hold_s`` s (seeded)."""
+
+    def __init__(self, amplitude_V: float, hold_s: float, seed: int, duration_s: float) -> None:
+        rng = np.random.default_rng([seed, 2])
+        n = max(1, math.ceil(duration_s / (4 * hold_s))) + 1
+        self._lengths = rng.uniform(4 * hold_s, 8 * hold_s, n)
+        self._starts = np.concatenate(([0.0], np.cumsum(self._lengths)))
+        self._highs = amplitude_V * rng.uniform(0.2, 1.0, n)
+        self.amplitude_V = amplitude_V
+
+    def __call__(self, t: float) -> float:
+        i = min(max(int(np.searchsorted(self._starts, t, side="right")) - 1, 0), len(self._lengths) - 1)
+        x = min(max((t - self._starts[i]) / self._lengths[i], 0.0), 1.0)  # phase in the cycle
+        high, low = float(self._highs[i]), -self.amplitude_V
+        if x < 0.25:
+            return high
+        if x < 0.75:
+            return high + (low - high) * (x - 0.25) / 0.5
+        return low
+
+
+def signal_from_args(args: argparse.Namespace, period_s: float) -> Prbs | Chirp | Steps | Ramps | Offset:
     """The signal ``hil experiment excite`` asked for (``--duration`` or ``--ticks`` sets its length).
 
     Raises:
         ValueError: for a chirp whose band is not below the rig's Nyquist frequency.
     """
     duration = args.duration if args.duration is not None else args.ticks * period_s
+    signal: Prbs | Chirp | Steps | Ramps
     if args.signal == "prbs":
-        return Prbs(args.amplitude, args.hold, args.seed)
-    if args.signal == "steps":
-        return Steps(args.amplitude, args.hold, args.seed, duration)
-    nyquist = 0.5 / period_s
-    if not args.f0 < args.f1 < nyquist:
-        raise ValueError(f"--f0 < --f1 < {nyquist:g} Hz (half the rig's tick rate) is needed")
-    return Chirp(args.amplitude, args.f0, args.f1, duration)
+        signal = Prbs(args.amplitude, args.hold, args.seed)
+    elif args.signal == "steps":
+        signal = Steps(args.amplitude, args.hold, args.seed, duration)
+    elif args.signal == "ramps":
+        signal = Ramps(args.amplitude, args.hold, args.seed, duration)
+    else:
+        nyquist = 0.5 / period_s
+        if not args.f0 < args.f1 < nyquist:
+            raise ValueError(f"--f0 < --f1 < {nyquist:g} Hz (half the rig's tick rate) is needed")
+        signal = Chirp(args.amplitude, args.f0, args.f1, duration)
+    offset = args.offset
+    if not math.isfinite(offset):
+        raise ValueError("--offset must be finite")
+    return Offset(signal, offset) if offset else signal

@@ -22,6 +22,7 @@ import can
 from drivers.can.codec import CanFrameCodec
 from drivers.cobs import cobs_decode, cobs_encode
 from drivers.serial.protocol import (
+    SENSORS_PERIOD_S,
     CommandFrame,
     FrameDecoder,
     HeartbeatFrame,
@@ -298,7 +299,7 @@ class DevicePort(SerialPort):
 class GripperSerialLink(Link):
     """The gripper's firmware on serial: SENSORS every 5 ms, HEARTBEAT every 100 ms, COMMAND in."""
 
-    sensor_period_s = 0.005
+    sensor_period_s = SENSORS_PERIOD_S
 
     def __init__(self, firmware: Firmware, clock: Clock, port: SerialPort) -> None:
         super().__init__(firmware, clock)

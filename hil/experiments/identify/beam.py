@@ -31,28 +31,25 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
+from hil.experiments.identify.drive import (
+    MIN_WINDOW,
+    Z95,
+    Estimate,
+    fit_drive,
+)
+from hil.experiments.identify.drive import covariance as _covariance
+from hil.experiments.identify.drive import drive_window as _motor_window
+from hil.experiments.identify.drive import project as _project
+from hil.experiments.identify.drive import step as _step
+from hil.experiments.identify.drive import windows as _windows
 from hil.experiments.identify.recording import Recording, RecordingError
 
 MOTOR_WINDOW = 40  # ticks (2 s at 50 ms): long enough to see tau, short enough to stay off the bumpers
 BALL_WINDOW = 20  # ticks (1 s): the ball's velocity random walk stays below the sensor noise
-MIN_WINDOW = 8
 BUMPER_MARGIN_RAD = 0.05  # samples this close to a bumper may have touched it between ticks
 END_MARGIN_M = 0.01
 SUBSTEP_S = 0.005
 OUTLIER_SIGMAS = 5.0
-Z95 = 1.96
-
-
-@dataclass(frozen=True)
-class Estimate:
-    """One identified parameter: value, 95 % confidence half-width, unit."""
-
-    value: float
-    ci95: float
-    unit: str
-
-    def to_dict(self) -> dict[str, float | str]:
-        return {"value": self.value, "ci95": self.ci95, "unit": self.unit}
 
 
 @dataclass
@@ -64,65 +61,6 @@ class BeamFit:
     motor_windows: list[tuple[int, int, float, float]] = field(default_factory=list)  # i0, i1, th0, w0
 
 
-def _step(th: float, w: float, ku: float, tau: float, dt: float) -> tuple[float, float]:
-    """Exact solution of th' = w, w' = (ku - w) / tau over dt with ku (= K u) constant."""
-    if dt <= 0.0:
-        return th, w
-    e = math.exp(-dt / tau)
-    return th + ku * dt + (w - ku) * tau * (1.0 - e), ku + (w - ku) * e
-
-
-def _motor_response(
-    t: np.ndarray, u: np.ndarray, u_before: float, k: float, tau: float, d: float
-) -> np.ndarray:
-    """The angle at the samples of one window from zero initial angle and rate (the forced part)."""
-    out = np.empty(len(t))
-    th = w = 0.0
-    out[0] = 0.0
-    for i in range(1, len(t)):
-        dt = t[i] - t[i - 1]
-        prev = u[i - 2] if i >= 2 else u_before
-        first = min(d, dt)
-        th, w = _step(th, w, k * prev, tau, first)
-        th, w = _step(th, w, k * u[i - 1], tau, dt - first)
-        out[i] = th
-    return out
-
-
-def _windows(valid: np.ndarray, length: int) -> list[tuple[int, int]]:
-    """Runs of ``valid`` samples cut into windows of at most ``length`` and at least MIN_WINDOW."""
-    out: list[tuple[int, int]] = []
-    i, n = 0, len(valid)
-    while i < n:
-        if not valid[i]:
-            i += 1
-            continue
-        j = i
-        while j < n and valid[j]:
-            j += 1
-        for a in range(i, j, length):
-            b = min(a + length, j)
-            if b - a >= MIN_WINDOW:
-                out.append((a, b))
-        i = j
-    return out
-
-
-def _project(y: np.ndarray, forced: np.ndarray, basis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Residual of ``y - forced`` after the least-squares combination of ``basis`` columns, and it."""
-    coef, *_ = np.linalg.lstsq(basis, y - forced, rcond=None)
-    return y - forced - basis @ coef, coef
-
-
-def _covariance(result: Any, dof: int) -> np.ndarray:
-    jac = result.jac
-    s2 = float(np.sum(result.fun**2)) / max(dof, 1)
-    try:
-        return np.linalg.inv(jac.T @ jac) * s2
-    except np.linalg.LinAlgError:
-        return np.full((jac.shape[1], jac.shape[1]), np.inf)
-
-
 def fit_motor(
     t: np.ndarray,
     u: np.ndarray,
@@ -132,7 +70,7 @@ def fit_motor(
     tau0: float,
     period_s: float,
 ) -> tuple[dict[str, Estimate], list[tuple[int, int, float, float]], float]:
-    """K, tau and d from the angle's response to the commands (see the module docstring).
+    """K, tau and d from the angle's response to the commands, over windows clear of the bumpers.
 
     Returns:
         The estimates, the windows used with their fitted initial angle and rate, and the angle
@@ -141,48 +79,13 @@ def fit_motor(
     Raises:
         RecordingError: too few windows clear of the bumpers, or a command that never moved.
     """
-    valid = np.isfinite(angle) & np.isfinite(u) & (np.abs(angle) < bumper_rad - BUMPER_MARGIN_RAD)
-    windows = _windows(valid, MOTOR_WINDOW)
-    used_u = np.concatenate([u[a:b] for a, b in windows]) if windows else np.array([])
-    if len(windows) < 5 or np.ptp(used_u) < 0.2:
-        raise RecordingError(
-            "not identifiable: the command never moved the beam clear of its bumpers "
-            f"({len(windows)} windows of >= {MIN_WINDOW} ticks; the command spans "
-            f"{float(np.ptp(used_u)) if len(used_u) else 0.0:.2f} V): excite it (hil experiment excite)"
-        )
-
-    def residuals(p: np.ndarray) -> np.ndarray:
-        k, tau, d = p
-        parts = []
-        for a, b in windows:
-            forced, basis = _motor_window(t, u, a, b, k, tau, d)
-            r, _ = _project(angle[a:b], forced, basis)
-            parts.append(r)
-        return np.concatenate(parts)
-
-    result = least_squares(
-        residuals,
-        x0=[k0, tau0, 0.1 * period_s],
-        bounds=([1e-4, 1e-3, 0.0], [100.0, 10.0, 0.999 * period_s]),
-        x_scale=[k0, tau0, period_s],
-    )
-    n = len(result.fun)
-    dof = n - 3 - 2 * len(windows)
-    cov = _covariance(result, dof)
-    k, tau, d = (float(v) for v in result.x)
-    ci = Z95 * np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    states = []
-    for a, b in windows:
-        forced, basis = _motor_window(t, u, a, b, k, tau, d)
-        _, coef = _project(angle[a:b], forced, basis)
-        states.append((a, b, float(coef[0]), float(coef[1])))
-    sigma = float(np.sqrt(np.sum(result.fun**2) / max(dof, 1)))
-    estimates = {
-        "motor_gain_rad_s_per_V": Estimate(k, float(ci[0]), "rad/s/V"),
-        "tau_s": Estimate(tau, float(ci[1]), "s"),
-        "delay_s": Estimate(d, float(ci[2]), "s"),
-    }
-    return estimates, states, sigma
+    fit = fit_drive(
+        t, u, angle, np.abs(angle) < bumper_rad - BUMPER_MARGIN_RAD,
+        k0=k0, tau0=tau0, period_s=period_s, window=MOTOR_WINDOW, units=("rad/s/V", "s"),
+        what="the beam clear of its bumpers",
+    )  # fmt: skip
+    estimates = {"motor_gain_rad_s_per_V": fit.k, "tau_s": fit.tau, "delay_s": fit.delay}
+    return estimates, fit.windows, fit.sigma
 
 
 def _angle_track(
@@ -223,16 +126,6 @@ def _ball_sim(
         v += acc * h
         out[i] = x
     return out
-
-
-def _motor_window(
-    t: np.ndarray, u: np.ndarray, a: int, b: int, k: float, tau: float, d: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """The angle of window [a, b) forced from rest, and the columns its initial angle and rate add
-    (the free response: 1 and tau (1 - exp(-t / tau)))."""
-    tw = t[a:b]
-    forced = _motor_response(tw, u[a:b], u[a - 1] if a > 0 else 0.0, k, tau, d)
-    return forced, np.column_stack([np.ones(b - a), tau * (1.0 - np.exp(-(tw - tw[0]) / tau))])
 
 
 def _ball_window(

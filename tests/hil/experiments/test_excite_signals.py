@@ -1,0 +1,39 @@
+"""The identification signals of hil experiment excite: pure functions of time, within their range."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import pytest
+
+from hil.experiments.excite import Offset, Ramps, signal_from_args
+
+
+def test_ramps_hold_high_ramp_down_and_hold_low_in_every_cycle() -> None:
+    ramps = Ramps(3.0, 1.0, seed=4, duration_s=60.0)
+    t = np.arange(0.0, 60.0, 0.01)
+    u = np.array([ramps(x) for x in t])
+    assert u.min() == pytest.approx(-3.0) and u.max() <= 3.0
+    for start, length, high in zip(ramps._starts[:-2], ramps._lengths[:-1], ramps._highs[:-1], strict=False):
+        assert 4.0 <= length <= 8.0 and 0.6 <= high <= 3.0
+        phase = (t - start) / length
+        hold = u[(phase >= 0.0) & (phase < 0.25)]
+        ramp = u[(phase >= 0.25) & (phase < 0.75)]
+        low = u[(phase >= 0.75) & (phase < 1.0)]
+        assert np.all(hold == high) and np.all(low == -3.0)
+        assert np.all(np.diff(ramp) < 0.0)  # a straight ramp down, through every level once
+    assert Ramps(3.0, 1.0, seed=4, duration_s=60.0)(17.3) == ramps(17.3)  # seeded: the same signal
+
+
+def test_an_offset_shifts_any_signal_and_must_be_finite() -> None:
+    args = argparse.Namespace(
+        signal="ramps", amplitude=3.0, hold=1.0, seed=1, duration=30.0, ticks=None, offset=1.5, f0=0.1, f1=3.0
+    )
+    shifted = signal_from_args(args, 0.017)
+    assert isinstance(shifted, Offset)
+    plain = Ramps(3.0, 1.0, 1, 30.0)
+    assert all(shifted(t) == pytest.approx(1.5 + plain(t)) for t in np.arange(0.0, 30.0, 0.37))
+    args.offset = float("nan")
+    with pytest.raises(ValueError, match="offset"):
+        signal_from_args(args, 0.017)
