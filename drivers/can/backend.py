@@ -511,6 +511,42 @@ class CanBackend(Backend):
             self._trouble.set()
         listener.retired.wait(_PARK_S)
 
+    # ------------------------------------------------------------------ frames <-> channels
+
+    @property
+    def command_message(self) -> str | None:
+        """The DBC message the actuators are sent in (None: the config maps no actuator)."""
+        return self._tx_message
+
+    def sensor_values(self, frames: Mapping[str, DecodedFrame]) -> np.ndarray:
+        """Every sensor's value, in the order of ``spec.sensors`` and in its unit, from the latest
+        accepted frame of each message (``frames``: message name -> frame); NaN for a sensor whose
+        message is not in ``frames``. What :meth:`read` reports, also for a log read back offline."""
+        values = np.full(len(self._sensors), math.nan)
+        for i, b in enumerate(self._sensors):
+            frame = frames.get(b.message)
+            if frame is None:
+                continue
+            if b.bit is None:
+                values[i] = frame.signals[b.signal] * b.scale
+            else:
+                values[i] = float((frame.raw[b.signal] >> b.bit) & 1)
+        return values
+
+    def command_values(self, frame: DecodedFrame) -> tuple[np.ndarray, bool]:
+        """The actuator values (in ``spec.actuators`` order and units) and the enable that a frame of
+        :attr:`command_message` carries: the inverse of :meth:`write`'s encoding (signal / scale).
+        Without an enable signal the command counts as enabled.
+
+        Raises:
+            ValueError: if ``frame`` is not a frame of the command message.
+        """
+        if frame.name != self._tx_message:
+            raise ValueError(f"{frame.name} is not the command message {self._tx_message}")
+        values = np.array([frame.signals[a.signal] / a.scale for a in self._actuators], dtype=float)
+        enable = self._enable_signal is None or frame.raw[self._enable_signal] != 0
+        return values, enable
+
     # ------------------------------------------------------------------ loop thread
 
     def read(self) -> Reading:
@@ -524,16 +560,7 @@ class CanBackend(Backend):
         now = self._clock.now()
         with self._cache_lock:
             cache = dict(self._cache)
-        values = np.full(len(self._sensors), math.nan)
-        for i, b in enumerate(self._sensors):
-            entry = cache.get(b.message)
-            if entry is None:
-                continue
-            frame = entry[1]
-            if b.bit is None:
-                values[i] = frame.signals[b.signal] * b.scale
-            else:
-                values[i] = float((frame.raw[b.signal] >> b.bit) & 1)
+        values = self.sensor_values({name: entry[1] for name, entry in cache.items()})
         faults: set[str] = set()
         if self._sensor_messages:
             times = [cache[m][0] if m in cache else -math.inf for m in self._sensor_messages]
