@@ -23,7 +23,8 @@ from typing import Any
 from hil.common.files import write_json_atomic
 from hil.config.tomlwrite import dump_toml
 from hil.experiments.identify.beam import BeamFit, Estimate, identify_beam
-from hil.experiments.identify.recording import RecordingError, read_recording
+from hil.experiments.identify.can_log import read_ticks
+from hil.experiments.identify.recording import RecordingError
 
 EXIT_OK, EXIT_USAGE = 0, 2
 
@@ -39,7 +40,9 @@ PHYSICAL: dict[str, tuple[float, float]] = {
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("recording", type=Path, help="MCAP file with the rig's ticks")
+    parser.add_argument(
+        "recording", type=Path, help="MCAP file with the rig's ticks, or a CAN log (.blf, .asc, ...)"
+    )
     parser.add_argument(
         "--config", type=Path, required=True, help="the rig's config (its geometry, nominal model)"
     )
@@ -155,7 +158,8 @@ def run(args: argparse.Namespace) -> int:
         )
         return EXIT_USAGE
     try:
-        rec = read_recording(args.recording, args.rig)
+        # By extension: an MCAP recording, or a CAN log decoded through the config's CAN backend.
+        rec = read_ticks(args.recording, config, args.rig)
         if "ball_position_m" not in rec.sensors:
             raise RecordingError(
                 f"{args.recording}: a recording of another rig kind "
