@@ -256,7 +256,6 @@ def read_can_log(path: Path, config: HilConfig) -> Recording:
     command: list[float] = []
     columns: list[list[float]] = [[] for _ in names]
     current = np.full(len(names), math.nan)
-    before_first = 0
     for i in order:
         kind = int(kind_all[i])
         if kind >= 0:
@@ -266,8 +265,6 @@ def read_can_log(path: Path, config: HilConfig) -> Recording:
         if len(t) >= MAX_TICKS:
             stopped = stopped or f"only the first {MAX_TICKS} ticks were read"
             break
-        if names and np.isnan(current).all():
-            before_first += 1
         t.append(float(t_all[i]))
         command.append(float(row_all[i, 0]))
         for column, value in zip(columns, current.tolist(), strict=True):
@@ -287,8 +284,6 @@ def read_can_log(path: Path, config: HilConfig) -> Recording:
         notes.append(f"{error_frames} error frames")
     if bad_time:
         notes.append(f"skipped {bad_time} frames without a finite timestamp")
-    if before_first:
-        notes.append(f"sensors NaN before the first sensor frame: {before_first} ticks")
     t_ticks = np.array(t)
     return Recording(
         rig=config.rig.id,
