@@ -26,9 +26,10 @@ from drivers.serial.protocol import SENSORS_PERIOD_S
 from hil.common.files import write_json_atomic
 from hil.config.tomlwrite import dump_toml
 from hil.experiments.identify.beam import BeamFit, identify_beam
+from hil.experiments.identify.can_log import read_ticks
 from hil.experiments.identify.drive import Estimate
 from hil.experiments.identify.gripper import GripperFit, identify_gripper
-from hil.experiments.identify.recording import Recording, RecordingError, read_recording
+from hil.experiments.identify.recording import Recording, RecordingError
 
 if TYPE_CHECKING:
     from hil.config import HilConfig
@@ -57,7 +58,9 @@ PHYSICAL: dict[str, tuple[float, float]] = {
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("recording", type=Path, help="MCAP file with the rig's ticks")
+    parser.add_argument(
+        "recording", type=Path, help="MCAP file with the rig's ticks, or a CAN log (.blf, .asc, ...)"
+    )
     parser.add_argument(
         "--config", type=Path, required=True, help="the rig's config (its geometry, nominal model)"
     )
@@ -216,9 +219,10 @@ Fitter = Callable[
 """A rig kind's identification: the recording, the fit, the tables written and a one-line summary."""
 
 
-def _read(args: argparse.Namespace, needs: str, kind: str) -> Recording:
-    """The recording, refused (one line) when it is of another rig kind than the config's."""
-    rec = read_recording(args.recording, args.rig)
+def _read(args: argparse.Namespace, config: HilConfig, needs: str, kind: str) -> Recording:
+    """The recording (by its extension: an MCAP recording, or a CAN log decoded through the
+    config's CAN backend), refused (one line) when it is of another rig kind than the config's."""
+    rec = read_ticks(args.recording, config, args.rig)
     if needs not in rec.sensors:
         raise RecordingError(
             f"{args.recording}: a recording of another rig kind "
@@ -236,7 +240,7 @@ def _hold_out(args: argparse.Namespace, rec: Recording) -> float:
 def _fit_beam(args: argparse.Namespace, config: HilConfig) -> tuple[Recording, BeamFit, dict[str, Any], str]:
     from hil.config import KalmanConfig
 
-    rec = _read(args, "ball_position_m", "beam")
+    rec = _read(args, config, "ball_position_m", "beam")
     model = config.filter if isinstance(config.filter, KalmanConfig) else KalmanConfig()
     physics = getattr(config.backend, "physics", None)
     bumper_deg = getattr(physics, "bumper_deg", model.model_bumper_deg)
@@ -275,7 +279,7 @@ def _fit_gripper(
 ) -> tuple[Recording, GripperFit, dict[str, Any], str]:
     from hil.config.gripper import GripperNoise, GripperPhysics
 
-    rec = _read(args, "force_mN", "gripper")
+    rec = _read(args, config, "force_mN", "gripper")
     physics = getattr(config.backend, "physics", None)
     # The nominal model (start values, and the reference the open-loop test compares with) is the
     # shipped one; the rig's geometry (gap range, can, gravity) is the config's where it has it.
