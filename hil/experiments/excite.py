@@ -16,6 +16,8 @@ bumpers, slew limit and e-stop all stay, so excitation is as safe as learning.
   (and put back during the low quarter); a beam's ball stays free longer than under steps.
 
 ``--offset`` adds a constant to any of them (the gripper's drive range is asymmetric: -1.5..5 V).
+Time counts from the run's first tick (:class:`FromStart`): a rig's clock is the host's monotonic
+clock, hours past zero, while a lockstep run starts at 0.
 """
 
 from __future__ import annotations
@@ -108,7 +110,20 @@ class Ramps:
         return low
 
 
-def signal_from_args(args: argparse.Namespace, period_s: float) -> Prbs | Chirp | Steps | Ramps | Offset:
+class FromStart:
+    """``signal(t - t0)`` with t0 the first time it is asked for (the run's first tick), s."""
+
+    def __init__(self, signal: Prbs | Chirp | Steps | Ramps | Offset) -> None:
+        self.signal = signal
+        self._t0: float | None = None
+
+    def __call__(self, t: float) -> float:
+        if self._t0 is None:
+            self._t0 = t
+        return self.signal(t - self._t0)
+
+
+def signal_from_args(args: argparse.Namespace, period_s: float) -> FromStart:
     """The signal ``hil experiment excite`` asked for (``--duration`` or ``--ticks`` sets its length).
 
     Raises:
@@ -130,4 +145,4 @@ def signal_from_args(args: argparse.Namespace, period_s: float) -> Prbs | Chirp 
     offset = args.offset
     if not math.isfinite(offset):
         raise ValueError("--offset must be finite")
-    return Offset(signal, offset) if offset else signal
+    return FromStart(Offset(signal, offset) if offset else signal)
