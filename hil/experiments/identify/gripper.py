@@ -24,7 +24,9 @@ Each part is fitted where the model holds, by the method its structure allows:
   The can's mass m is given (weighed), not fitted: the data fix only the friction relative to it.
 - **Static friction** (mu_s): each slip that starts from a stuck can brackets the force F* at which
   it broke loose (:func:`_static_friction`); mu_s = m g / (2 F*).
-- **Noise**: the residual standard deviations of the fits, less the sensors' quantisation.
+- **Noise**: the contact fit's residual standard deviations of the gap and the force where the
+  fingers are still (elsewhere the residual also holds the sample times' jitter over a wire), less
+  the sensors' quantisation.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ WINDOW = 118  # ticks (2 s at 17 ms): several drive time constants, short enough
 END_MARGIN_MM = 0.5  # samples this close to an end stop may have touched it between ticks
 FORCE_FLOOR_MN = 40.0  # in contact above this: the reading is clear of its clipping at 0
 FORCE_CEILING_MARGIN_MN = 100.0  # and this far below full scale
+STILL_SQUEEZE_MM = 0.005  # the squeeze moving less than this over two ticks: the fingers are still
 MIN_SLIP_SPREAD_MM_S = 5.0  # the slip speeds' 10-90 % range that separates mu_kinetic from mu_per_mm_s
 STUCK_BEFORE = 3  # ticks of no slip before an onset (a can that was stuck, not one still sliding)
 HEAD_SAMPLES = 6  # an open-loop window's initial state is fitted to its first samples only
@@ -194,15 +197,15 @@ def _contact_residual(
 def fit_contact(
     rec: Recording, mask: np.ndarray, kv: float, tau: float, d: float, sigma_gap: float,
     start: tuple[float, float, float],
-) -> tuple[dict[str, Estimate], float, list[tuple[int, int]]]:  # fmt: skip
+) -> tuple[dict[str, Estimate], float, list[tuple[int, int]], dict[str, tuple[float, int]]]:  # fmt: skip
     """S, k and W from the gap and force in contact (see the module docstring).
 
     Args:
         start: the nominal stall force per volt (mN/V), stiffness (mN/mm) and can width (mm).
 
     Returns:
-        The estimates (with the stall force's interval from K_v's too), the force residual's
-        standard deviation (mN) and the windows.
+        The estimates, the force residual's standard deviation (mN), the windows, and the gap's
+        and the force's residual standard deviation and sample count where the fingers are still.
 
     Raises:
         RecordingError: too few contact windows, or a command that never moved in contact.
@@ -262,7 +265,24 @@ def fit_contact(
         "contact_stiffness_mN_per_mm": Estimate(k, float(ci[1]), "mN/mm"),
         "can_diameter_mm": Estimate(w_mm, float(ci[2]), "mm"),
     }
-    return params, sigma_force, wins
+    # The sensors' noise from where the model says nothing moves (the squeeze changing by less than
+    # STILL_SQUEEZE_MM over two ticks): a moving gap or force also carries the sample times' jitter
+    # (over a wire the values are some ms older than the tick they are recorded with).
+    gap_r: list[np.ndarray] = []
+    force_r = []
+    for i0, i1 in wins:
+        forced, basis = _contact_window(t, u, (i0, i1), kv, tau, d, a)
+        _, e = _contact_residual(gap[i0:i1], force[i0:i1], forced, basis, k, w_mm, sigma_gap, sigma_force)
+        still = np.zeros(i1 - i0, dtype=bool)
+        still[1:-1] = np.abs(e[2:] - e[:-2]) < STILL_SQUEEZE_MM
+        gap_r.append((gap[i0:i1] - (w_mm - e))[still])
+        force_r.append((force[i0:i1] - k * e)[still])
+    still_gap, still_force = np.concatenate(gap_r), np.concatenate(force_r)
+    noise = {
+        "gap_sigma_mm": (float(np.std(still_gap)), len(still_gap)),
+        "force_sigma_mN": (float(np.std(still_force)), len(still_force)),
+    }
+    return params, sigma_force, wins, noise
 
 
 def fit_friction(
@@ -425,16 +445,14 @@ def identify_gripper(
         "speed_per_V_mm_s": drive.k,
         "tau_s": drive.tau,
         "delay_s": drive.delay,
-        "gap_sigma_mm": _sigma_estimate(
-            drive.sigma, quanta[0], sum(b - a for a, b, *_ in drive.windows), "mm"
-        ),
     }
-    contact, sigma_force, wins = fit_contact(
+    contact, sigma_force, wins, still = fit_contact(
         part, contact_mask(part, force_max_mN), kv, tau, d, max(drive.sigma, 1e-4),
         (nominal.stall_force_mN_per_V, nominal.contact_stiffness_mN_per_mm, nominal.can_diameter_mm),
     )  # fmt: skip
     params.update(contact)
-    params["force_sigma_mN"] = _sigma_estimate(sigma_force, quanta[1], sum(b - a for a, b in wins), "mN")
+    for (name, (sigma, n)), quantum, unit in zip(still.items(), quanta, ("mm", "mN"), strict=True):
+        params[name] = _sigma_estimate(sigma, quantum, n, unit)
     friction, counts = fit_friction(
         part, mass_g, g_m_s2, sigma_force, period_s if sample_s is None else sample_s, slip_max_mm_s
     )
