@@ -23,8 +23,8 @@ $(STAMP): pyproject.toml | $(VENV)/bin/python
 	touch $(STAMP)
 
 $(STAMP_TEST): $(STAMP) pyproject.toml
-	@echo "make: installing the extras the tests use: bullet (pybullet, about 280 MB installed), gym, test"
-	$(BIN)/python -m pip install -e '.[bullet,gym,test]'
+	@echo "make: installing the extras the tests use: bullet (pybullet, about 280 MB installed), gym, cluster (Ray, about 250 MB), test"
+	$(BIN)/python -m pip install -e '.[bullet,gym,cluster,test]'
 	touch $(STAMP_TEST)
 
 venv: $(STAMP)
