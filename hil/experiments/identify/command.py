@@ -230,6 +230,10 @@ def _read(args: argparse.Namespace, config: HilConfig, needs: str, kind: str) ->
         )
     if rec.note:
         print(f"hil identify: {args.recording}: {rec.note}", file=sys.stderr)
+    if len(rec.t):
+        # Time from the first tick: a recording's clock may be the epoch (~1.7e9 s), where a float
+        # resolves only ~0.2 us and the fits' alignment of 5 ms sub-steps to samples would fail.
+        rec.t = rec.t - rec.t[0]
     return rec
 
 
