@@ -88,8 +88,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         metavar="PATH.toml",
         help="also a whole config of the identified simulator: --config's rig with [backend] the "
-        "analytic beam on the identified physics and noise and [filter] the identified model (to learn "
-        "on in lockstep)",
+        "analytic beam or gripper on the identified physics and noise and [filter] the identified "
+        "model (to learn on in lockstep)",
     )
 
 
