@@ -23,6 +23,7 @@ from support import free_port
 ROOT = Path(__file__).resolve().parents[3]
 HIL = [sys.executable, "-m", "hil.cli"]
 RIGS = (("fleet-a", "beam-sim.toml"), ("fleet-b", "beam-sim.toml"), ("fleet-c", "gripper-sim.toml"))
+PERIOD_S = {"beam-sim.toml": 0.05, "gripper-sim.toml": 0.017}
 
 
 class Lines:
@@ -150,6 +151,7 @@ def test_fleet_survives_its_router(tmp_path: Path) -> None:
         stop(router)  # the site's router goes away
         outage_start = time.monotonic()
         router = start_router(port)  # ... and comes back on the same port
+        outage_s = time.monotonic() - outage_start
         mark = len(lines.seen)
         for rig_id, _ in RIGS:
             lines.wait_for(
@@ -166,16 +168,18 @@ def test_fleet_survives_its_router(tmp_path: Path) -> None:
         if monitor is not None:
             stop(monitor)
         stop(router)
-    for (rig_id, _), proc in zip(RIGS, rigs, strict=True):
+    for (rig_id, base), proc in zip(RIGS, rigs, strict=True):
         assert proc.returncode == 0, proc.stderr.read().decode() if proc.stderr else ""
         summary = json.loads((tmp_path / f"{rig_id}.json").read_text())
         loop = summary["loop"]
         # The router's outage did not touch the loop: a loop waiting on Zenoh through the outage
-        # would miss every slot of it (dozens); at most one overrun is this VM's own stall (seen
-        # once in CI: a single 24.9 ms tick at 17 ms, with 2-126 ms stalls measured in every loop
-        # variant here, docs/BENCHMARKS.md). And the typical tick was on time (a few dozen ticks:
-        # p99 is the single worst one, which on a shared 2-core machine can be a few ms).
-        assert loop["overruns"] <= 1, (rig_id, loop)
+        # would miss every slot of it (the router's restart: dozens). A few overruns are this
+        # machine's own stalls, not the outage (2-126 ms stalls measured in every loop variant
+        # here, docs/BENCHMARKS.md; 4 in 225 ticks seen in CI while other daemons loaded both
+        # cores): the bound is a quarter of the outage's slots, and never below 3. And the typical
+        # tick was on time (p99 is a single worst tick, which on a shared machine can be ms).
+        outage_slots = outage_s / PERIOD_S[base]
+        assert loop["overruns"] <= max(3, outage_slots / 4), (rig_id, loop, outage_slots)
         assert loop["lateness_us"]["p50"] < 2000, (rig_id, loop)
         tel = summary["telemetry"]
         assert tel["published"] > 0 and tel["errors"] == 0, (rig_id, tel)
