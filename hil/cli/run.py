@@ -19,7 +19,7 @@ from hil.common.files import write_json_atomic
 
 
 def cmd_run(args: argparse.Namespace, command_source: Callable[[float], float] | None = None) -> int:
-    from hil.config import load_config
+    from hil.config import load_config, ports
     from hil.core.clock import VirtualClock
     from hil.core.rig import build_rig
     from hil.core.session import RunOptions, Session
@@ -40,7 +40,9 @@ def cmd_run(args: argparse.Namespace, command_source: Callable[[float], float] |
     from hil.telemetry.publisher import read_token, token_from_config
 
     token = (
-        read_token(args.token_file) if args.token_file is not None else token_from_config(config.telemetry)
+        read_token(args.token_file)
+        if args.token_file is not None
+        else token_from_config(config.telemetry, config.rig.id)
     )
     spin = None if args.lockstep else SpinClock(config.realtime.spin_us * 1e-6)
     clock = VirtualClock() if spin is None else spin
@@ -102,19 +104,23 @@ def cmd_run(args: argparse.Namespace, command_source: Callable[[float], float] |
         from hil.telemetry.publisher import Telemetry
         from hil.telemetry.zenoh_tools import listen_problem
 
+        listen = ports.zenoh_listen(config)
         if config.telemetry.mode == "peer":
-            for endpoint in config.telemetry.listen:
+            for endpoint in listen:
                 problem = listen_problem(endpoint)
                 if problem is not None:  # fail closed: the remote e-stop path would not be there
                     rig.learner.close()
                     print(
-                        f"hil: {args.config}: telemetry.listen: {problem}; free it, give this rig an "
-                        'endpoint of its own ([telemetry] listen = ["tcp/127.0.0.1:PORT"]) or set '
-                        "[telemetry] enabled = false",
+                        f"hil: {args.config}: telemetry.listen: {problem} "
+                        f"({ports.origin(config, 'telemetry.listen')}); free it, give this rig a slot of "
+                        "its own ([rig] port_slot = N) or an endpoint "
+                        '([telemetry] listen = ["tcp/127.0.0.1:PORT"]), connect it to the host\'s router '
+                        '([telemetry] mode = "client") or set [telemetry] enabled = false',
                         file=sys.stderr,
                     )
                     return EXIT_CONFIG
-        telemetry = Telemetry(config.telemetry, config.rig.id, token=token)
+        resolved = dataclasses.replace(config.telemetry, listen=listen)
+        telemetry = Telemetry(resolved, config.rig.id, token=token)
     # The live feed serves the dashboard, which lockstep runs never start: no per-tick copy there.
     feed = None if args.lockstep else LiveFeed(sensor_names=tuple(c.name for c in rig.backend.spec.sensors))
     notifier = SystemdNotifier()
@@ -159,7 +165,8 @@ def cmd_run(args: argparse.Namespace, command_source: Callable[[float], float] |
     if config.api.enabled and not args.no_api and not args.lockstep:
         from hil.service.api import ApiServer
 
-        api = ApiServer(session, token, config.api.host, config.api.port)
+        port = ports.api_port(config)
+        api = ApiServer(session, token, config.api.host, port)
         try:
             api.start()
         except (OSError, RuntimeError) as exc:
@@ -171,8 +178,9 @@ def cmd_run(args: argparse.Namespace, command_source: Callable[[float], float] |
             reason = os.strerror(exc.errno) if isinstance(exc, OSError) and exc.errno else str(exc)
             print(
                 f"hil: {args.config}: api.port: cannot serve the HTTP API on {config.api.host}:"
-                f"{config.api.port}: {reason}; free the port, give this rig a port of its own ([api] port "
-                "= N, or 0 for any free one) or set [api] enabled = false",
+                f"{port} ({ports.origin(config, 'api.port')}): {reason}; free the port, give this rig "
+                "a slot of its own ([rig] port_slot = N) or a port ([api] port = N, or 0 for any free "
+                "one) or set [api] enabled = false",
                 file=sys.stderr,
             )
             return EXIT_CONFIG

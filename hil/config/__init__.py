@@ -49,6 +49,7 @@ from hil.config.learner import HybridConfig as HybridConfig
 from hil.config.learner import LearnerConfig as LearnerConfig
 from hil.config.learner import SRVBoxesConfig as SRVBoxesConfig
 from hil.config.plugins import PluginKinds, plugin_for
+from hil.config.ports import SLOTS
 from hil.config.replay import ReplayBackendConfig as ReplayBackendConfig
 from hil.config.safety import GripperSafetyConfig as GripperSafetyConfig
 from hil.config.safety import SafetyConfig as SafetyConfig
@@ -75,6 +76,9 @@ class RigConfig:
     period_s: float = field(default=0.05, metadata=field_range(0.001, 10.0))
     """Loop period, s: 1 ms at least (a Python loop cannot keep a shorter one)."""
     description: str = ""
+    port_slot: int | None = field(default=None, metadata=field_range(0, SLOTS - 1))
+    """The rig's place on its host: the HTTP API defaults to 8080 + slot, a Zenoh peer listens on
+    7447 + slot (docs/fleet.md). Unset: derived from the id (:func:`hil.config.ports.derived_slot`)."""
 
     def validate(self) -> None:
         # The id names checkpoint directories and Zenoh keys: letters, digits, '-' and '_' only, so

@@ -31,8 +31,9 @@ class ApiConfig:
     enabled: bool = True
     """Serve in real-time runs (``hil run --no-api`` turns it off; lockstep runs never serve)."""
     host: str = "127.0.0.1"
-    port: int = field(default=8080, metadata=field_range(0, 65535))
-    """TCP port (0: any free port, printed at start)."""
+    port: int | None = field(default=None, metadata=field_range(0, 65535))
+    """TCP port (0: any free port, printed at start). Unset: 8080 + the rig's port slot
+    (:mod:`hil.config.ports`, docs/fleet.md), so that daemons on one host do not clash."""
     allowed_hosts: tuple[str, ...] = ()
     """Host names (beyond IP literals and ``localhost``) the dashboard's WebSocket accepts in the
     ``Host`` header, e.g. the name a reverse proxy serves it under. A name not listed is refused:
@@ -43,9 +44,11 @@ class ApiConfig:
 class TelemetryConfig:
     """``[telemetry]``: the Zenoh session the daemon publishes on (docs/icd.md "Telemetry over Zenoh").
 
-    The default is a peer listening on loopback only, so ``hil monitor --connect tcp/127.0.0.1:7447``
-    on the same machine sees the rig and nothing is exposed to the network; a site points its rigs
-    at its routers with ``mode = "client"`` and ``connect = ["tcp/router:7447"]``.
+    The default is a peer listening on loopback only, on 7447 + the rig's port slot
+    (:mod:`hil.config.ports`; 7447 for ``deploy/beam-sim.toml``, so ``hil monitor`` on the same
+    machine sees it) and nothing is exposed to the network; a site points its rigs at its routers
+    with ``mode = "client"`` and ``connect = ["tcp/router:7447"]`` (docs/fleet.md: many rigs on one
+    host, one router).
     """
 
     enabled: bool = True
@@ -54,8 +57,9 @@ class TelemetryConfig:
     mode: Literal["peer", "client"] = "peer"
     connect: tuple[str, ...] = ()
     """Zenoh endpoints to connect to (``tcp/10.0.0.2:7447``): routers, or peers."""
-    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
-    """Endpoints to listen on (peers only): others connect here."""
+    listen: tuple[str, ...] | None = None
+    """Endpoints to listen on (peers only): others connect here. Unset: a peer listens on
+    ``tcp/127.0.0.1:(7447 + port slot)``, a client on nothing; ``[]``: nowhere."""
     multicast_scouting: bool = False
     """Zenoh's multicast discovery; off so that a daemon never sprays a lab network uninvited."""
     tls: dict[str, str] = field(default_factory=dict)
@@ -64,7 +68,8 @@ class TelemetryConfig:
     queue_size: int = field(default=4096, metadata=field_range(16, 10_000_000))
     """Ticks of telemetry queued for the publisher thread; beyond it ticks are dropped and counted."""
     token_file: str | None = None
-    """File with the token remote commands must carry (mode 0600); without it commands are refused."""
+    """File with the token remote commands must carry (mode 0600); without it commands are refused.
+    ``{rig_id}`` is replaced (``/etc/hil/{rig_id}.token``: each rig its own token)."""
 
 
 @dataclass(frozen=True)

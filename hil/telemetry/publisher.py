@@ -235,7 +235,10 @@ class Telemetry:
         conf = zenoh.Config()
         conf.insert_json5("mode", json.dumps(c.mode))
         conf.insert_json5("connect/endpoints", json.dumps(list(c.connect)))
-        conf.insert_json5("listen/endpoints", json.dumps(list(c.listen)))
+        # None: the config left it to the rig's port slot; hil run passes the resolved endpoints
+        # (hil.config.ports.zenoh_listen), this is the same rule for a rig without [rig] port_slot.
+        listen = c.listen if c.listen is not None else _derived_listen(c.mode, self.rig_id)
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
         conf.insert_json5("scouting/multicast/enabled", json.dumps(c.multicast_scouting))
         for key, value in c.tls.items():
             # Zenoh's switches (enable_mtls, verify_name_on_connect) are booleans; TOML gives strings.
@@ -518,6 +521,12 @@ class Telemetry:
                 drop()
 
 
+def _derived_listen(mode: str, rig_id: str) -> tuple[str, ...]:
+    from hil.config.ports import ZENOH_BASE, derived_slot
+
+    return (f"tcp/127.0.0.1:{ZENOH_BASE + derived_slot(rig_id)}",) if mode == "peer" else ()
+
+
 def _percentiles(sorted_values: list[float]) -> dict[str, float | None]:
     """p50/p99/max of sorted samples (nearest rank), us; None when there are none."""
     n = len(sorted_values)
@@ -530,9 +539,23 @@ def _percentiles(sorted_values: list[float]) -> dict[str, float | None]:
     return {"p50": rank(50), "p99": rank(99), "max": round(sorted_values[-1], 1)}
 
 
-def token_from_config(config: Any) -> str | None:
-    """The token named by ``[telemetry] token_file`` (None when the config names none)."""
+def token_from_config(config: Any, rig_id: str | None = None) -> str | None:
+    """The token named by ``[telemetry] token_file`` (None when the config names none), with
+    ``{rig_id}`` in the path replaced by ``rig_id`` (each rig its own file from one template).
+
+    Raises:
+        ConfigError: as :func:`read_token`.
+    """
+    path = token_path(config, rig_id)
+    return None if path is None else read_token(path)
+
+
+def token_path(config: Any, rig_id: str | None = None) -> str | None:
+    """The file ``[telemetry] token_file`` names for this rig (``{rig_id}`` and ``~`` expanded), or
+    None when the config names none."""
     path = config.token_file
     if path is None:
         return None
-    return read_token(os.path.expanduser(path))
+    if rig_id is not None:
+        path = path.replace("{rig_id}", rig_id)
+    return os.path.expanduser(path)

@@ -141,6 +141,37 @@ def test_verify_template_instance_from_the_unit_search_path(tmp_path: Path) -> N
 
 
 @needs_analyze
+def test_two_rig_instances_side_by_side_verify_and_share_nothing(tmp_path: Path) -> None:
+    """Two instances of the template on one host (docs/fleet.md): both verify, and from configs that
+    differ only in the rig id (deploy/gripper-serial.toml copied) they get their own state
+    directories, token files, HTTP ports and Zenoh endpoints."""
+    from hil.config import load_config, ports
+    from hil.telemetry.publisher import token_path
+
+    render("hil@.service", tmp_path / "units")
+    env = {"SYSTEMD_UNIT_PATH": f"{tmp_path / 'units'}:"}
+    rigs = ("gripper-01", "gripper-02")
+    result = analyze("verify", *(f"hil@{rig}.service" for rig in rigs), env=env)
+    assert (result.returncode, result.stdout + result.stderr) == (0, ""), result
+    unit = UNITS / "hil@.service"
+    roots = [set(state_roots(unit, rig)) for rig in rigs]
+    assert not roots[0] & roots[1], roots
+    shipped = (ROOT / "deploy" / "gripper-serial.toml").read_text()
+    configs = []
+    for rig in rigs:
+        path = tmp_path / f"{rig}.toml"
+        path.write_text(shipped.replace('id = "gripper-serial"', f'id = "{rig}"'))
+        configs.append(load_config(path))
+    tokens = [token_path(c.telemetry, c.rig.id) for c in configs]
+    assert tokens == [f"/etc/hil/{rig}.token" for rig in rigs]  # what install.sh makes per config
+    assert ports.api_port(configs[0]) != ports.api_port(configs[1])
+    assert ports.zenoh_listen(configs[0]) != ports.zenoh_listen(configs[1])
+    checkpoints = [c.checkpoint.path(c.rig.id) for c in configs]
+    for path, rig_roots in zip(checkpoints, roots, strict=True):
+        assert any(path.is_relative_to(r) for r in rig_roots), (path, rig_roots)
+
+
+@needs_analyze
 def test_verify_is_not_silent_about_mistakes(tmp_path: Path) -> None:
     """The control for the tests above: a misspelt key and a missing binary are reported."""
     path = render("hil@.service", tmp_path, f"hil@{INSTANCE}.service")
