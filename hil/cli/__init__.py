@@ -21,6 +21,8 @@
     hil experiment gripper-sensor-failure [--seed N | --seeds A-B] [--tests N] [--offsets MN,...]
                    --summary PATH [--plots DIR]
     hil monitor [--connect ENDPOINT] [--mode peer|client] [--json] [RIG ...]
+    hil fleet status|estop|clear|learning [--on|--off] [--rigs SEL] [--token-file F | --token-dir D]
+                   [--connect ENDPOINT] [--timeout S] [--json]
     hil router [--listen ENDPOINT] [--config FILE.json5]
     hil record [--connect ENDPOINT] --out FILE.mcap [--duration S]
     hil plot FILE.mcap --out DIR
@@ -118,6 +120,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.telemetry import monitor
 
             return monitor.run(args)
+        if args.command == "fleet":
+            from hil.telemetry import fleet
+
+            return fleet.run(args)
         if args.command == "router":
             from hil.telemetry import router
 

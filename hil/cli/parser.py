@@ -231,6 +231,11 @@ def build_parser() -> argparse.ArgumentParser:
         fill=arguments_of("hil.telemetry.monitor"),
     )
     sub.add_parser(
+        "fleet",
+        help="status, estop, clear or learning for every rig on Zenoh (signed per rig)",
+        fill=arguments_of("hil.telemetry.fleet"),
+    )
+    sub.add_parser(
         "router",
         help="run a Zenoh router (for sites without zenohd)",
         fill=arguments_of("hil.telemetry.router"),

@@ -143,7 +143,9 @@ class Telemetry:
         self._other: deque[tuple[str, dict[str, Any]]] = deque()
         self._maxlen = config.queue_size
         self.inbox = inbox if inbox is not None else CommandInbox()
-        self._queries: deque[Any] = deque()
+        # (command, query, the last tick the loop had finished when the query arrived)
+        self._queries: deque[tuple[str, Any, int | None]] = deque()
+        self.last_tick: int | None = None  # the last tick the loop handed over (publish_tick)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"telemetry-{rig_id}", daemon=True)
         self._cmd_thread = self._command_thread()
@@ -192,6 +194,7 @@ class Telemetry:
     def publish_tick(self, row: TickRow) -> None:
         """Queue one tick's telemetry (its compute time goes to ``stats``); dropped (and counted)
         when the queue is full."""
+        self.last_tick = row[1]  # before the drop test: what a command's reply quotes as received
         if len(self._ticks) >= self._maxlen:
             self.counters["dropped"] += 1
             return
@@ -397,6 +400,7 @@ class Telemetry:
                 "rig": self.rig_id,
                 **status,
                 "uptime_s": round(time.monotonic() - self._started, 3),
+                "tick": self.last_tick,
                 "stats": self.last_stats,
             }
             query.reply(query.key_expr, json.dumps(jsonable(status)))
@@ -405,7 +409,9 @@ class Telemetry:
             self.last_error = f"status: {exc}"
 
     def _on_command_query(self, name: str, query: Any) -> None:
-        self._queries.append((name, query))
+        # The tick is read here, on Zenoh's thread, as the query arrives: the reply's received_tick,
+        # against which its tick (the one the command took effect on) is measured (docs/fleet.md).
+        self._queries.append((name, query, self.last_tick))
         self._cmd_wake.set()
 
     def _serve_commands(self) -> None:
@@ -413,18 +419,20 @@ class Telemetry:
             self._cmd_wake.wait(0.1)
             self._cmd_wake.clear()
             while self._queries:
-                name, query = self._queries.popleft()
+                name, query, received = self._queries.popleft()
                 try:
-                    self._answer(name, query)
+                    self._answer(name, query, received)
                 except Exception as exc:  # no query may end the thread that answers e-stops
                     self.counters["errors"] += 1
                     self.last_error = f"command {name}: {type(exc).__name__}"
                     self._reply(query, {"ok": False, "reason": "internal error answering the query"})
         while self._queries:
-            _, query = self._queries.popleft()
+            _, query, _ = self._queries.popleft()
             self._reply(query, {"ok": False, "reason": "the daemon is stopping"})
 
-    def _answer(self, name: str, query: Any) -> None:
+    def _answer(self, name: str, query: Any, received_tick: int | None = None) -> None:
+        """Check, apply and answer one command query; ``received_tick`` is the last tick the loop
+        had finished when it arrived (None before the first), quoted in an accepted command's reply."""
         refusal = self._check(name, query)
         nonce = self._signed_nonce
         if refusal is not None:
@@ -440,7 +448,7 @@ class Telemetry:
             reason = f"not applied within {COMMAND_TIMEOUT_S} s (loop stopped?)"
             self._reply(query, {"ok": False, "reason": reason}, nonce)
             return
-        self._reply(query, {"command": name, **result}, nonce)
+        self._reply(query, {"command": name, **result, "received_tick": received_tick}, nonce)
 
     def _refused_event(self, name: str, reason: str) -> None:
         """At most :data:`REFUSED_EVENTS_PER_S` ``command_refused`` events per second; the ones left
