@@ -279,7 +279,7 @@ def _line(answer: RigAnswer, width: int) -> str:
         learning = "on" if r.get("learning") is True else "off" if r.get("learning") is False else "-"
         return (
             f"{head}  {r.get('kind') or '-':<8} {r.get('mode') or '-':<8} learning {learning:<3}  "
-            f"up {up:>7}  tick {r.get('tick')}"
+            f"up {up:>7}  tick {r.get('tick') if r.get('tick') is not None else '-'}"
         )
     tick, received = r.get("tick"), r.get("received_tick")
     after = (

@@ -3,9 +3,10 @@
     hil record [--connect ENDPOINT ...] [--mode peer|client] [--scout] --out FILE.mcap
                [--duration S] [--keys 'hil/**'] [--progress S]
 
-Without ``--connect`` (and without ``--scout``) it connects to ``tcp/127.0.0.1:7447``, where a daemon
-on this machine listens by default (and ``hil monitor`` looks). When after ``SILENCE_WARN_S`` it has
-reached no peer or router, or has received nothing, it says so on stderr once, with what to check.
+Without ``--connect`` (and without ``--scout``) it connects to ``tcp/127.0.0.1:7447``, where the host's
+router, or ``deploy/beam-sim.toml``'s daemon (port slot 0), listens (and ``hil monitor`` looks).
+When after ``SILENCE_WARN_S`` it has reached no peer or router, or has received nothing, it says so
+on stderr once, with what to check.
 
 Data flow (docs/icd.md "Telemetry over Zenoh")::
 
@@ -86,7 +87,7 @@ STATUS_QUERY_TIMEOUT_S = 2.0
 WRITER_POLL_S = 0.1  # how long the writer waits for a sample before checking for the end
 MAIN_POLL_S = 0.1  # how often the main thread looks at signals, the deadline and status requests
 SILENCE_WARN_S = 5.0  # seconds without a peer or a message before the one-line warning
-DEFAULT_CONNECT = "tcp/127.0.0.1:7447"  # a daemon's default [telemetry] listen, and hil router's
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"  # hil router's default, and a slot-0 daemon's (docs/fleet.md)
 
 
 class McapSink:
