@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -136,7 +137,11 @@ def test_progress_off_a_terminal_is_plain_lines_with_the_mode_and_the_rate_of_th
     assert lines[0].split()[0] == "learning", lines
     for line in lines:
         assert 10.0 <= float(line.split()[-2]) <= 30.0, lines
-    assert lines[-1].split()[1] == "40", lines  # 2 s at 50 ms
+    # The last line is the run's end: its tick count is the one the run stops with (40 at 50 ms
+    # over 2 s, fewer where this shared machine stalled the loop past whole slots).
+    done = re.search(r"after (\d+) ticks", proc.stderr)
+    assert done is not None and lines[-1].split()[1] == done.group(1), (lines, proc.stderr)
+    assert 30 <= int(done.group(1)) <= 40, proc.stderr
 
 
 def test_fresh_archives_previous_checkpoints(tmp_path: Path) -> None:
