@@ -24,6 +24,8 @@
     hil router [--listen ENDPOINT] [--config FILE.json5]
     hil record [--connect ENDPOINT] --out FILE.mcap [--duration S]
     hil plot FILE.mcap --out DIR
+    hil tune CONFIG --param KEY=DIST [--param ...] [--samples N] [--seeds A-B] [--held-out A-B]
+                   [--executor ray[:ADDRESS]] [--out BEST.toml] [--report PATH.json] [--plot PATH.png]
     hil replay run CONFIG --out OUT.mcap [--recording FILE.mcap] [--seed N] [--checkpoint FILE]
     hil replay diff A.mcap B.mcap [--tol 1e-9] [--rig ID]
     hil bench [--json PATH] [--duration S] [--periods 17,50] [--sched-fifo PRIO] [--cpu N]
@@ -130,6 +132,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.experiments.identify import command as identify
 
             return identify.run(args)
+        if args.command == "tune":
+            from hil.experiments import tune
+
+            return tune.run(args)
         if args.command == "replay":
             from hil.cli import replay
 

@@ -246,6 +246,13 @@ def build_parser() -> argparse.ArgumentParser:
         fill=arguments_of("hil.experiments.identify.command"),
     )
     sub.add_parser(
+        "tune",
+        help="hyper-parameter search on the simulator in lockstep (Ray Tune, ASHA; the 'cluster' extra)",
+        description="Trials of CONFIG with the --param keys sampled, each run in lockstep on the tuning "
+        "seeds; ASHA stops bad trials after a seed; the best is re-run on held-out seeds (docs/tuning.md).",
+        fill=arguments_of("hil.experiments.tune"),
+    )
+    sub.add_parser(
         "plot",
         help="draw learning curves and time series from an MCAP recording",
         fill=arguments_of("hil.telemetry.plot_mcap"),
