@@ -679,6 +679,8 @@ def run(args: argparse.Namespace) -> int:
             args.plot,
             f"hil tune {source}: {args.samples} trials on seeds {_seed_text(seeds)}, "
             f"{n_stopped} stopped by ASHA",
+            cap=args.max_failures + 1,
+            best=None if best is None else best["trial"],
         )
     if best is None:
         return EXIT_ERROR

@@ -87,10 +87,14 @@ def plot_tune(
     n_seeds: int,
     path: Path,
     title: str,
+    *,
+    cap: float | None = None,
+    best: int | None = None,
 ) -> None:
     """The search as a PNG: the metric against each parameter (log axes for loguniform), completed
-    and stopped trials apart, and each trial's running median against the seeds it ran (the
-    curve the scheduler saw)."""
+    and stopped trials apart, the best trial starred, and each trial's running median against the
+    seeds it ran (the curve the scheduler saw). ``cap`` (the score of a seed that did not balance)
+    is drawn as a dashed line."""
     from hil.experiments.plots import _pyplot
 
     plt = _pyplot()
@@ -115,6 +119,20 @@ def plot_tune(
                 xs = tuple(labels.index(show_value(x)) for x in xs)
                 ax.set_xticks(range(len(labels)), labels)
             ax.scatter(xs, ys, marker=marker, c=colour, s=22, alpha=0.8, label=status)
+        chosen = [r for r in records if r["trial"] == best and r["metric"] is not None]
+        if chosen and spec.key in chosen[0]["params"] and spec.dist != "choice":
+            ax.scatter(
+                [chosen[0]["params"][spec.key]],
+                [chosen[0]["metric"]],
+                marker="*",
+                s=140,
+                c="gold",
+                edgecolors="k",
+                zorder=3,
+                label=f"best (trial {best})",
+            )
+        if cap is not None:
+            ax.axhline(cap, c="grey", ls="--", lw=0.8)
         if spec.dist == "loguniform":
             ax.set_xscale("log")
         ax.set_xlabel(spec.key)
@@ -128,6 +146,10 @@ def plot_tune(
             continue
         colour = style.get(r["status"], ("o", "grey"))[1]
         curve.plot(range(1, len(running) + 1), running, marker=".", lw=0.7, alpha=0.6, c=colour)
+    if cap is not None:
+        curve.axhline(cap, c="grey", ls="--", lw=0.8, label="did not balance")
+        curve.legend(fontsize=7)
+    curve.set_xticks(range(1, n_seeds + 1))
     curve.set_xlabel(f"seeds run (of {n_seeds})")
     curve.set_ylabel(f"median {metric} so far")
     curve.set_title("what the scheduler saw (red: stopped)", fontsize=9)
