@@ -50,6 +50,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
+from hil.experiments.tune_output import best_toml, plot_tune, trial_table
 from hil.experiments.tune_space import ParamSpec, Scalar, build_config, check_specs, parse_params
 
 if TYPE_CHECKING:
@@ -453,7 +454,6 @@ def run(args: argparse.Namespace) -> int:
     from hil.common.files import write_json_atomic
     from hil.config import load_config
     from hil.config.tomlconf import load_toml
-    from hil.experiments.tune_output import best_toml, plot_tune, trial_table
 
     def usage(message: str) -> int:
         print(f"hil: tune: {message}", file=sys.stderr)
@@ -480,9 +480,6 @@ def run(args: argparse.Namespace) -> int:
     ray = _import_ray()
     if ray is None:
         return usage("needs Ray Tune, which comes with the 'cluster' extra: pip install 'hil[cluster]'")
-    from ray import tune
-    from ray.tune.schedulers import ASHAScheduler
-    from ray.tune.search.basic_variant import BasicVariantGenerator
 
     name = args.name or time.strftime("tune-%Y%m%d-%H%M%S")
     storage = args.storage.resolve()
@@ -502,81 +499,142 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_ERROR
     started = time.monotonic()
     try:
-        cpus = int(ray.cluster_resources().get("CPU", 1))
-        concurrency = args.concurrency or cpus
-        if stream is not None:
-            print(
-                f"tune: {args.samples} trials of {', '.join(s.describe() for s in specs)} on seeds "
-                f"{_seed_text(seeds)}, {concurrency} at a time on {cpus} CPUs; ASHA after each seed "
-                f"(grace {args.grace_period}, eta {args.reduction_factor:g}); Tune's files in "
-                f"{storage / name}",
-                file=stream,
-                flush=True,
-            )
-        limits = {"stop_when_balanced": args.stop_when_balanced, "max_failures": args.max_failures}
-        fn: Callable[..., None] = tune.with_parameters(
-            trainable, table=table, source=source, seeds=list(seeds), **limits
-        )
-        tuner = tune.Tuner(
-            tune.with_resources(fn, {"cpu": 1}),
-            param_space=search_space(specs),
-            tune_config=tune.TuneConfig(
-                # No metric here: the scheduler has its own (Tune refuses one in both places), and
-                # the best trial is chosen below, on the metric, among those that ran every seed.
-                num_samples=args.samples,
-                search_alg=BasicVariantGenerator(max_concurrent=concurrency, random_state=args.search_seed),
-                scheduler=ASHAScheduler(
-                    metric=SCHEDULER_METRIC,
-                    mode=args.mode,
-                    time_attr="training_iteration",
-                    max_t=len(seeds),
-                    grace_period=args.grace_period,
-                    reduction_factor=args.reduction_factor,
-                ),
-            ),
-            run_config=tune.RunConfig(
-                name=name,
-                storage_path=str(storage),
-                verbose=0,
-                callbacks=[
-                    _progress_callback(
-                        tune, args.samples, len(seeds), args.mode, stream, [s.key for s in specs]
-                    )
-                ],
-            ),
-        )
-        try:
-            grid = tuner.fit()
-        except KeyboardInterrupt:
-            print(f"hil: tune: interrupted; Tune's files are in {storage / name}", file=sys.stderr)
-            return EXIT_INTERRUPTED
-        tune_wall = time.monotonic() - started
-        records = _records(grid, specs, len(seeds))
-        best = _best(records, args.mode)
-
-        # The untuned config on the tuning seeds, and it and the best on the held-out seeds.
-        remote = ray.remote(num_cpus=1)(run_seed)
-        jobs: list[tuple[str, list[int], dict[str, Scalar]]] = [("default_tuned_seeds", seeds, {})]
-        if best is not None and held_out:
-            jobs += [("best_held_out", held_out, best["params"]), ("default_held_out", held_out, {})]
-        elif held_out:
-            jobs += [("default_held_out", held_out, {})]
-        if stream is not None:
-            what = "the untuned config on the tuning seeds" + (
-                f", the best and the untuned on held-out seeds {_seed_text(held_out)}" if held_out else ""
-            )
-            print(f"tune: search done in {tune_wall:.0f} s; running {what}", file=stream, flush=True)
-        refs = {
-            label: [
-                remote.remote(table, source, values, s, args.stop_when_balanced, args.max_failures)
-                for s in ss
-            ]
-            for label, ss, values in jobs
-        }
-        comparison = {label: ray.get(r) for label, r in refs.items()}
+        outcome = _search_and_compare(ray, args, specs, table, source, storage / name, stream)
+    except KeyboardInterrupt:
+        print(f"hil: tune: interrupted; Tune's files are in {storage / name}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     finally:
         driver.close()
-    wall = time.monotonic() - started
+    outcome["wall_s"] = time.monotonic() - started
+    report = _report(args, specs, source, outcome, storage / name)
+    _print_results(report, specs)
+    records, best = report["trials"], report["best"]
+    if args.out is not None and best is not None:
+        header = [
+            f"hil tune {source}: trial {best['trial']} of {args.samples} (search seed {args.search_seed}), "
+            f"{args.metric} {best['metric']:g} on seeds {_seed_text(args.seeds)}",
+            "tuned: " + ", ".join(f"{k} = {v!r}" for k, v in best["params"].items()),
+        ]
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(best_toml(table, best["params"], header))
+        load_config(args.out)  # what hil run will read: it must load
+    if args.report is not None:
+        write_json_atomic(args.report, report)
+    if args.plot is not None:
+        args.plot.parent.mkdir(parents=True, exist_ok=True)
+        plot_tune(
+            records,
+            specs,
+            args.metric,
+            len(args.seeds),
+            args.plot,
+            f"hil tune {source}: {args.samples} trials on seeds {_seed_text(args.seeds)}, "
+            f"{report['trials_stopped']} stopped by ASHA",
+            cap=args.max_failures + 1,
+            best=None if best is None else best["trial"],
+        )
+    return EXIT_ERROR if best is None else EXIT_OK
+
+
+def _search_and_compare(
+    ray: Any,
+    args: argparse.Namespace,
+    specs: Sequence[ParamSpec],
+    table: dict[str, Any],
+    source: str,
+    folder: Path,
+    stream: TextIO | None,
+) -> dict[str, Any]:
+    """The search on Ray, then the untuned config on the tuning seeds and it and the best on the
+    held-out seeds (as Ray tasks). Returns ``records``, ``best``, ``comparison`` (runs by label),
+    ``tune_wall_s``, ``cpus`` and ``concurrency``."""
+    from ray import tune
+    from ray.tune.schedulers import ASHAScheduler
+    from ray.tune.search.basic_variant import BasicVariantGenerator
+
+    seeds: list[int] = args.seeds
+    held_out: list[int] = args.held_out or []
+    started = time.monotonic()
+    cpus = int(ray.cluster_resources().get("CPU", 1))
+    concurrency = args.concurrency or cpus
+    if stream is not None:
+        print(
+            f"tune: {args.samples} trials of {', '.join(s.describe() for s in specs)} on seeds "
+            f"{_seed_text(seeds)}, {concurrency} at a time on {cpus} CPUs; ASHA after each seed "
+            f"(grace {args.grace_period}, eta {args.reduction_factor:g}); Tune's files in {folder}",
+            file=stream,
+            flush=True,
+        )
+    limits = {"stop_when_balanced": args.stop_when_balanced, "max_failures": args.max_failures}
+    fn: Callable[..., None] = tune.with_parameters(
+        trainable, table=table, source=source, seeds=list(seeds), **limits
+    )
+    tuner = tune.Tuner(
+        tune.with_resources(fn, {"cpu": 1}),
+        param_space=search_space(specs),
+        tune_config=tune.TuneConfig(
+            # No metric here: the scheduler has its own (Tune refuses one in both places), and
+            # the best trial is chosen below, on the metric, among those that ran every seed.
+            num_samples=args.samples,
+            search_alg=BasicVariantGenerator(max_concurrent=concurrency, random_state=args.search_seed),
+            scheduler=ASHAScheduler(
+                metric=SCHEDULER_METRIC,
+                mode=args.mode,
+                time_attr="training_iteration",
+                max_t=len(seeds),
+                grace_period=args.grace_period,
+                reduction_factor=args.reduction_factor,
+            ),
+        ),
+        run_config=tune.RunConfig(
+            name=folder.name,
+            storage_path=str(folder.parent),
+            verbose=0,
+            callbacks=[
+                _progress_callback(tune, args.samples, len(seeds), args.mode, stream, [s.key for s in specs])
+            ],
+        ),
+    )
+    grid = tuner.fit()
+    tune_wall = time.monotonic() - started
+    records = _records(grid, specs, len(seeds))
+    best = _best(records, args.mode)
+
+    remote = ray.remote(num_cpus=1)(run_seed)
+    jobs: list[tuple[str, list[int], dict[str, Scalar]]] = [("default_tuned_seeds", seeds, {})]
+    if held_out:
+        if best is not None:
+            jobs.append(("best_held_out", held_out, best["params"]))
+        jobs.append(("default_held_out", held_out, {}))
+    if stream is not None:
+        what = "the untuned config on the tuning seeds" + (
+            f", the best and the untuned on held-out seeds {_seed_text(held_out)}" if held_out else ""
+        )
+        print(f"tune: search done in {tune_wall:.0f} s; running {what}", file=stream, flush=True)
+    refs = {
+        label: [
+            remote.remote(table, source, values, s, args.stop_when_balanced, args.max_failures) for s in ss
+        ]
+        for label, ss, values in jobs
+    }
+    return {
+        "records": records,
+        "best": best,
+        "comparison": {label: ray.get(r) for label, r in refs.items()},
+        "tune_wall_s": tune_wall,
+        "cpus": cpus,
+        "concurrency": concurrency,
+    }
+
+
+def _report(
+    args: argparse.Namespace, specs: Sequence[ParamSpec], source: str, outcome: dict[str, Any], folder: Path
+) -> dict[str, Any]:
+    """The ``--report`` document (also what the summary lines are printed from)."""
+    seeds: list[int] = args.seeds
+    held_out: list[int] = args.held_out or []
+    records = outcome["records"]
+    comparison = outcome["comparison"]
 
     def summary(runs: list[dict[str, Any]] | None) -> dict[str, Any] | None:
         if runs is None:
@@ -588,8 +646,7 @@ def run(args: argparse.Namespace) -> int:
             "per_seed": runs,
         }
 
-    n_stopped = sum(r["status"] == "stopped" for r in records)
-    report: dict[str, Any] = {
+    return {
         "command": "tune",
         "config": source,
         "params": [s.describe() for s in specs],
@@ -611,15 +668,15 @@ def run(args: argparse.Namespace) -> int:
             "reduction_factor": args.reduction_factor,
         },
         "executor": f"ray:{args.executor}" if args.executor else "ray (local)",
-        "cpus": cpus,
-        "concurrency": concurrency,
-        "tune_wall_s": round(tune_wall, 1),
-        "wall_s": round(wall, 1),
+        "cpus": outcome["cpus"],
+        "concurrency": outcome["concurrency"],
+        "tune_wall_s": round(outcome["tune_wall_s"], 1),
+        "wall_s": round(outcome["wall_s"], 1),
         "trials_completed": sum(r["status"] == "completed" for r in records),
-        "trials_stopped": n_stopped,
+        "trials_stopped": sum(r["status"] == "stopped" for r in records),
         "trials_failed": sum(r["status"] == "error" for r in records),
         "trials": records,
-        "best": best,
+        "best": outcome["best"],
         "default": {"tuned_seeds": summary(comparison.get("default_tuned_seeds"))},
         "held_out": {
             "seeds": held_out,
@@ -629,10 +686,17 @@ def run(args: argparse.Namespace) -> int:
         if held_out
         else None,
         "out": str(args.out) if args.out else None,
-        "storage": str(storage / name),
+        "storage": str(folder),
     }
 
-    print(trial_table(records, specs, args.metric, len(seeds)))
+
+def _print_results(report: dict[str, Any], specs: Sequence[ParamSpec]) -> None:
+    """The trial table and the summary lines, on stdout."""
+    records, best, metric = report["trials"], report["best"], report["metric"]
+    seeds, held_out = report["seeds"], report["held_out_seeds"]
+    n_stopped = report["trials_stopped"]
+
+    print(trial_table(records, specs, metric, len(seeds)))
     default_tuned = report["default"]["tuned_seeds"]
     if best is None:
         print(f"no trial ran every tuning seed ({n_stopped} stopped, {report['trials_failed']} failed)")
@@ -641,7 +705,7 @@ def run(args: argparse.Namespace) -> int:
             f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in best["params"].items()
         )
         print(
-            f"best: trial {best['trial']} ({shown}): {args.metric} {best['metric']:g} on tuning seeds "
+            f"best: trial {best['trial']} ({shown}): {metric} {best['metric']:g} on tuning seeds "
             f"{_seed_text(seeds)} (untuned config {default_tuned['metric']:g})"
         )
     if report["held_out"] is not None:
@@ -654,34 +718,6 @@ def run(args: argparse.Namespace) -> int:
             f"{hd['metric']:g} ({hd['balanced_seeds']}/{len(held_out)} balanced)"
         )
     print(
-        f"{len(records)} trials, {n_stopped} stopped early by ASHA; search {tune_wall:.0f} s, "
-        f"all {wall:.0f} s"
+        f"{len(records)} trials, {n_stopped} stopped early by ASHA; search {report['tune_wall_s']:.0f} s, "
+        f"all {report['wall_s']:.0f} s"
     )
-
-    if args.out is not None and best is not None:
-        header = [
-            f"hil tune {source}: trial {best['trial']} of {args.samples} (search seed {args.search_seed}), "
-            f"{args.metric} {best['metric']:g} on seeds {_seed_text(seeds)}",
-            "tuned: " + ", ".join(f"{k} = {v!r}" for k, v in best["params"].items()),
-        ]
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(best_toml(table, best["params"], header))
-        load_config(args.out)  # what hil run will read: it must load
-    if args.report is not None:
-        write_json_atomic(args.report, report)
-    if args.plot is not None:
-        args.plot.parent.mkdir(parents=True, exist_ok=True)
-        plot_tune(
-            records,
-            specs,
-            args.metric,
-            len(seeds),
-            args.plot,
-            f"hil tune {source}: {args.samples} trials on seeds {_seed_text(seeds)}, "
-            f"{n_stopped} stopped by ASHA",
-            cap=args.max_failures + 1,
-            best=None if best is None else best["trial"],
-        )
-    if best is None:
-        return EXIT_ERROR
-    return EXIT_OK
