@@ -272,7 +272,9 @@ class _Driver:
             return
         common: dict[str, Any] = {"log_to_driver": False, "configure_logging": False}
         if address is None:
-            ray.init(num_cpus=cpus, include_dashboard=False, **common)
+            # "local": a new instance even where a `ray start` cluster runs on this machine, which
+            # ray.init() without an address would join (and refuse num_cpus for).
+            ray.init(address="local", num_cpus=cpus, include_dashboard=False, **common)
         else:
             # The cluster runs this checkout's code, whatever its nodes have installed: the four
             # top-level packages, which sit side by side (in a checkout and in site-packages).
