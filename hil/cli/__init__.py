@@ -45,6 +45,7 @@ from typing import NoReturn
 from hil.cli.common import EXIT_CONFIG, EXIT_ERROR, EXIT_OK, EXTRA_OF_MODULE
 from hil.cli.parser import build_parser
 from hil.common.errors import ConfigError, HilError, RecordingError
+from hil.experiments.executor import SeamError
 
 __all__ = ["build_parser", "entry", "main"]
 
@@ -182,6 +183,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_gripper_sensor_failure(args)
     except (ConfigError, RecordingError) as exc:
         print(f"hil: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    except SeamError as exc:  # --executor, --seeds or --results refused: one line
+        print(f"hil: experiment {getattr(args, 'experiment', '')}: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     except HilError as exc:
         print(f"hil: error: {exc}", file=sys.stderr)

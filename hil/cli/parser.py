@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from hil.cli.common import positive_float, positive_int
+from hil.experiments.executor import add_arguments as add_executor_arguments
 
 Fill = Callable[[argparse.ArgumentParser], None]
 
@@ -164,7 +165,12 @@ def build_parser() -> argparse.ArgumentParser:
     exp = sub.add_parser("experiment", help="reproduce a paper's experiment")
     exp_sub = exp.add_subparsers(dest="experiment", required=True)
     bl = exp_sub.add_parser("beam-learning", help="seed 000 Figs. 12 and 13 over several seeds, in lockstep")
-    bl.add_argument("--seeds", type=positive_int, default=10, help="number of seeds, S..S+N-1 (default 10)")
+    bl.add_argument(
+        "--seeds",
+        default="10",
+        metavar="SEEDS",
+        help="0-9, 1,4,7, or a count N: seeds S..S+N-1 from --first-seed (default 10)",
+    )
     bl.add_argument(
         "--first-seed", type=int, default=0, help="first seed (default 0; 0-9 tune, 10-19 are held out)"
     )
@@ -182,7 +188,13 @@ def build_parser() -> argparse.ArgumentParser:
     bl.add_argument("--max-failures", type=positive_int, default=3000, metavar="N")
     bl.add_argument("--summary", type=Path, required=True, metavar="PATH", help="summary JSON")
     bl.add_argument("--plots", type=Path, metavar="DIR", help="write fig12.png and fig13.png here")
-    bl.add_argument("--jobs", type=positive_int, default=min(2, os.cpu_count() or 1), help="parallel seeds")
+    bl.add_argument(
+        "--jobs",
+        type=positive_int,
+        default=min(2, os.cpu_count() or 1),
+        help="parallel seeds of the default executor, and a local Ray's CPUs",
+    )
+    add_executor_arguments(bl)
     bl.add_argument("--quiet", action="store_true")
     em = sub.add_parser(
         "emulate",
@@ -341,7 +353,13 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--f1", type=positive_float, default=3.0, metavar="HZ", help="chirp end (3 Hz)")
     gs = exp_sub.add_parser("gripper-sensor-failure", help="seed 001 Figs. 9-12: the force-sensor failure")
     gs.add_argument("--seed", type=int, default=0, help="seed of the teacher, the tests and the learners")
-    gs.add_argument("--seeds", metavar="A-B", help="several seeds (10-19, or 1,4,7): per seed and medians")
+    gs.add_argument(
+        "--seeds", metavar="A-B", help="several seeds (10-19, 1,4,7, or one: 3): per seed and medians"
+    )
+    gs.add_argument(
+        "--jobs", type=positive_int, default=1, help="parallel seeds of the default executor (default 1)"
+    )
+    add_executor_arguments(gs)
     gs.add_argument(
         "--offsets", metavar="MN,...", help="also sweep the supervised rules' drops over these force offsets"
     )

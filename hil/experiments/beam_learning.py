@@ -7,7 +7,11 @@ velocity under the learned controller (Fig. 13). The summary holds ``seeds`` (wh
 ``failures_to_balance`` (one per seed, null for a seed that did not balance) and their ``median``,
 and per seed the mean ticks of a failed trial and the longest run.
 
-Seeds: ``--seeds N --first-seed S`` runs seeds S .. S+N-1 (the summary's ``seeds`` lists them).
+Seeds: ``--seeds 0-9`` or ``--seeds 1,4,7``; a bare ``--seeds N`` runs seeds S .. S+N-1 from
+``--first-seed S`` (the summary's ``seeds`` lists them). They run on the executor seam
+(:mod:`hil.experiments.executor`: ``--executor local[:JOBS]`` or ``ray[:ADDRESS]``), each finished
+seed appended to ``--results`` (default: the summary's name with ``.jsonl``) as it completes;
+``--resume`` runs only the seeds not there yet, and the summary is built from that file.
 Seeds 0-9 are the tuning seeds and 10-19 the held-out ones, which report and never choose. The one
 hyper-parameter chosen on learning results is the SRV actor's rate ``alpha = 1.0``: the fewest
 failures over seeds 0-9 of the nominal rig (``deploy/beam-sim.toml``, against 0.5 and 0.2),
@@ -35,11 +39,12 @@ Baselines (``--baseline``) run the same rig, seeds, stop rule and recovery witho
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import itertools
 import math
 import statistics
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import replace
 from typing import Any, Literal
 
@@ -314,31 +319,67 @@ def cmd_beam_learning(args: argparse.Namespace) -> int:
     except ValueError as exc:  # an override or baseline this config cannot take: a usage error, exit 2
         bad_filter = args.filter is not None and not isinstance(loaded.filter, KalmanConfig)
         raise ConfigError(args.config, "filter.kind" if bad_filter else "learner.kind", str(exc)) from exc
-    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    from hil.experiments.executor import (
+        Unit,
+        file_sha256,
+        options_digest,
+        parse_seeds,
+        run_units,
+        seam_from_args,
+    )
+
+    seeds = parse_seeds(str(args.seeds), args.first_seed)
+    spec, results_path = seam_from_args(args, "beam-learning", args.summary, args.jobs)
     quiet = args.quiet
-    results: dict[int, dict[str, Any]] = {}
     controller = config.learner.kind if baseline is None else f"{baseline} baseline ({config.learner.kind})"
     if not quiet:
         print(
-            f"beam-learning: seeds {seeds[0]}..{seeds[-1]}, {controller}, filter {config.filter.kind}, "
-            f"{args.jobs} jobs",
+            f"beam-learning: seeds {_span(seeds)}, {controller}, filter {config.filter.kind}, "
+            f"{spec.describe()}; results {results_path}",
             file=sys.stderr,
         )
-    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        futures = {
-            pool.submit(run_seed, config, seed, args.stop_when_balanced, args.max_failures, baseline): seed
-            for seed in seeds
-        }
-        for future in as_completed(futures):
-            r = future.result()
-            results[r["seed"]] = r
-            if not quiet:
-                verdict = "balanced" if r["balanced"] else "NOT balanced"
-                print(
-                    f"  seed {r['seed']:>3}: {verdict} after {r['failures']} failures "
-                    f"({r['ticks']} ticks, {r['ticks_per_s']:.0f} ticks/s)",
-                    file=sys.stderr,
-                )
+    # What a seed's result depends on besides the seed: the configured rig (overrides applied) and
+    # the stop rule. A results file of other options is refused on --resume.
+    options = {
+        "config": str(args.config),
+        "config_sha256": file_sha256(args.config),
+        "configured": options_digest(dataclasses.asdict(config)),
+        "baseline": baseline,
+        "stop_when_balanced": args.stop_when_balanced,
+        "max_failures": args.max_failures,
+    }
+    units = [
+        Unit(
+            str(seed),
+            seed,
+            functools.partial(run_seed, config, seed, args.stop_when_balanced, args.max_failures, baseline),
+        )
+        for seed in seeds
+    ]
+
+    def line(_key: str, r: dict[str, Any]) -> str:
+        verdict = "balanced" if r["balanced"] else "NOT balanced"
+        return (
+            f"{verdict} after {r['failures']} failures ({r['ticks']} ticks, {r['ticks_per_s']:.0f} ticks/s)"
+        )
+
+    finished = run_units(
+        "beam-learning",
+        units,
+        options,
+        executor=spec,
+        results=results_path,
+        resume=args.resume,
+        quiet=quiet,
+        metric=lambda r: float(r["failures"]) if r["balanced"] else math.inf,
+        metric_name="failures to balance",
+        describe=line,
+    )
+    if not finished.results:
+        print(f"beam-learning: no seed finished: {finished.error_line()}", file=sys.stderr)
+        return 1
+    seeds = [s for s in seeds if str(s) in finished.results]
+    results = {s: finished.results[str(s)] for s in seeds}
     ordered = [results[s] for s in seeds]
     failures_to_balance = [r["failures"] if r["balanced"] else None for r in ordered]
     balanced = [f for f in failures_to_balance if f is not None]
@@ -373,6 +414,8 @@ def cmd_beam_learning(args: argparse.Namespace) -> int:
         else {},
         "episode_ticks": {str(r["seed"]): r["episode_ticks"] for r in ordered},
     }
+    if finished.errors:  # the seeds that raised, by key (the others are above)
+        summary["errors"] = finished.errors
     write_json_atomic(args.summary, summary)
     if args.plots is not None:
         from hil.experiments.plots import plot_fig12, plot_fig13
@@ -396,4 +439,14 @@ def cmd_beam_learning(args: argparse.Namespace) -> int:
             f"median failures to balance {shown}; summary {args.summary}{plots}",
             file=sys.stderr,
         )
+    if finished.errors:
+        print(f"beam-learning: {finished.error_line()}", file=sys.stderr)
+        return 1
     return 0
+
+
+def _span(seeds: list[int]) -> str:
+    """``0..9`` for a run of consecutive seeds, else the list."""
+    if seeds == list(range(seeds[0], seeds[0] + len(seeds))):
+        return f"{seeds[0]}..{seeds[-1]}"
+    return ",".join(map(str, seeds))
