@@ -44,8 +44,7 @@ from typing import NoReturn
 
 from hil.cli.common import EXIT_CONFIG, EXIT_ERROR, EXIT_OK, EXTRA_OF_MODULE
 from hil.cli.parser import build_parser
-from hil.common.errors import ConfigError, HilError, RecordingError
-from hil.experiments.executor import SeamError
+from hil.common.errors import ConfigError, HilError, RecordingError, SeamError
 
 __all__ = ["build_parser", "entry", "main"]
 

@@ -11,7 +11,6 @@ from pathlib import Path
 from typing import Any
 
 from hil.cli.common import positive_float, positive_int
-from hil.experiments.executor import add_arguments as add_executor_arguments
 
 Fill = Callable[[argparse.ArgumentParser], None]
 
@@ -164,7 +163,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     exp = sub.add_parser("experiment", help="reproduce a paper's experiment")
     exp_sub = exp.add_subparsers(dest="experiment", required=True)
-    bl = exp_sub.add_parser("beam-learning", help="seed 000 Figs. 12 and 13 over several seeds, in lockstep")
+    # --executor, --results, --resume: added on first use (hil --help imports no experiment module).
+    bl = exp_sub.add_parser(
+        "beam-learning",
+        help="seed 000 Figs. 12 and 13 over several seeds, in lockstep",
+        fill=arguments_of("hil.experiments.executor"),
+    )
     bl.add_argument(
         "--seeds",
         default="10",
@@ -194,7 +198,6 @@ def build_parser() -> argparse.ArgumentParser:
         default=min(2, os.cpu_count() or 1),
         help="parallel seeds of the default executor, and a local Ray's CPUs",
     )
-    add_executor_arguments(bl)
     bl.add_argument("--quiet", action="store_true")
     em = sub.add_parser(
         "emulate",
@@ -351,7 +354,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ex.add_argument("--f0", type=positive_float, default=0.1, metavar="HZ", help="chirp start (0.1 Hz)")
     ex.add_argument("--f1", type=positive_float, default=3.0, metavar="HZ", help="chirp end (3 Hz)")
-    gs = exp_sub.add_parser("gripper-sensor-failure", help="seed 001 Figs. 9-12: the force-sensor failure")
+    gs = exp_sub.add_parser(
+        "gripper-sensor-failure",
+        help="seed 001 Figs. 9-12: the force-sensor failure",
+        fill=arguments_of("hil.experiments.executor"),
+    )
     gs.add_argument("--seed", type=int, default=0, help="seed of the teacher, the tests and the learners")
     gs.add_argument(
         "--seeds", metavar="A-B", help="several seeds (10-19, 1,4,7, or one: 3): per seed and medians"
@@ -359,7 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
     gs.add_argument(
         "--jobs", type=positive_int, default=1, help="parallel seeds of the default executor (default 1)"
     )
-    add_executor_arguments(gs)
+
     gs.add_argument(
         "--offsets", metavar="MN,...", help="also sweep the supervised rules' drops over these force offsets"
     )

@@ -10,11 +10,13 @@ handle "anything hil refused to do" catches one class::
     ├── CheckpointError        a checkpoint could not be written or read
     │   └── CorruptCheckpointError  a checkpoint file failed its checksum or could not be decoded
     ├── LearnerStateError      a learner state_dict does not fit the learner (version, shapes, kind)
-    └── RecordingError         an MCAP recording to plot or replay is missing, not MCAP, or has no
-                               hil channels (no ticks of the rig, ticks of another rig kind)
+    ├── RecordingError         an MCAP recording to plot or replay is missing, not MCAP, or has no
+    │                          hil channels (no ticks of the rig, ticks of another rig kind)
+    └── SeamError              an experiment's --seeds/--executor refused, its executor cannot start,
+                               or its --results file is another run's (hil.experiments.executor)
 
-The CLI maps :class:`ConfigError` and :class:`RecordingError` to exit code 2 and prints their
-one-line message.
+The CLI maps :class:`ConfigError`, :class:`RecordingError` and :class:`SeamError` to exit code 2
+and prints their one-line message.
 """
 
 from __future__ import annotations
@@ -73,3 +75,9 @@ class RecordingError(HilError):
 
 class PluginError(HilError):
     """An installed plugin's factory failed or returned something that breaks its contract."""
+
+
+class SeamError(HilError):
+    """An experiment's seeds cannot run as asked: a bad ``--seeds`` or ``--executor``, an executor
+    that cannot start (Ray missing or unreachable), or a ``--results`` file of another run. The
+    message is one line."""

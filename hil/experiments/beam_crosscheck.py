@@ -7,11 +7,16 @@ open-loop command: random steps within +-amplitude_V, each held for 1 to 10 tick
 reaches an end (|x| >= end_m or an end-contact switch), both are reset to the start and a new
 segment begins. The summary reports RMS and max differences of the true ball position and beam
 angle over the whole run and per segment (each segment ends at its first end hit).
+
+``--seeds 0-9`` runs several command sequences on the executor seam (:mod:`hil.experiments.executor`:
+``--executor``, ``--results``, ``--resume``); the summary then holds ``per_seed``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import math
 import sys
 from dataclasses import dataclass, replace
@@ -229,34 +234,88 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--amplitude", type=float, default=4.0, metavar="V", help="command range +-V")
     parser.add_argument("--summary", type=Path, metavar="PATH", help="write the summary JSON here")
     parser.add_argument("--plots", type=Path, metavar="DIR", help="write crosscheck.png here")
+    parser.add_argument("--quiet", action="store_true", help="no per-seed progress")
+    from hil.experiments.executor import add_seed_arguments
+
+    add_seed_arguments(parser)
+
+
+def crosscheck_seed(config: Any, seed: int, duration_s: float, amplitude_V: float) -> dict[str, Any]:
+    """One seed's summary with its trace (``"trace"``, for the plot): the seam's unit of work."""
+    summary, trace = crosscheck(
+        config, seed=seed, duration_s=duration_s, period_s=config.rig.period_s, amplitude_V=amplitude_V
+    )
+    return {**summary, "trace": dataclasses.asdict(trace)}
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the experiment from parsed arguments; returns the process exit code (0)."""
+    """Run the experiment from parsed arguments; returns the process exit code (0, 1 if a seed raised).
+
+    Raises:
+        SeamError: for a bad ``--seeds`` or ``--executor``, or ``--resume`` on another run's results.
+    """
     from hil.common.files import write_json_atomic
     from hil.config import load_config
+    from hil.experiments.executor import (
+        Unit,
+        file_sha256,
+        one_or_many,
+        run_units,
+        seam_from_args,
+        seeds_of,
+    )
 
     config = load_config(args.config)
-    summary, trace = crosscheck(
-        config,
-        seed=args.seed,
-        duration_s=args.duration,
-        period_s=config.rig.period_s,
-        amplitude_V=args.amplitude,
+    seeds = seeds_of(args)
+    spec, results = seam_from_args(args, "beam-crosscheck", args.summary, args.jobs)
+    units = [
+        Unit(str(s), s, functools.partial(crosscheck_seed, config, s, args.duration, args.amplitude))
+        for s in seeds
+    ]
+    options = {
+        "config": str(args.config),
+        "config_sha256": file_sha256(Path(args.config)),
+        "duration_s": args.duration,
+        "amplitude_V": args.amplitude,
+    }
+    finished = run_units(
+        "beam-crosscheck",
+        units,
+        options,
+        executor=spec,
+        results=results,
+        resume=args.resume,
+        quiet=getattr(args, "quiet", False) or len(seeds) == 1,
+        metric=lambda r: r["overall"]["rms_position_m"] * 1e3,
+        metric_name="position RMS mm",
+        describe=lambda _k, r: f"{r['ticks']} ticks, {r['end_hits']} end hits",
     )
-    summary["config"] = str(args.config)
+    traces = {k: r.pop("trace") for k, r in finished.results.items()}
+    for r in finished.results.values():
+        r["config"] = str(args.config)
+    summary = one_or_many("beam-crosscheck", seeds, finished)
     if args.summary is not None:
         write_json_atomic(args.summary, summary)
-    if args.plots is not None:
-        plot(trace, args.plots / "crosscheck.png", f"analytic vs pybullet beam, seed {args.seed}")
-    o, first = summary["overall"], summary["first_segment"]
-    print(
-        f"beam-crosscheck: {summary['ticks']} ticks, {summary['end_hits']} end hits; overall position "
-        f"RMS {o['rms_position_m'] * 1e3:.2f} mm max {o['max_position_m'] * 1e3:.2f} mm, angle RMS "
-        f"{math.degrees(o['rms_angle_rad']):.3f} deg max {math.degrees(o['max_angle_rad']):.3f} deg; "
-        f"first segment ({first['ticks']} ticks) position RMS {first['rms_position_m'] * 1e3:.2f} mm",
-        file=sys.stderr,
-    )
+    done = [s for s in seeds if str(s) in finished.results]
+    if args.plots is not None and done:
+        plot(
+            Trace(**traces[str(done[0])]),
+            args.plots / "crosscheck.png",
+            f"analytic vs pybullet beam, seed {done[0]}",
+        )
+    for s in done:
+        one = finished.results[str(s)]
+        o, first = one["overall"], one["first_segment"]
+        print(
+            f"beam-crosscheck: seed {s}: {one['ticks']} ticks, {one['end_hits']} end hits; overall position "
+            f"RMS {o['rms_position_m'] * 1e3:.2f} mm max {o['max_position_m'] * 1e3:.2f} mm, angle RMS "
+            f"{math.degrees(o['rms_angle_rad']):.3f} deg max {math.degrees(o['max_angle_rad']):.3f} deg; "
+            f"first segment ({first['ticks']} ticks) position RMS {first['rms_position_m'] * 1e3:.2f} mm",
+            file=sys.stderr,
+        )
+    if finished.errors:
+        print(f"beam-crosscheck: {finished.error_line()}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -264,7 +323,10 @@ def main(argv: list[str] | None = None) -> int:
     """Stand-alone entry point (``python -m``); ``hil experiment`` calls :func:`run` directly."""
     parser = argparse.ArgumentParser(prog="beam-crosscheck", description=__doc__)
     add_arguments(parser)
-    return run(parser.parse_args(argv))
+    from hil.experiments.executor import one_line_errors
+
+    with one_line_errors("beam-crosscheck"):
+        return run(parser.parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -32,10 +32,10 @@ fire counts as slower than any that did), the number of seeds that fired and the
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import statistics
 import sys
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -232,6 +232,13 @@ def run_seed(
     return result
 
 
+def _latency_or_inf(change: dict[str, Any] | None) -> float | None:
+    """A run's latency for the progress's median: inf if it did not fire, None if it did not run."""
+    if change is None:
+        return None
+    return math.inf if change["latency_s"] is None else float(change["latency_s"])
+
+
 def _median_latency(rows: list[dict[str, Any]]) -> float | None:
     """The median latency over seeds, a seed that did not fire counting as slower than all."""
     ranked = [math.inf if r["change"]["latency_s"] is None else r["change"]["latency_s"] for r in rows]
@@ -242,15 +249,13 @@ def _median_latency(rows: list[dict[str, Any]]) -> float | None:
 
 
 def _seeds(text: str) -> list[int]:
-    """``A-B`` (or ``A``) as the seeds A..B, for argparse."""
-    lo, _, hi = text.partition("-")
+    """``A-B``, ``A`` or ``1,4,7`` as those seeds, for argparse."""
+    from hil.experiments.executor import SeamError, parse_seeds
+
     try:
-        seeds = list(range(int(lo), int(hi or lo) + 1))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected A-B (e.g. 0-4), got {text!r}") from None
-    if not seeds:
-        raise argparse.ArgumentTypeError(f"no seeds in {text!r}")
-    return seeds
+        return parse_seeds(text, bare="seed")
+    except SeamError as exc:
+        raise argparse.ArgumentTypeError(str(exc).removeprefix("--seeds: ")) from None
 
 
 def _commands(text: str) -> list[str]:
@@ -284,12 +289,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--square-period", type=float, default=0.6, metavar="S", help="square: period, s (default 0.6)"
     )
-    parser.add_argument("--jobs", type=int, default=2, help="parallel runs (default 2)")
+    parser.add_argument("--jobs", type=int, default=2, help="parallel runs of the default executor (2)")
     parser.add_argument("--summary", type=Path, metavar="PATH", help="write the summary JSON here")
+    parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    from hil.experiments.executor import add_arguments as add_executor_arguments
+
+    add_executor_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the experiment from parsed arguments; returns the process exit code (0)."""
+    """Run the experiment from parsed arguments; returns the process exit code (0, 1 if a run raised).
+
+    Raises:
+        SeamError: for a bad ``--executor``, or ``--resume`` on another run's results.
+    """
     from hil.common.files import write_json_atomic
     from hil.config import load_config
 
@@ -305,23 +318,41 @@ def run(args: argparse.Namespace) -> int:
         "amplitude_V": args.amplitude,
         "square_period_s": args.square_period,
     }
-    rows: dict[tuple[str, int], dict[str, Any]] = {}
-    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-        futures = [pool.submit(run_seed, config, seed, c, **options) for c in commands for seed in seeds]
-        for future in as_completed(futures):
-            r = future.result()
-            rows[(r["command"], r["seed"])] = r
-            change, silent = r["change"], r["silent"]
-            if change is None:
-                print(f"  {r['command']:>8} seed {r['seed']}: did not balance", file=sys.stderr)
-                continue
-            print(
-                f"  {r['command']:>8} seed {r['seed']}: latency {change['latency_s']} s "
-                f"({change['channel']}), false alarms {change['false_alarms']} before the change, "
-                f"{silent['false_alarms']} in {args.silent:g} s unchanged; peak NIS/bound "
-                f"{silent['peak_nis_over_bound']}",
-                file=sys.stderr,
-            )
+    from hil.experiments.executor import Unit, file_sha256, run_units, seam_from_args
+
+    spec, results = seam_from_args(args, "drift-watch", args.summary, max(1, args.jobs))
+    units = [
+        Unit(f"{seed}/{c}", seed, functools.partial(run_seed, config, seed, c, **options))
+        for c in commands
+        for seed in seeds
+    ]
+
+    def line(_key: str, r: dict[str, Any]) -> str:
+        change, silent = r["change"], r["silent"]
+        if change is None:
+            return "did not balance"
+        return (
+            f"latency {change['latency_s']} s ({change['channel']}), false alarms "
+            f"{change['false_alarms']} before the change, {silent['false_alarms']} in {args.silent:g} s "
+            f"unchanged; peak NIS/bound {silent['peak_nis_over_bound']}"
+        )
+
+    finished = run_units(
+        "drift-watch",
+        units,
+        {"config": str(args.config), "config_sha256": file_sha256(Path(args.config)), **options},
+        executor=spec,
+        results=results,
+        resume=args.resume,
+        quiet=getattr(args, "quiet", False),
+        metric=lambda r: _latency_or_inf(r["change"]),
+        metric_name="latency s",
+        describe=line,
+    )
+    if finished.errors:  # the medians need every run
+        print(f"drift-watch: {finished.error_line()}", file=sys.stderr)
+        return 1
+    rows = {(c, s): finished.results[f"{s}/{c}"] for c in commands for s in seeds}
     per_command = {}
     for c in commands:
         ordered = [rows[(c, s)] for s in seeds]
@@ -360,7 +391,10 @@ def main(argv: list[str] | None = None) -> int:
     """Stand-alone entry point (``python -m``); ``hil experiment`` calls :func:`run` directly."""
     parser = argparse.ArgumentParser(prog="drift-watch", description=__doc__)
     add_arguments(parser)
-    return run(parser.parse_args(argv))
+    from hil.experiments.executor import one_line_errors
+
+    with one_line_errors("drift-watch"):
+        return run(parser.parse_args(argv))
 
 
 if __name__ == "__main__":

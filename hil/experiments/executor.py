@@ -34,6 +34,7 @@ import argparse
 import contextlib
 import hashlib
 import json
+import logging
 import math
 import os
 import socket
@@ -46,6 +47,30 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from hil.common.errors import SeamError
+
+__all__ = [
+    "ExecutorSpec",
+    "Finished",
+    "SeamError",
+    "SeedProgress",
+    "Unit",
+    "add_arguments",
+    "add_seed_arguments",
+    "default_results",
+    "file_sha256",
+    "one_line_errors",
+    "one_or_many",
+    "options_digest",
+    "parse_executor",
+    "parse_seeds",
+    "read_results",
+    "run_unit",
+    "run_units",
+    "seam_from_args",
+    "seeds_of",
+]
+
 RESULTS_FORMAT = "hil-experiment-results"
 RESULTS_VERSION = 1
 MAX_JOBS = 256
@@ -53,11 +78,6 @@ MAX_SEEDS = 1000
 MAX_MESSAGE = 300  # characters of an error's message kept in the results file
 CONNECT_TIMEOUT_S = 5.0  # to reach a Ray head's port before handing the address to Ray
 RAY_OBJECT_STORE_BYTES = 256 * 1024 * 1024  # a local Ray's object store: results are small dicts
-
-
-class SeamError(Exception):
-    """A bad ``--executor``/``--seeds``, an executor that cannot start, or a results file that is
-    not this run's; the message is one line (the CLI prints it and exits 2)."""
 
 
 @dataclass(frozen=True)
@@ -154,6 +174,50 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="skip the seeds already in --results (same experiment and options)",
     )
+
+
+def add_seed_arguments(parser: argparse.ArgumentParser) -> None:
+    """For an experiment of one ``--seed``: ``--seeds`` (several, on the seam), ``--jobs`` and
+    :func:`add_arguments`'s options."""
+    parser.add_argument(
+        "--seeds",
+        metavar="SEEDS",
+        help="several seeds instead of --seed: 0-9 or 1,4,7 (a bare N is the one seed N); the summary "
+        "then holds per_seed",
+    )
+    parser.add_argument(
+        "--jobs", type=int, default=1, help="processes of the default executor (default 1: this one)"
+    )
+    add_arguments(parser)
+
+
+def seeds_of(args: argparse.Namespace) -> list[int]:
+    """The seeds an experiment of one ``--seed`` runs: ``--seeds`` if given, else ``[--seed]``.
+
+    Raises:
+        SeamError: for a bad ``--seeds``.
+    """
+    if getattr(args, "seeds", None):
+        return parse_seeds(args.seeds, bare="seed")
+    return [args.seed]
+
+
+def one_or_many(experiment: str, seeds: Sequence[int], finished: Finished) -> dict[str, Any]:
+    """The summary of an experiment of one ``--seed``: that seed's own (its format unchanged) for one
+    seed, else ``{"experiment", "seeds", "per_seed": {seed: its summary}}``; ``errors`` when a seed
+    raised."""
+    done = [s for s in seeds if str(s) in finished.results]
+    if len(seeds) == 1 and done:
+        out = dict(finished.results[str(done[0])])
+    else:
+        out = {
+            "experiment": experiment,
+            "seeds": done,
+            "per_seed": {str(s): finished.results[str(s)] for s in done},
+        }
+    if finished.errors:
+        out["errors"] = finished.errors
+    return out
 
 
 def default_results(summary: Path | None, experiment: str) -> Path:
@@ -422,11 +486,11 @@ def start_ray(spec: ExecutorSpec) -> bool:
                 num_cpus=spec.jobs,
                 include_dashboard=False,
                 log_to_driver=False,
-                logging_level="WARNING",
+                logging_level=logging.WARNING,
                 object_store_memory=RAY_OBJECT_STORE_BYTES,
             )
         else:
-            ray.init(address=spec.address, log_to_driver=False, logging_level="WARNING")
+            ray.init(address=spec.address, log_to_driver=False, logging_level=logging.WARNING)
     except Exception as exc:  # ConnectionError, AuthenticationError, RuntimeError: all one line
         where = f"at {spec.address}" if spec.address else "locally"
         reason = describe_error(exc)["message"]

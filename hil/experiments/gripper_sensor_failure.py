@@ -25,14 +25,16 @@ criterion fixed each, and the result measured in it.
 ``--seeds A-B`` runs all of it for each seed (teacher, rules, tests, learners) and reports each seed
 and the medians over them; the figures come from the first seed. ``--offsets 0,100,...`` adds a
 sweep: the supervised rules over the same tests with each force offset (mN) from 5.5 s of the
-first interaction. With ``--summary PATH`` each finished seed is written to ``PATH.parts/`` at once
-and a rerun with the same options and config reuses it.
+first interaction. The seeds run on the executor seam (:mod:`hil.experiments.executor`,
+``--executor local[:JOBS]`` or ``ray[:ADDRESS]``; one process by default): each finished seed is
+appended to ``--results`` (default: the summary's name with ``.jsonl``) at once, and ``--resume``
+runs only the seeds not there (same options, config and code).
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
+import functools
 import itertools
 import statistics
 import sys
@@ -214,23 +216,18 @@ _RESULT_MODULES = (
 
 
 def parse_seeds(text: str) -> list[int]:
-    """``"10-19"`` -> 10..19, ``"3"`` -> [3], ``"1,4,7"`` -> [1, 4, 7].
+    """``"10-19"`` -> 10..19, ``"3"`` -> [3], ``"1,4,7"`` -> [1, 4, 7] (a bare number is one seed here).
 
     Raises:
         ValueError: for anything else (negative, empty, reversed, more than 1000 seeds).
     """
-    seeds: list[int] = []
-    for part in text.split(","):
-        lo, sep, hi = part.strip().partition("-")
-        if not lo.isdigit() or (sep and not hi.isdigit()):
-            raise ValueError(f"seeds must look like 10-19, 3 or 1,4,7, got {text!r}")
-        a, b = int(lo), int(hi) if sep else int(lo)
-        if b < a:
-            raise ValueError(f"seed range {part.strip()!r} is reversed")
-        seeds.extend(range(a, b + 1))
-        if len(seeds) > 1000:
-            raise ValueError("at most 1000 seeds")
-    return seeds
+    from hil.experiments.executor import SeamError
+    from hil.experiments.executor import parse_seeds as parse
+
+    try:
+        return parse(text, bare="seed")
+    except SeamError as exc:
+        raise ValueError(str(exc).removeprefix("--seeds: ")) from None
 
 
 def parse_offsets(text: str) -> list[float]:
@@ -264,12 +261,14 @@ def run_seed(
     interaction_s: float,
     offsets: list[float],
     keep_traces: bool,
-    say: Callable[..., None],
+    say: Callable[..., None] | None = None,
     teacher: str = "band",
 ) -> dict[str, Any]:
     """Everything of the experiment for one seed: teacher and rules, the supervised controller
     alone, the four modes over ``tests`` tests, the offset sweep. Returns the seed's summary (with
-    the traces the figures need under ``"traces"`` if ``keep_traces``)."""
+    the traces the figures need under ``"traces"`` if ``keep_traces``). ``say`` gets the seed's
+    progress lines (None: stderr)."""
+    say = say or _stderr
     say(f"gripper-sensor-failure: seed {seed}: teacher ({teacher}) and supervised training")
     rules = supervised_rules(config, seed, teacher=teacher)
     train = rules["train"]
@@ -397,11 +396,25 @@ def medians(per_seed: dict[int, dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def _stderr(*parts: Any) -> None:
+    print(*parts, file=sys.stderr)
+
+
+def _silent(*parts: Any) -> None:
+    return None
+
+
 def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
     """Run the experiment from parsed CLI arguments (see the module docstring); returns the exit
-    code: 0, or 2 for bad ``--seeds`` / ``--offsets``."""
+    code: 0, 1 if a seed raised (the others are in the summary), or 2 for bad ``--seeds`` /
+    ``--offsets``.
+
+    Raises:
+        SeamError: for a bad ``--executor``, or ``--resume`` on another run's results.
+    """
     from hil.common.files import write_json_atomic
-    from hil.experiments.parts import load_part, parts_dir_for, save_part, source_digest
+    from hil.experiments.executor import Unit, file_sha256, run_units, seam_from_args
+    from hil.experiments.parts import source_digest
 
     try:
         seeds = parse_seeds(args.seeds) if args.seeds else [args.seed]
@@ -410,44 +423,61 @@ def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
         print(f"gripper-sensor-failure: {exc}", file=sys.stderr)
         return 2
     config = load_config(args.config)
-    say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
-    key = {
+    say = _silent if args.quiet else _stderr
+    spec, results_path = seam_from_args(
+        args, "gripper-sensor-failure", args.summary, getattr(args, "jobs", 1)
+    )
+    options = {
         "tests": args.tests,
         "interactions": args.interactions,
         "interaction_s": args.interaction_s,
         "offsets": offsets,
         "teacher": args.teacher,
-        "config_sha256": hashlib.sha256(Path(args.config).read_bytes()).hexdigest(),
+        "config_sha256": file_sha256(Path(args.config)),
         "code": source_digest(*_RESULT_MODULES),
     }
-    parts = parts_dir_for(args.summary)
-    per_seed: dict[int, dict[str, Any]] = {}
-    for i, seed in enumerate(seeds):
-        part_path = parts / f"seed{seed}.json"
-        keep = i == 0 and args.plots is not None
-        part = load_part(part_path, {**key, "traces": keep}, ("total_drops", "offset_sweep_supervised_drops"))
-        if part is not None:
-            say(f"gripper-sensor-failure: seed {seed}: reused {part_path}")
-        else:
-            part = run_seed(
+    # A seed's own lines only where they cannot interleave with another's: one local process.
+    detail = say if spec.kind == "local" and spec.jobs == 1 else _silent
+    units = [
+        Unit(
+            str(seed),
+            seed,
+            functools.partial(
+                run_seed,
                 config,
                 seed,
                 tests=args.tests,
                 interactions=args.interactions,
                 interaction_s=args.interaction_s,
                 offsets=offsets,
-                keep_traces=keep,
-                say=say,
+                keep_traces=True,  # every seed's: which one is first is the run's choice, not the seed's
+                say=detail,
                 teacher=args.teacher,
-            )
-            save_part(part_path, {**key, "traces": keep}, part)
-        per_seed[seed] = part
-        say(
-            f"gripper-sensor-failure: seed {seed}: total drops {part['total_drops']}, "
-            f"tests adapted within 6 interactions {part['adapted_within_6']}"
+            ),
         )
+        for seed in seeds
+    ]
+    finished = run_units(
+        "gripper-sensor-failure",
+        units,
+        options,
+        executor=spec,
+        results=results_path,
+        resume=args.resume,
+        quiet=args.quiet,
+        metric=lambda r: float(sum(r["total_drops"].values())),
+        metric_name="total drops",
+        describe=lambda _k, r: (
+            f"total drops {r['total_drops']}, tests adapted within 6 interactions {r['adapted_within_6']}"
+        ),
+    )
+    if not finished.results:
+        print(f"gripper-sensor-failure: no seed finished: {finished.error_line()}", file=sys.stderr)
+        return 1
+    seeds = [s for s in seeds if str(s) in finished.results]
+    per_seed: dict[int, dict[str, Any]] = {s: finished.results[str(s)] for s in seeds}
     first = per_seed[seeds[0]]
-    traces = first.pop("traces", None)
+    traces = first.get("traces")
     summary = {
         "experiment": "gripper-sensor-failure",
         "seeds": seeds,
@@ -460,6 +490,8 @@ def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
         "per_seed": {str(s): {k: v for k, v in per_seed[s].items() if k != "traces"} for s in seeds},
         "median": medians(per_seed),
     }
+    if finished.errors:
+        summary["errors"] = finished.errors
     write_json_atomic(args.summary, summary)
     if args.plots is not None and traces is not None:
         from hil.experiments.gripper_plots import plot_all
@@ -474,4 +506,7 @@ def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
         + (f", sweep (offset mN: median drops) {med['offset_sweep_supervised_drops']}" if offsets else "")
         + f"; summary {args.summary}"
     )
+    if finished.errors:
+        print(f"gripper-sensor-failure: {finished.error_line()}", file=sys.stderr)
+        return 1
     return 0

@@ -12,7 +12,8 @@ sensed force component and the deepest peg-hole interpenetration. Per controller
 trials 400-800 (the paper's plateau; the last half for shorter runs): mean final evaluation and
 success rate; insertion time of the first 100 successful trials and of the last 100 trials.
 
-Seeds: ``--seeds N --first-seed S`` runs seeds S .. S+N-1. Seeds 0-9 are the tuning seeds (every
+Seeds: ``--seeds 10-19``, ``--seeds 1,4,7``, or a count N: seeds S .. S+N-1 from ``--first-seed S``.
+Seeds 0-9 are the tuning seeds (every
 hyper-parameter and interface choice was made on them), 10-19 the held-out ones that report.
 Progress goes to stderr: a line redrawn in place on a terminal (plain lines every few seconds
 elsewhere), a line of its own every ``PROGRESS_EVERY`` trials and one per finished run.
@@ -21,21 +22,23 @@ and insertion time, moving means over 25 trials, or all of a shorter run) per se
 over the seeds, with the baselines drawn in and the reported window shaded; ``--replot`` redraws
 the averaged figure from summaries.
 
-A long run loses nothing when it is killed: with ``--summary PATH`` every finished (seed,
-controller) run is written at once to ``PATH.parts/`` and a rerun with the same options reuses the
-parts whose options match (trials, variant, window, world) instead of running them again.
+A long run loses nothing when it is killed: the (seed, controller) runs go through the executor
+seam (:mod:`hil.experiments.executor`, ``--executor local[:JOBS]`` or ``ray[:ADDRESS]``), each
+finished one appended at once to ``--results`` (default: the summary's name with ``.jsonl``), and
+``--resume`` runs only those not there (same trials, variant, window, world and code).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import multiprocessing
 import statistics
 import sys
+import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -200,10 +203,7 @@ def _job(
     return summary
 
 
-_PART_NEEDS = ("mean_final_evaluation_window", "success_rate_window", "max_penetration_mm", "per_trial")
-
-
-# The modules whose code makes a run's numbers: a part made by other code is not reused.
+# The modules whose code makes a run's numbers: results made by other code are not resumed.
 _RESULT_MODULES = (
     "sim_backends.bullet.peg",
     "sim_backends.tasks.peg",
@@ -213,8 +213,8 @@ _RESULT_MODULES = (
 )
 
 
-def _part_key(trials: int, variant: Variant, window_only: bool, learns: bool) -> dict[str, Any]:
-    """What a finished run's numbers depend on besides seed and controller (checked on reuse)."""
+def _options(trials: int, variant: Variant, window_only: bool) -> dict[str, Any]:
+    """What a finished run's numbers depend on besides seed and controller (checked on --resume)."""
     from hil.experiments.parts import source_digest
     from sim_backends.bullet.peg import PegWorldConfig
 
@@ -222,7 +222,7 @@ def _part_key(trials: int, variant: Variant, window_only: bool, learns: bool) ->
         "code": source_digest(*_RESULT_MODULES),
         "trials": trials,
         "variant": dataclasses.asdict(variant),
-        "window_only": bool(window_only and not learns),
+        "baselines_window_only": bool(window_only),
         "world": dataclasses.asdict(PegWorldConfig()),
     }
 
@@ -235,70 +235,62 @@ def run_experiment(
     jobs: int = 2,
     progress: bool = True,
     baselines_window_only: bool = False,
-    parts_dir: Path | None = None,
+    results: Path | None = None,
+    resume: bool = False,
+    executor: str | None = None,
 ) -> dict[str, Any]:
-    """Every (seed, controller) pair, ``jobs`` processes at a time; returns the summary dict.
+    """Every (seed, controller) pair on the executor seam; returns the summary dict.
 
     ``baselines_window_only``: controllers that do not learn run only the window's trials (the
     same trials as the learner's window; the earlier ones are drawn, not run).
-    ``parts_dir``: each finished pair is written there as ``seed<S>-<controller>.json`` at once,
-    and a pair whose file is there with the same options is read instead of run.
+    ``results``: each finished pair is appended there (unit ``"<seed>/<controller>"``) at once; with
+    ``resume`` the pairs already there are read instead of run (None: a temporary file).
+    ``executor``: ``--executor``'s spec (None: ``jobs`` local processes).
 
     Raises:
         KeyError: for an unknown controller name (before anything runs).
-        OSError: when a part cannot be written.
+        SeamError: for a bad executor, or ``resume`` on the results of other options.
+        OSError: when the results cannot be written.
     """
-    from hil.experiments.parts import load_part, save_part
+    from hil.experiments.executor import Unit, parse_executor, run_units
 
     for name in controllers:
         if name not in CONTROLLERS:
             raise KeyError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
-    per_seed: dict[int, dict[str, Any]] = {s: {} for s in seeds}
-    # One key per controller (it reads the result modules' source), for every seed's load and save.
-    keys = (
-        {c: _part_key(trials, variant, baselines_window_only, c == "learner") for c in controllers}
-        if parts_dir is not None
-        else {}
-    )
-    pairs = []
-    for s in seeds:
-        for c in controllers:
-            part = None
-            if parts_dir is not None:
-                part = load_part(parts_dir / f"seed{s}-{c}.json", keys[c], _PART_NEEDS)
-            if part is None:
-                pairs.append((s, c))
-            else:
-                per_seed[s][c] = part
-                if progress:
-                    print(f"peg-learning: seed {s} {c}: reused {parts_dir}/seed{s}-{c}.json", file=sys.stderr)
+    spec = parse_executor(executor, jobs)
+    # A worker's own progress lines only where they reach stderr (not from a Ray worker).
+    worker_progress = progress and spec.kind == "local"
+    units = [
+        Unit(
+            f"{s}/{c}",
+            s,
+            functools.partial(_job, s, trials, c, variant, worker_progress, baselines_window_only),
+        )
+        for s in seeds
+        for c in controllers
+    ]
 
-    def finished(s: int, c: str, result: dict[str, Any]) -> None:
-        per_seed[s][c] = result
-        if parts_dir is not None:
-            save_part(parts_dir / f"seed{s}-{c}.json", keys[c], result)
-        if progress:
-            done = sum(len(v) for v in per_seed.values())
-            print(
-                f"peg-learning: seed {s} {c}: done in {result['wall_time_s']:.0f} s, success "
-                f"{result['success_rate_all']:.2f} over its trials ({done}/{len(seeds) * len(controllers)} "
-                "runs done)",
-                file=sys.stderr,
-                flush=True,
-            )
+    def line(_key: str, r: dict[str, Any]) -> str:
+        return f"done in {r['wall_time_s']:.0f} s, success {r['success_rate_all']:.2f} over its trials"
 
-    if jobs <= 1:
-        for s, c in pairs:
-            finished(s, c, _job(s, trials, c, variant, progress, baselines_window_only))
-    elif pairs:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = {
-                pool.submit(_job, s, trials, c, variant, progress, baselines_window_only): (s, c)
-                for s, c in pairs
-            }
-            for fut in as_completed(futures):
-                s, c = futures[fut]
-                finished(s, c, fut.result())
+    with tempfile.TemporaryDirectory(prefix="peg-learning-") as tmp:
+        finished = run_units(
+            "peg-learning",
+            units,
+            _options(trials, variant, baselines_window_only),
+            executor=spec,
+            results=results if results is not None else Path(tmp) / "results.jsonl",
+            resume=resume,
+            quiet=not progress,
+            metric=lambda r: r["success_rate_window"],
+            metric_name="window success",
+            describe=line,
+        )
+    if finished.errors:  # aggregate needs every pair: name the first that raised
+        raise RuntimeError(f"peg-learning: {finished.error_line()}")
+    per_seed: dict[int, dict[str, Any]] = {
+        s: {c: finished.results[f"{s}/{c}"] for c in controllers} for s in seeds
+    }
     return {
         "seeds": seeds,
         "trials": trials,
@@ -411,7 +403,9 @@ def seeds_figure(summaries: list[dict[str, Any]], title: str | None = None) -> A
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The experiment's options, for the CLI's ``experiment peg-learning`` sub-parser."""
-    parser.add_argument("--seeds", type=int, default=1, help="number of seeds (default 1)")
+    parser.add_argument(
+        "--seeds", default="1", help="10-19, 1,4,7, or a count N from --first-seed (default 1)"
+    )
     parser.add_argument(
         "--first-seed", "--seed", dest="first_seed", type=int, default=0, help="first seed (default 0)"
     )
@@ -442,7 +436,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="controllers that do not learn run only the window's trials (400-800, or the last half of a "
         "shorter run), the same trials",
     )
-    parser.add_argument("--jobs", type=int, default=2, help="processes (default 2)")
+    parser.add_argument("--jobs", type=int, default=2, help="processes of the default executor (default 2)")
+    from hil.experiments.executor import add_arguments as add_executor_arguments
+
+    add_executor_arguments(parser)
     parser.add_argument("--summary", type=Path, metavar="PATH", help="write the summary JSON here")
     parser.add_argument(
         "--plots",
@@ -463,7 +460,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the experiment from parsed arguments; returns the process exit code (0, or 2 for bad options)."""
     from hil.common.files import write_json_atomic
-    from hil.experiments.parts import parts_dir_for
 
     if args.replot:
         if args.plots is None:
@@ -484,15 +480,17 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    if args.trials < 1 or args.seeds < 1 or args.jobs < 1:
-        print("peg-learning: --trials, --seeds and --jobs must be >= 1", file=sys.stderr)
+    if args.trials < 1 or args.jobs < 1:
+        print("peg-learning: --trials and --jobs must be >= 1", file=sys.stderr)
         return 2
+    from hil.experiments.executor import default_results, parse_seeds
+
+    seeds = parse_seeds(str(args.seeds), args.first_seed)
     variant = VARIANTS[args.variant]
     if args.learning_rate is not None:
         variant = dataclasses.replace(variant, learning_rate=args.learning_rate)
     if args.sigma_scale is not None:
         variant = dataclasses.replace(variant, sigma_scale=args.sigma_scale)
-    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     t0 = time.monotonic()
     summary = run_experiment(
         seeds,
@@ -502,7 +500,9 @@ def run(args: argparse.Namespace) -> int:
         jobs=args.jobs,
         progress=not args.quiet,
         baselines_window_only=args.baselines_window_only,
-        parts_dir=None if args.summary is None else parts_dir_for(args.summary),
+        results=args.results or default_results(args.summary, "peg-learning"),
+        resume=args.resume,
+        executor=args.executor,
     )
     summary["wall_time_s"] = time.monotonic() - t0
     summary["variant"] = {"name": args.variant, **dataclasses.asdict(variant)}
@@ -537,7 +537,10 @@ def main(argv: list[str] | None = None) -> int:
     """Stand-alone entry point (``python -m``); ``hil experiment`` calls :func:`run` directly."""
     parser = argparse.ArgumentParser(prog="peg-learning", description=__doc__)
     add_arguments(parser)
-    return run(parser.parse_args(argv))
+    from hil.experiments.executor import one_line_errors
+
+    with one_line_errors("peg-learning"):
+        return run(parser.parse_args(argv))
 
 
 if __name__ == "__main__":

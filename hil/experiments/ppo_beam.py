@@ -31,11 +31,17 @@ stay lean. Install a CPU-only torch first (from the PyTorch index where it is re
     var/ppo-venv/bin/pip install torch --index-url https://download.pytorch.org/whl/cpu   # or a +cpu wheel
     var/ppo-venv/bin/pip install -e '.[ppo]'
     var/ppo-venv/bin/python -m hil.experiments.ppo_beam --seed 0 --json var/ppo/ppo-seed0.json
+
+``--seeds 0-4`` trains several seeds on the executor seam (:mod:`hil.experiments.executor`:
+``--executor``, ``--results``, ``--resume``; the ``ppo`` extra must be on every node that runs
+one); ``--json`` then holds ``per_seed``. With ``--max-wall`` a seed's result depends on the
+machine's speed, not only on the seed.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -261,27 +267,67 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-eval", action="store_true", help="skip the deterministic check episode")
     parser.add_argument("--json", type=Path, metavar="PATH", help="write the summary JSON here")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    from hil.experiments.executor import add_seed_arguments
+
+    add_seed_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the experiment from parsed arguments; returns the process exit code (0).
+    """Run the experiment from parsed arguments; returns the process exit code (0, 1 if a seed raised).
 
     Raises:
         SystemExit: if the optional dependencies are missing.
+        SeamError: for a bad ``--seeds`` or ``--executor``, or ``--resume`` on another run's results.
     """
-    from hil.common.files import write_json_atomic
+    import functools
 
-    summary = train(
-        args.seed,
+    from hil.common.files import write_json_atomic
+    from hil.experiments.executor import Unit, one_or_many, run_units, seam_from_args, seeds_of
+
+    seeds = seeds_of(args)
+    spec, results = seam_from_args(args, "ppo-beam", args.json, args.jobs)
+    _require_sb3()  # here, in one line, rather than once per seed from the workers
+    train_one = functools.partial(
+        train,
         balance_ticks=args.balance,
         max_steps=args.max_steps,
         max_wall_s=args.max_wall,
         torch_threads=args.torch_threads,
-        progress=not args.quiet,
+        progress=not args.quiet and spec.kind == "local" and spec.jobs == 1,
         final_eval=not args.no_eval,
     )
+    options = {
+        "balance_ticks": args.balance,
+        "max_steps": args.max_steps,
+        "max_wall_s": args.max_wall,
+        "torch_threads": args.torch_threads,
+        "final_eval": not args.no_eval,
+    }
+    finished = run_units(
+        "ppo-beam",
+        [Unit(str(seed), seed, functools.partial(train_one, seed)) for seed in seeds],
+        options,
+        executor=spec,
+        results=results,
+        resume=args.resume,
+        quiet=args.quiet or len(seeds) == 1,
+        metric=lambda r: float(r["failures"]) if r["balanced"] else math.inf,
+        metric_name="failures to balance",
+        describe=lambda _k, r: f"{'balanced' if r['balanced'] else 'NOT balanced'}, {r['failures']} failures",
+    )
     if args.json is not None:
-        write_json_atomic(args.json, summary)
+        write_json_atomic(args.json, one_or_many("ppo-beam", seeds, finished))
+    for seed in seeds:
+        if str(seed) in finished.results:
+            _report(args, seed, finished.results[str(seed)])
+    if finished.errors:
+        print(f"ppo-beam: {finished.error_line()}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _report(args: argparse.Namespace, seed: int, summary: dict[str, Any]) -> None:
+    """One seed's verdict line on stderr."""
     if summary["balanced"]:
         verdict = (
             f"balanced {args.balance} ticks after {summary['steps_to_balance']} steps, "
@@ -296,15 +342,17 @@ def run(args: argparse.Namespace) -> int:
         )
     det = summary.get("deterministic_eval")
     check = f"; deterministic check {det['ticks']} ticks" if det else ""
-    print(f"ppo-beam: seed {args.seed}: {verdict}{check}", file=sys.stderr)
-    return 0
+    print(f"ppo-beam: seed {seed}: {verdict}{check}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:
     """Stand-alone entry point (``python -m``); ``hil experiment`` calls :func:`run` directly."""
     parser = argparse.ArgumentParser(prog="ppo-beam", description=__doc__)
     add_arguments(parser)
-    return run(parser.parse_args(argv))
+    from hil.experiments.executor import one_line_errors
+
+    with one_line_errors("ppo-beam"):
+        return run(parser.parse_args(argv))
 
 
 if __name__ == "__main__":

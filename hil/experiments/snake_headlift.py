@@ -40,11 +40,17 @@ The summary reports the maximum, the final greedy ("learned") height, their rati
 acceptance target, the baselines and wall times. Progress goes to stderr: the search's poses and
 the learning's episodes with the time left, on a line redrawn in place on a terminal (plain lines
 every few seconds elsewhere), and a line of its own after each stage.
+
+``--seeds 0-4`` learns with several seeds on the executor seam (:mod:`hil.experiments.executor`:
+``--executor``, ``--results``, ``--resume``), each on a fresh simulated snake after the one search
+(which no seed changes); the summary then holds ``per_seed``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import itertools
 import math
 import sys
@@ -463,10 +469,49 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-search", action="store_true", help="skip the maximum search")
     parser.add_argument("--summary", type=Path, metavar="PATH", help="write the summary JSON here")
     parser.add_argument("--plots", type=Path, metavar="DIR", help="write snake_headlift.png here")
+    parser.add_argument("--quiet", action="store_true", help="no per-seed progress lines")
+    from hil.experiments.executor import add_seed_arguments
+
+    add_seed_arguments(parser)
+
+
+def learn_seed(
+    seed: int,
+    *,
+    episodes: int,
+    eval_every: int,
+    config: Any,
+    hyper: Hyper,
+    maximum: float | None,
+    random_episodes: int,
+    verbose: bool,
+) -> dict[str, Any]:
+    """One seed's :func:`learn` on a fresh :class:`~sim_backends.bullet.snake.BulletSnake`: the seam's
+    unit of work (``verbose``: its progress on stderr, for a run in this process)."""
+    from sim_backends.bullet.snake import BulletSnake
+
+    progress = ProgressLine(sys.stderr) if verbose else None
+
+    def log(msg: str) -> None:
+        if progress is not None:
+            progress.note(f"snake-headlift: {msg}")
+
+    with BulletSnake() as snake:
+        result = learn(
+            snake, seed=seed, episodes=episodes, eval_every=eval_every, config=config, hyper=hyper,
+            maximum=maximum, random_episodes=random_episodes, log=log, progress=progress,
+        )  # fmt: skip
+    if progress is not None:
+        progress.close()
+    return result
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the experiment from parsed arguments; returns the process exit code (0)."""
+    """Run the experiment from parsed arguments; returns the process exit code (0, 1 if a seed raised).
+
+    Raises:
+        SeamError: for a bad ``--seeds`` or ``--executor``, or ``--resume`` on another run's results.
+    """
     from hil.common.files import write_json_atomic
     from sim_backends.bullet.snake import BulletSnake
     from sim_backends.tasks.snake import HeadLiftConfig
@@ -492,18 +537,88 @@ def run(args: argparse.Namespace) -> int:
         "sigma_min": args.sigma_min,
         "spacing": args.spacing,
     }
+    from hil.experiments.executor import Unit, one_or_many, run_units, seam_from_args, seeds_of
+
+    seeds = seeds_of(args)
+    spec, results = seam_from_args(args, "snake-headlift", args.summary, args.jobs)
     with BulletSnake() as snake:
         search = None if args.no_search else search_maximum(snake, log, progress)
-        maximum = None if search is None else search["max_head_height_m"]
-        result = learn(
-            snake, seed=args.seed, episodes=args.episodes, eval_every=args.eval_every, config=config,
-            hyper=hyper, maximum=maximum, random_episodes=args.random_episodes, log=log, progress=progress,
+    maximum = None if search is None else search["max_head_height_m"]
+    in_process = spec.kind == "local" and spec.jobs == 1
+    learn_one = functools.partial(
+        learn_seed,
+        episodes=args.episodes,
+        eval_every=args.eval_every,
+        config=config,
+        hyper=hyper,
+        maximum=maximum,
+        random_episodes=args.random_episodes,
+        verbose=in_process,
+    )
+    units = [Unit(str(seed), seed, functools.partial(learn_one, seed)) for seed in seeds]
+    options = {
+        "episodes": args.episodes,
+        "task": dataclasses.asdict(config),
+        "hyper": dict(hyper),
+        "random_episodes": args.random_episodes,
+        "max_head_height_m": maximum,
+    }
+    finished = run_units(
+        "snake-headlift",
+        units,
+        options,
+        executor=spec,
+        results=results,
+        resume=args.resume,
+        quiet=args.quiet or len(seeds) == 1,
+        metric=lambda r: r["learned_head_height_m"],
+        metric_name="learned head height m",
+        describe=lambda _k, r: f"learned {r['learned_head_height_m']:.4f} m",
+    )
+    for seed in seeds:
+        if str(seed) in finished.results:
+            finished.results[str(seed)] = _seed_summary(
+                args, seed, config, search, finished.results[str(seed)]
+            )
+    done = [s for s in seeds if str(s) in finished.results]
+    for seed in done:
+        summary = finished.results[str(seed)]
+        summary["wall_s"] = time.monotonic() - t0
+        result = summary["learning"]
+        learned, fraction = summary["learned_head_height_m"], summary["learned_fraction_of_max"]
+        frac = "n/a" if fraction is None else f"{100 * fraction:.1f} %"
+        log(
+            f"seed {seed}: learned {learned:.4f} m vs maximum "
+            f"{maximum if maximum is None else round(maximum, 4)} m ({frac}); "
+            f"held {HOLD_CHECK_S:.0f} s longer "
+            f"{result['learned_held_head_height_m']:.4f} m "
+            f"({'static' if result['learned_held_static'] else 'still moving'}); "
+            f"learning {result['wall_s']:.0f} s, total {summary['wall_s']:.0f} s"
+        )
+    if args.summary is not None:
+        write_json_atomic(args.summary, one_or_many("snake-headlift", seeds, finished))
+    if args.plots is not None and done:
+        first = finished.results[str(done[0])]
+        plot(
+            first["learning"], maximum, args.plots / "snake_headlift.png",
+            f"PIKo head lift, CACLA+RBF, seed {done[0]}",
         )  # fmt: skip
+    if finished.errors:
+        log(finished.error_line())
+        return 1
+    return 0
+
+
+def _seed_summary(
+    args: argparse.Namespace, seed: int, config: Any, search: dict[str, Any] | None, result: dict[str, Any]
+) -> dict[str, Any]:
+    """One seed's summary, in the format of a run of one ``--seed``."""
+    maximum = None if search is None else search["max_head_height_m"]
     base = result.pop("baselines")  # reported once, at the top level of the summary
     learned = result["learned_head_height_m"]
     fraction = None if maximum is None else learned / maximum
-    summary = {
-        "seed": args.seed,
+    return {
+        "seed": seed,
         "episodes": args.episodes,
         "task": {"steps": config.steps, "control_period_s": config.control_period_s,
                  "active_joints": config.active_joints, "min_angle_deg": args.min_angle},
@@ -515,29 +630,18 @@ def run(args: argparse.Namespace) -> int:
         "target_fraction": TARGET_FRACTION,
         "target_met": None if fraction is None else bool(fraction >= TARGET_FRACTION),
         "baselines": base,
-        "wall_s": time.monotonic() - t0,
+        "wall_s": None,
     }  # fmt: skip
-    if args.summary is not None:
-        write_json_atomic(args.summary, summary)
-    if args.plots is not None:
-        plot(
-            result, maximum, args.plots / "snake_headlift.png", f"PIKo head lift, CACLA+RBF, seed {args.seed}"
-        )
-    frac = "n/a" if fraction is None else f"{100 * fraction:.1f} %"
-    log(
-        f"learned {learned:.4f} m vs maximum {maximum if maximum is None else round(maximum, 4)} m "
-        f"({frac}); held {HOLD_CHECK_S:.0f} s longer {result['learned_held_head_height_m']:.4f} m "
-        f"({'static' if result['learned_held_static'] else 'still moving'}); "
-        f"learning {result['wall_s']:.0f} s, total {summary['wall_s']:.0f} s"
-    )
-    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
     """Stand-alone entry point (``python -m``); ``hil experiment`` calls :func:`run` directly."""
     parser = argparse.ArgumentParser(prog="snake-headlift", description=__doc__)
     add_arguments(parser)
-    return run(parser.parse_args(argv))
+    from hil.experiments.executor import one_line_errors
+
+    with one_line_errors("snake-headlift"):
+        return run(parser.parse_args(argv))
 
 
 if __name__ == "__main__":

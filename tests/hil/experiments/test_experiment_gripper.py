@@ -71,10 +71,11 @@ def test_several_seeds_with_a_sweep_report_medians_and_resume(
     med = s["median"]
     assert set(med["total_drops"]) == {"supervised_normal", "supervised", "rl", "hybrid"}
     assert set(med["offset_sweep_supervised_drops"]) == {"0", "400"}
-    assert sorted(p.name for p in (tmp_path / "gsf.json.parts").iterdir()) == ["seed3.json", "seed4.json"]
+    units = [json.loads(line).get("unit") for line in (tmp_path / "gsf.jsonl").read_text().splitlines()]
+    assert sorted(units[1:]) == ["3", "4"]  # a header, then one line per seed
     capsys.readouterr()
-    assert main(args) == 0  # everything is on disk: nothing runs again
+    assert main([*args, "--resume"]) == 0  # everything is on disk: nothing runs again
     err = capsys.readouterr().err
-    assert err.count("reused") == 2 and "teacher" not in err
+    assert err.count("(from gsf.jsonl)") == 2 and "teacher" not in err, err
     assert json.loads(summary.read_text())["per_seed"] == s["per_seed"]
     assert main([*args[:-2], "--seeds", "4-3", "--summary", str(summary)]) == 2

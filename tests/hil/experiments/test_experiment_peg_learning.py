@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 from pathlib import Path
 
@@ -122,31 +123,32 @@ def test_cli_run_writes_summary_and_figure(tmp_path: Path) -> None:
     assert peg_learning.run(bad) == 2
 
 
-def test_a_killed_run_resumes_from_its_parts_and_redoes_bad_or_mismatched_ones(tmp_path: Path) -> None:
-    """Each finished (seed, controller) run is on disk at once; a rerun reuses only matching parts."""
+def test_a_killed_run_resumes_from_its_results_and_refuses_other_options(tmp_path: Path) -> None:
+    """Each finished (seed, controller) run is in the results file at once; --resume reuses them and
+    refuses the results of other options."""
+    from hil.experiments.executor import SeamError
+
     variant = VARIANTS[DEFAULT_VARIANT]
-    parts = tmp_path / "parts"
-    first = peg_learning.run_experiment(
-        [2], 2, ["open-loop", "pd-servo"], variant, jobs=1, progress=False, parts_dir=parts
+    results = tmp_path / "peg.jsonl"
+    run = functools.partial(
+        peg_learning.run_experiment, [2], 2, ["open-loop", "pd-servo"], variant, jobs=1, progress=False
     )
-    assert sorted(p.name for p in parts.iterdir()) == ["seed2-open-loop.json", "seed2-pd-servo.json"]
-    # Mark the stored open-loop part so reuse is visible; corrupt the pd-servo part.
-    stored = json.loads((parts / "seed2-open-loop.json").read_text())
+    first = run(results=results)
+    lines = results.read_text().splitlines()
+    assert sorted(json.loads(line)["unit"] for line in lines[1:]) == ["2/open-loop", "2/pd-servo"]
+    # Mark the stored open-loop run so reuse is visible; drop the pd-servo one (as a kill would).
+    stored = json.loads(lines[1])
     stored["result"]["wall_time_s"] = -1.0
-    (parts / "seed2-open-loop.json").write_text(json.dumps(stored))
-    (parts / "seed2-pd-servo.json").write_text("{not json")
-    again = peg_learning.run_experiment(
-        [2], 2, ["open-loop", "pd-servo"], variant, jobs=1, progress=False, parts_dir=parts
-    )
-    assert again["per_seed"]["2"]["open-loop"]["wall_time_s"] == -1.0  # reused
-    assert again["per_seed"]["2"]["pd-servo"]["wall_time_s"] >= 0.0  # redone
-    assert again["per_seed"]["2"]["pd-servo"]["per_trial"] == first["per_seed"]["2"]["pd-servo"]["per_trial"]
-    # Other options (here the trial count) never reuse a part made with different ones.
-    longer = peg_learning.run_experiment(
-        [2], 3, ["open-loop"], variant, jobs=1, progress=False, parts_dir=parts
-    )
-    assert longer["per_seed"]["2"]["open-loop"]["wall_time_s"] >= 0.0
-    assert len(longer["per_seed"]["2"]["open-loop"]["per_trial"]["steps"]) == 3
+    results.write_text("\n".join([lines[0], json.dumps(stored)]) + "\n")
+    again = run(results=results, resume=True)
+    reused, redone = sorted(again["per_seed"]["2"].items(), key=lambda kv: kv[1]["wall_time_s"])
+    assert reused[1]["wall_time_s"] == -1.0 and redone[1]["wall_time_s"] >= 0.0
+    assert again["per_seed"]["2"][redone[0]]["per_trial"] == first["per_seed"]["2"][redone[0]]["per_trial"]
+    # Other options (here the trial count) never mix with results made with different ones.
+    with pytest.raises(SeamError, match="another run's"):
+        peg_learning.run_experiment(
+            [2], 3, ["open-loop"], variant, jobs=1, progress=False, results=results, resume=True
+        )
 
 
 def _fixed_trials(controller: str, n: int, seed: int = 0) -> list[tuple[bool, int]]:
@@ -202,7 +204,7 @@ def test_trials_show_progress_as_plain_lines_off_a_terminal(
     lines = err.splitlines()
     assert [line for line in lines if "seed 2 open-loop: trial 1/3" in line and "s left" in line], err
     assert not [line for line in lines if "trial 3/3" in line]  # the run's own line says it is done
-    assert [line for line in lines if "seed 2 open-loop: done in" in line and "(1/1 runs done)" in line]
+    assert [line for line in lines if "seed 2/open-loop: done in" in line and "[1/1" in line], err
 
 
 @pytest.mark.parametrize("trials", [1, 6, 30, 800])

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import importlib.util
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -49,3 +50,34 @@ def test_short_run_counts_like_the_session() -> None:
     # Every step is in a failed episode (its run plus the failure tick) or in the final, balanced run.
     assert sum(t + 1 for t in s["episode_ticks"]) + balance == s["steps"]
     assert s["deterministic_eval"]["ticks"] <= balance
+
+
+def test_seeds_go_through_the_executor_seam(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """--seeds runs each seed as a unit of the seam: one line per seed in the results file, the
+    summary's per_seed, --resume running nothing again. PPO itself (the optional extra) is replaced
+    by a function of the seed so that this runs without it; the real one is above."""
+    import argparse
+    import json
+
+    calls: list[int] = []
+
+    def train(seed: int, **_: object) -> dict[str, object]:
+        calls.append(seed)
+        return {"seed": seed, "balanced": seed % 2 == 0, "failures": 10 * seed, "steps": 100 + seed,
+                "steps_to_balance": 100 + seed, "wall_to_balance_s": 1.0, "cpu_to_balance_s": 1.0,
+                "wall_s": 1.0, "stop_reason": "balanced", "longest_run_ticks": 5}  # fmt: skip
+
+    monkeypatch.setattr(ppo_beam, "train", train)
+    monkeypatch.setattr(ppo_beam, "_require_sb3", lambda: None)
+    parser = argparse.ArgumentParser()
+    ppo_beam.add_arguments(parser)
+    out = tmp_path / "ppo.json"
+    args = ["--seeds", "3-5", "--no-eval", "--quiet", "--json", str(out)]
+    assert ppo_beam.run(parser.parse_args(args)) == 0
+    assert sorted(calls) == [3, 4, 5]
+    lines = (tmp_path / "ppo.jsonl").read_text().splitlines()
+    assert sorted(json.loads(line)["unit"] for line in lines[1:]) == ["3", "4", "5"]
+    summary = json.loads(out.read_text())
+    assert summary["seeds"] == [3, 4, 5] and summary["per_seed"]["4"]["failures"] == 40
+    assert ppo_beam.run(parser.parse_args([*args, "--resume"])) == 0
+    assert sorted(calls) == [3, 4, 5]  # nothing ran again
