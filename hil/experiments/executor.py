@@ -482,7 +482,11 @@ def start_ray(spec: ExecutorSpec) -> bool:
         _check_reachable(spec.address)
     try:
         if spec.address is None:
+            # A new local instance (never one someone else started on this machine), advertised
+            # on loopback: a local run's traffic stays on this host.
             ray.init(
+                address="local",
+                _node_ip_address="127.0.0.1",
                 num_cpus=spec.jobs,
                 include_dashboard=False,
                 log_to_driver=False,

@@ -274,7 +274,13 @@ class _Driver:
         if address is None:
             # "local": a new instance even where a `ray start` cluster runs on this machine, which
             # ray.init() without an address would join (and refuse num_cpus for).
-            ray.init(address="local", num_cpus=cpus, include_dashboard=False, **common)
+            ray.init(
+                address="local",
+                _node_ip_address="127.0.0.1",
+                num_cpus=cpus,
+                include_dashboard=False,
+                **common,
+            )
         else:
             # The cluster runs this checkout's code, whatever its nodes have installed: the four
             # top-level packages, which sit side by side (in a checkout and in site-packages).
