@@ -125,6 +125,9 @@ def test_the_mismatched_rig_differs_only_in_the_simulated_truth() -> None:
     for table, keys in changed.items():
         a["backend"][table].update(keys)
     a["rig"]["id"], a["rig"]["description"] = b["rig"]["id"], b["rig"]["description"]
+    # The quick-start rig holds port slot 0 (8080/7447); the mismatched one takes its derived slot,
+    # so the two run side by side without clashing.
+    assert a["rig"].pop("port_slot") == 0 and "port_slot" not in b["rig"]
     assert a == b
 
 
