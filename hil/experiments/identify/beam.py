@@ -36,6 +36,7 @@ from hil.experiments.identify.drive import (
     Z95,
     Estimate,
     fit_drive,
+    rms,
 )
 from hil.experiments.identify.drive import covariance as _covariance
 from hil.experiments.identify.drive import drive_window as _motor_window
@@ -296,7 +297,7 @@ def identify_beam(
     n_fit = len(rec.t)
     if hold_out_s > 0:
         n_fit = int(np.searchsorted(rec.t, rec.t[-1] - hold_out_s))
-    fit_part = _slice(rec, 0, n_fit)
+    fit_part = rec.slice(0, n_fit)
     params = fit_ends(fit_part)
     angle_offset = fit_bumpers(fit_part, bumper_rad)
     if angle_offset is not None:
@@ -321,7 +322,7 @@ def identify_beam(
         "ball_residual_sigma_m": ball_sigma,
     }
     if n_fit < len(rec.t):
-        held = _slice(rec, n_fit, len(rec.t))
+        held = rec.slice(n_fit, len(rec.t))
         fit.fit["held_out"] = open_loop_error(held, params, bumper_rad, g, a_off)
         # The same test of the model one would assume without identifying (the nominal start values).
         nominal = dict(params)
@@ -334,14 +335,6 @@ def identify_beam(
         )
         fit.fit["held_out_nominal_model"] = open_loop_error(held, nominal, bumper_rad, g, a_off)
     return fit
-
-
-def _slice(rec: Recording, a: int, b: int) -> Recording:
-    return Recording(
-        rig=rec.rig, t=rec.t[a:b], command=rec.command[a:b],
-        sensors={k: v[a:b] for k, v in rec.sensors.items()}, units=rec.units,
-        mode=rec.mode[a:b], safety=rec.safety[a:b], note=rec.note,
-    )  # fmt: skip
 
 
 HEAD_SAMPLES = 6  # an open-loop window's initial state is fitted to its first samples only
@@ -396,10 +389,6 @@ def open_loop_error(
             _, coef2 = _project(y[idx[:h]][head], forced2[:h][head], basis2[:h][head])
             err = (y[idx] - forced2 - basis2 @ coef2)[h:]
             ball_err.append(err[~outlier[idx][h:]])
-
-    def rms(parts: list[np.ndarray]) -> float | None:
-        joined = np.concatenate(parts) if parts else np.array([])
-        return float(np.sqrt(np.mean(joined**2))) if len(joined) else None
 
     return {
         "seconds": float(t[-1] - t[0]) if len(t) else 0.0,

@@ -37,6 +37,12 @@ class Estimate:
         return {"value": self.value, "ci95": self.ci95, "unit": self.unit}
 
 
+def rms(parts: list[np.ndarray]) -> float | None:
+    """The root mean square over all of ``parts`` (None when they hold no sample)."""
+    joined = np.concatenate(parts) if parts else np.array([])
+    return float(np.sqrt(np.mean(joined**2))) if len(joined) else None
+
+
 def step(th: float, w: float, ku: float, tau: float, dt: float) -> tuple[float, float]:
     """Exact solution of th' = w, w' = (ku - w) / tau over dt with ku (= K u) constant."""
     if dt <= 0.0:

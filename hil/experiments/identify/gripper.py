@@ -44,8 +44,10 @@ from hil.experiments.identify.drive import (
     Z95,
     Estimate,
     covariance,
+    drive_window,
     fit_drive,
     project,
+    rms,
     windows,
 )
 from hil.experiments.identify.recording import Recording, RecordingError
@@ -433,7 +435,7 @@ def identify_gripper(
     n_fit = len(rec.t)
     if hold_out_s > 0:
         n_fit = int(np.searchsorted(rec.t, rec.t[-1] - hold_out_s))
-    part = _slice(rec, 0, n_fit)
+    part = rec.slice(0, n_fit)
     gap = part.sensors["finger_gap_mm"]
     drive = fit_drive(
         part.t, part.command, -gap, free_mask(part, gap_max_mm),
@@ -469,7 +471,7 @@ def identify_gripper(
         **counts,
     }
     if n_fit < len(rec.t):
-        held = _slice(rec, n_fit, len(rec.t))
+        held = rec.slice(n_fit, len(rec.t))
         limits = (gap_max_mm, force_max_mN)
         weight_mN = mass_g * g_m_s2
         fit.fit["held_out"] = open_loop_error(held, params, weight_mN, limits, slip_max_mm_s)
@@ -486,14 +488,6 @@ def identify_gripper(
     return fit
 
 
-def _slice(rec: Recording, a: int, b: int) -> Recording:
-    return Recording(
-        rig=rec.rig, t=rec.t[a:b], command=rec.command[a:b],
-        sensors={k: v[a:b] for k, v in rec.sensors.items()}, units=rec.units,
-        mode=rec.mode[a:b], safety=rec.safety[a:b], note=rec.note,
-    )  # fmt: skip
-
-
 def open_loop_error(
     rec: Recording, params: dict[str, Estimate], weight_mN: float, limits: tuple[float, float],
     slip_max_mm_s: float,
@@ -502,8 +496,6 @@ def open_loop_error(
     was not fitted on: the gap over free windows and the force (and gap) over contact windows of up
     to 2 s, each window's initial state fitted to its first HEAD_SAMPLES samples and the error taken
     over the rest; and the slip predicted from the measured force on steady sliding ticks."""
-    from hil.experiments.identify.drive import drive_window
-
     p = {name: e.value for name, e in params.items()}
     kv, tau, d = p["speed_per_V_mm_s"], p["tau_s"], p["delay_s"]
     t, u = rec.t, rec.command
@@ -539,10 +531,6 @@ def open_loop_error(
     )
     predicted = (weight_mN / (2.0 * force[steady]) - p["mu_kinetic"]) / p["mu_per_mm_s"]
     slip_err = [slip[steady] - np.maximum(predicted, 0.0)]
-
-    def rms(parts: list[np.ndarray]) -> float | None:
-        joined = np.concatenate(parts) if parts else np.array([])
-        return float(np.sqrt(np.mean(joined**2))) if len(joined) else None
 
     return {
         "seconds": float(t[-1] - t[0]) if len(t) else 0.0,

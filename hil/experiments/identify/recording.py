@@ -52,6 +52,14 @@ class Recording:
     def __len__(self) -> int:
         return len(self.t)
 
+    def slice(self, a: int, b: int) -> Recording:
+        """Ticks ``a`` .. ``b - 1`` (the fit part, or the held-out end)."""
+        return Recording(
+            rig=self.rig, t=self.t[a:b], command=self.command[a:b],
+            sensors={k: v[a:b] for k, v in self.sensors.items()}, units=self.units,
+            mode=self.mode[a:b], safety=self.safety[a:b], note=self.note,
+        )  # fmt: skip
+
 
 def read_recording(path: Path, rig: str | None = None) -> Recording:
     """The ticks of ``rig`` (or of the only rig) in the MCAP file ``path``: its first run, as a
