@@ -11,14 +11,13 @@ from __future__ import annotations
 import json
 import os
 import selectors
-import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from support import free_port
+from support import free_port, stop
 
 ROOT = Path(__file__).resolve().parents[3]
 HIL = [sys.executable, "-m", "hil.cli"]
@@ -84,16 +83,6 @@ def start_router(port: int) -> subprocess.Popen[bytes]:
     line = proc.stdout.readline().decode()  # "hil router: listening on ..." once it is up
     assert "listening" in line, (line, proc.stderr.read() if proc.poll() is not None else "")
     return proc
-
-
-def stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
 
 
 def test_fleet_survives_its_router(tmp_path: Path) -> None:

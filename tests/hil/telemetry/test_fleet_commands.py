@@ -13,7 +13,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import selectors
 import signal
 import subprocess
 import sys
@@ -21,10 +20,10 @@ import time
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import pytest
-from support import free_port
+from support import Output, free_port, stop
 
 from hil.config import load_config, ports
 
@@ -32,33 +31,6 @@ ROOT = Path(__file__).resolve().parents[3]
 HIL = [sys.executable, "-m", "hil.cli"]
 RIGS = ("fleet-x", "fleet-y", "fleet-z")
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
-
-
-class Output:
-    """A child's pipe, read without blocking past a deadline."""
-
-    def __init__(self, stream: IO[bytes] | None) -> None:
-        assert stream is not None
-        self.stream = stream
-        self.text = ""
-        os.set_blocking(stream.fileno(), False)
-
-    def wait_for(self, want: str, timeout_s: float) -> str:
-        """The first complete line containing ``want`` within ``timeout_s`` ('' if none came)."""
-        deadline = time.monotonic() + timeout_s
-        with selectors.DefaultSelector() as sel:
-            sel.register(self.stream, selectors.EVENT_READ)
-            while True:
-                for line in self.text.splitlines(keepends=True):
-                    if want in line and line.endswith("\n"):
-                        return line
-                left = deadline - time.monotonic()
-                if left <= 0 or not sel.select(left):
-                    return ""
-                chunk = os.read(self.stream.fileno(), 65536)
-                if not chunk:
-                    return ""
-                self.text += chunk.decode(errors="replace")
 
 
 def gripper_config(tmp: Path, rig_id: str, extra: str = "") -> Path:
@@ -86,16 +58,6 @@ def start_daemon(cfg: Path, *args: str) -> tuple[subprocess.Popen[bytes], Output
         stderr=subprocess.PIPE,
     )
     return proc, Output(proc.stderr)
-
-
-def stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
 
 
 def fleet(*args: str, timeout_s: float = 60.0) -> tuple[int, dict[str, Any], str]:
