@@ -313,10 +313,7 @@ def run(args: argparse.Namespace) -> int:
             f"first segment ({first['ticks']} ticks) position RMS {first['rms_position_m'] * 1e3:.2f} mm",
             file=sys.stderr,
         )
-    if finished.errors:
-        print(f"beam-crosscheck: {finished.error_line()}", file=sys.stderr)
-        return 1
-    return 0
+    return finished.exit_code("beam-crosscheck")
 
 
 def main(argv: list[str] | None = None) -> int:

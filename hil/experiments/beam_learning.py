@@ -439,10 +439,7 @@ def cmd_beam_learning(args: argparse.Namespace) -> int:
             f"median failures to balance {shown}; summary {args.summary}{plots}",
             file=sys.stderr,
         )
-    if finished.errors:
-        print(f"beam-learning: {finished.error_line()}", file=sys.stderr)
-        return 1
-    return 0
+    return finished.exit_code("beam-learning")
 
 
 def _span(seeds: list[int]) -> str:

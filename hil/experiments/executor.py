@@ -274,6 +274,14 @@ class Finished:
         more = f" (and {len(self.errors) - 1} more)" if len(self.errors) > 1 else ""
         return f"seed {first_key} raised {first['type']}: {first['message']}{more}; --resume reruns them"
 
+    def exit_code(self, experiment: str) -> int:
+        """An experiment's exit code once its summary is written: 1 (with :meth:`error_line` on
+        stderr, prefixed by ``experiment``) when a unit raised, else 0."""
+        if not self.errors:
+            return 0
+        print(f"{experiment}: {self.error_line()}", file=sys.stderr)
+        return 1
+
 
 # --- the results file --------------------------------------------------------------------------
 

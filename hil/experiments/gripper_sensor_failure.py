@@ -506,7 +506,4 @@ def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
         + (f", sweep (offset mN: median drops) {med['offset_sweep_supervised_drops']}" if offsets else "")
         + f"; summary {args.summary}"
     )
-    if finished.errors:
-        print(f"gripper-sensor-failure: {finished.error_line()}", file=sys.stderr)
-        return 1
-    return 0
+    return finished.exit_code("gripper-sensor-failure")

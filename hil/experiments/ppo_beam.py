@@ -320,10 +320,7 @@ def run(args: argparse.Namespace) -> int:
     for seed in seeds:
         if str(seed) in finished.results:
             _report(args, seed, finished.results[str(seed)])
-    if finished.errors:
-        print(f"ppo-beam: {finished.error_line()}", file=sys.stderr)
-        return 1
-    return 0
+    return finished.exit_code("ppo-beam")
 
 
 def _report(args: argparse.Namespace, seed: int, summary: dict[str, Any]) -> None:
