@@ -1,0 +1,66 @@
+"""Which numerical core runs the loop's hot path: ``fast`` (the default) or ``reference``.
+
+``reference`` is the project's original code: filterpy's Kalman filter, numpy's dense trace
+updates, the simulators' interpreted sub-steps. ``fast`` runs the same equations through
+kernels specialised to each model's structure, compiled by numba (:mod:`learners.jit`), and
+eligibility traces that touch only the boxes whose trace is above a floor. The two give the
+same failures, runs and learned state (to 1e-9; ``tests/hil/core/test_numerics.py``); the
+reference stays selectable to check that, and to measure the fast core against
+(docs/BENCHMARKS.md).
+
+The choice is made per process: the ``HIL_CORE`` environment variable (inherited by the
+experiments' worker processes), or ``hil run --core``; components read it when they are built.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+CORES = ("fast", "reference")
+ENV = "HIL_CORE"
+
+
+def _from_env() -> str:
+    value = os.environ.get(ENV, "fast").strip().lower() or "fast"
+    if value not in CORES:
+        raise ValueError(f"{ENV}={value!r}: expected one of {', '.join(CORES)}")
+    return value
+
+
+_core = _from_env()
+
+
+def core() -> str:
+    """The selected core: ``"fast"`` or ``"reference"``."""
+    return _core
+
+
+def fast() -> bool:
+    """True if components built now should use the fast core."""
+    return _core == "fast"
+
+
+def use(name: str) -> None:
+    """Select the core for components built from now on (and this process's worker processes).
+
+    Raises:
+        ValueError: if ``name`` is not one of :data:`CORES`.
+    """
+    global _core
+    if name not in CORES:
+        raise ValueError(f"core {name!r}: expected one of {', '.join(CORES)}")
+    _core = name
+    os.environ[ENV] = name
+
+
+@contextmanager
+def selected(name: str) -> Iterator[None]:
+    """Build with core ``name`` inside the block, then restore the previous choice."""
+    previous = _core
+    use(name)
+    try:
+        yield
+    finally:
+        use(previous)
