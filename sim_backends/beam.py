@@ -25,8 +25,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+import sim_backends.beam_kernel as beam_kernel
 from hil.common.errors import BackendError
+from hil.core import numerics
 from hil.core.backend import Command, Fault, Reading, SimulatedBackend
+from learners.jit import compiled
 from sim_backends.beam_sensors import BeamSensorModel, beam_spec
 from sim_backends.faults import FaultInjector
 
@@ -64,6 +67,15 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
         self._opened = False
         self._injector = FaultInjector(self.spec, np.random.default_rng(seed))
         self._gain_faults: list[Fault] = []  # the motor's: the injector handles the sensors' faults
+        # The fast core integrates in a compiled kernel (sim_backends/beam_kernel.py, the same
+        # operations as advance() below, which stays the reference); its state and parameters
+        # live in two small arrays for the call.
+        self._kernel = compiled(beam_kernel.advance_beam) if numerics.fast() else None
+        self._ks = np.zeros(4)
+        self._kp = np.zeros(beam_kernel.N_PARAMS)
+        self._kp[[beam_kernel.P_TAU, beam_kernel.P_K, beam_kernel.P_G]] = (self._tau, self._k, self._g)
+        self._kp[[beam_kernel.P_END, beam_kernel.P_BUMPER]] = (self._end, self._bumper)
+        self._kp[[beam_kernel.P_DAMPING, beam_kernel.P_ROUGHNESS]] = (self._damping, p.roughness_m_s_sqrt_s)
         self.reset(seed)
 
     # -- contract ------------------------------------------------------------------------------
@@ -152,6 +164,10 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
             return
         n = max(1, math.ceil(dt_s / self.config.physics.substep_s - 1e-9))
         h = dt_s / n
+        if self._kernel is not None:
+            self._advance_compiled(n, h)
+            self._t += dt_s
+            return
         tau = self._tau
         e = math.exp(-h / tau)
         k = self._motor_gain() if self._gain_faults else self._k
@@ -188,6 +204,15 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
             th, w = th1, w1
         self._x, self._v, self._th, self._w = x, v, th, w
         self._t += dt_s
+
+    def _advance_compiled(self, n: int, h: float) -> None:
+        """The fast core's :meth:`advance` of ``n`` sub-steps of ``h`` s (the kernel's, compiled)."""
+        s = self._ks
+        s[0], s[1], s[2], s[3] = self._x, self._v, self._th, self._w
+        self._kp[beam_kernel.P_K] = self._motor_gain() if self._gain_faults else self._k
+        walk, i0 = self._roughness_block(n)
+        self._kernel(s, self._kp, walk, i0, n, h, self._u)  # type: ignore[misc]
+        self._x, self._v, self._th, self._w = s.tolist()
 
     def _true_position_angle(self) -> tuple[float, float]:
         return self._x, self._th

@@ -52,6 +52,7 @@ class BeamSensorModel:
     _uniforms: list[list[float]]
     _draw: int
     _walk: list[float]
+    _walk_array: np.ndarray  # the same draws as _walk, for a compiled kernel
     _walk_i: int
 
     def _true_position_angle(self) -> tuple[float, float]:
@@ -61,18 +62,29 @@ class BeamSensorModel:
     def _roughness(self, n: int) -> list[float]:
         """``n`` standard normal draws for the surface-roughness random walk, from the block."""
         if self._walk_i + n > len(self._walk):
-            self._walk = self._rng.standard_normal(max(BLOCK, n)).tolist()
-            self._walk_i = 0
+            self._new_walk(n)
         i = self._walk_i
         self._walk_i = i + n
         return self._walk[i : i + n]
+
+    def _roughness_block(self, n: int) -> tuple[np.ndarray, int]:
+        """The same draws as :meth:`_roughness`, as (block, first index) for a compiled kernel."""
+        if self._walk_i + n > len(self._walk):
+            self._new_walk(n)
+        i = self._walk_i
+        self._walk_i = i + n
+        return self._walk_array, i
+
+    def _new_walk(self, n: int) -> None:
+        self._walk_array = self._rng.standard_normal(max(BLOCK, n))
+        self._walk = self._walk_array.tolist()
+        self._walk_i = 0
 
     def _refill(self) -> None:
         self._normals = self._rng.standard_normal((BLOCK, 2)).tolist()
         self._uniforms = self._rng.random((BLOCK, 2)).tolist()
         self._draw = 0
-        self._walk = self._rng.standard_normal(BLOCK).tolist()
-        self._walk_i = 0
+        self._new_walk(BLOCK)
 
     def _sample(self) -> Reading:
         noise = self.config.noise

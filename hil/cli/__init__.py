@@ -97,6 +97,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:  # plain `hil`: what it can do, not a usage error
         parser.print_help()
         return EXIT_OK
+    from hil.core import numerics
+
+    if numerics.env_problem() is not None:
+        print(f"hil: error: {numerics.env_problem()}", file=sys.stderr)
+        return EXIT_CONFIG
     try:
         if args.command == "run":
             from hil.cli.run import cmd_run

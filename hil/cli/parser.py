@@ -64,6 +64,12 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--seed", type=int, default=0, help="seed of the simulated rig and the learner (default 0)"
     )
+    parser.add_argument(
+        "--core",
+        choices=("fast", "reference"),
+        help="numerical core of the hot path: fast (compiled kernels, the default; HIL_CORE) or "
+        "reference (the original numpy/filterpy code; the same results)",
+    )
     limit = parser.add_mutually_exclusive_group()
     limit.add_argument("--ticks", type=positive_int, help="stop after N ticks")
     limit.add_argument(

@@ -26,6 +26,8 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
+from hil.core import numerics
+
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
@@ -228,6 +230,10 @@ class _GatedKalman(Filter):
             return GATE_RESYNC
         return GATE_REJECT
 
+    def consecutive_rejects(self) -> list[int]:
+        """How many ticks in a row the gate has rejected each measured component (0 after a take)."""
+        return list(self._consecutive)
+
     def state_dict(self) -> dict[str, Any]:
         return {
             "kind": self.kind,
@@ -305,7 +311,56 @@ class BeamKalmanFilter(_GatedKalman):
         self._r1 = config.angle_sigma_rad**2
         self._bumper = math.radians(config.model_bumper_deg)
         self._end = config.model_end_m
+        self._kernel: Any = None
+        if numerics.fast():
+            self._fast_buffers()
         self.reset()
+
+    def _fast_buffers(self) -> None:
+        """The fast core's buffers (hil/core/kalman_kernel.py): the model in, x and P bound to them."""
+        from hil.core import kalman_kernel as kk
+        from learners.jit import compiled
+
+        kf = self.kf
+        b = np.zeros(kk.B_SIZE)
+        b[kk.B_F : kk.B_F + 16] = kf.F.ravel()
+        b[kk.B_B : kk.B_B + 4] = kf.B.ravel()
+        b[kk.B_Q : kk.B_Q + 16] = kf.Q.ravel()
+        b[kk.B_H : kk.B_H + 8] = kf.H.ravel()
+        b[kk.B_R : kk.B_R + 4] = kf.R.ravel()
+        b[kk.B_GATE2], b[kk.B_BUMPER], b[kk.B_END] = self._gate2, self._bumper, self._end
+        ib = np.zeros(kk.I_SIZE, dtype=np.int64)
+        ib[kk.I_MAX_REJECTS] = self.config.gate_max_rejects
+        self._b, self._ib, self._kk = b, ib, kk
+        self._kernel = compiled(kk.beam_kalman_tick)
+
+    def _bind(self) -> None:
+        """Copy kf.x and kf.P into the fast core's buffer and make them views of it again."""
+        b, kk, kf = self._b, self._kk, self.kf
+        b[kk.B_X : kk.B_X + 4] = np.asarray(kf.x, dtype=float).ravel()
+        b[kk.B_P : kk.B_P + 16] = np.asarray(kf.P, dtype=float).ravel()
+        kf.x = b[kk.B_X : kk.B_X + 4].reshape(4, 1)
+        kf.P = b[kk.B_P : kk.B_P + 16].reshape(4, 4)
+        self._ib[kk.I_CONSEC0 : kk.I_CONSEC1 + 1] = self._consecutive
+
+    def reset(self) -> None:
+        super().reset()
+        if self._kernel is not None:
+            self._bind()
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        if self._kernel is not None:
+            self._bind()
+
+    def consecutive_rejects(self) -> list[int]:
+        if self._kernel is not None:  # the counters live in the kernel's buffer
+            self._consecutive = self._ib[self._kk.I_CONSEC0 : self._kk.I_CONSEC1 + 1].tolist()
+        return super().consecutive_rejects()
+
+    def state_dict(self) -> dict[str, Any]:
+        self.consecutive_rejects()  # brings the fast core's counters into _consecutive
+        return super().state_dict()
 
     def _initialise(self, reading: Reading) -> None:
         c = self.config
@@ -319,6 +374,16 @@ class BeamKalmanFilter(_GatedKalman):
         self._initialised = True
 
     def update(self, reading: Reading, command_V: float) -> State:
+        if self._kernel is None:
+            return self._update_reference(reading, command_V)
+        if self._initialised:
+            return self._update_fast(reading, command_V)
+        state = self._update_reference(reading, command_V)  # the initialising tick: rare
+        self._bind()
+        return state
+
+    def _update_reference(self, reading: Reading, command_V: float) -> State:
+        """The tick with filterpy's predict and update (the reference core's, and every first tick)."""
         kf = self.kf
         values = reading.values.tolist()  # Python floats: scalar numpy indexing costs ~0.1 us each
         values[0] -= self.config.position_offset_m  # the sensors' offsets ([filter], hil identify)
@@ -363,6 +428,28 @@ class BeamKalmanFilter(_GatedKalman):
                 _innovation(nu1, s1, gate1, abs(x2) >= self._bumper),
             )
         return State(reading.t, np.array(estimate), kf.P.diagonal().copy(), reading, rejected, innovation)
+
+    def _update_fast(self, reading: Reading, command_V: float) -> State:
+        """:meth:`update` of a predicting tick, by the compiled kernel (same equations, same gate)."""
+        values = reading.values.tolist()
+        z0 = values[0] - self.config.position_offset_m
+        z1 = values[1] - self.config.angle_offset_rad
+        switches = len(values) > 3
+        right = switches and values[3] > 0.5
+        left = switches and values[2] > 0.5
+        b, ib, kk = self._b, self._ib, self._kk
+        if self._kernel(b, ib, command_V, z0, z1, 1 if right else -1 if left else 0) < 0:
+            raise np.linalg.LinAlgError("singular innovation covariance")
+        nu0, s0, nu1, s1, x0, x2 = b[kk.B_NU0 : kk.B_PRIOR2 + 1].tolist()
+        gate0, gate1 = ib[kk.I_GATE0 : kk.I_GATE1 + 1].tolist()
+        rejected = (gate0 == GATE_REJECT) + (gate1 == GATE_REJECT)
+        self.rejected_total += rejected
+        innovation = (
+            _innovation(nu0, s0, gate0, right or left or abs(x0) >= self._end),
+            _innovation(nu1, s1, gate1, abs(x2) >= self._bumper),
+        )
+        x, variance = b[kk.B_X : kk.B_X + 4].copy(), self.kf.P.diagonal().copy()
+        return State(reading.t, x, variance, reading, rejected, innovation)
 
     def _project(self, x: list[float], values: list[float]) -> bool:
         """Enforce what the rig's geometry makes certain (bumpers and end stops) on estimate ``x``.

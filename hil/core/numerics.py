@@ -22,14 +22,19 @@ CORES = ("fast", "reference")
 ENV = "HIL_CORE"
 
 
-def _from_env() -> str:
+def _from_env() -> tuple[str, str | None]:
     value = os.environ.get(ENV, "fast").strip().lower() or "fast"
     if value not in CORES:
-        raise ValueError(f"{ENV}={value!r}: expected one of {', '.join(CORES)}")
-    return value
+        return "fast", f"{ENV}={value!r}: expected one of {', '.join(CORES)}"
+    return value, None
 
 
-_core = _from_env()
+_core, _env_problem = _from_env()
+
+
+def env_problem() -> str | None:
+    """What is wrong with ``HIL_CORE`` (the ``hil`` command stops with this line), or None."""
+    return _env_problem
 
 
 def core() -> str:

@@ -38,6 +38,7 @@ import numpy as np
 
 from hil.common.errors import CheckpointError, CorruptCheckpointError, HilError, LearnerStateError
 from hil.common.progress import ProgressLine, TickRate
+from hil.core import numerics
 from hil.core.backend import Command, Reading, RecordingEnded
 from hil.core.checkpoint import CheckpointStore, first_nonfinite, layout_mismatch
 from hil.core.clock import Clock
@@ -868,6 +869,7 @@ class Session:
             "backend": cfg.backend.kind + (f":{cfg.backend.model}" if hasattr(cfg.backend, "model") else ""),
             "learner": self.rig.learner.kind,
             "filter": cfg.filter.kind,
+            "core": numerics.core(),
             "seed": self.options.seed,
             "mode": "lockstep" if self.options.lockstep else "realtime",
             "ticks": self.session_ticks,

@@ -349,7 +349,7 @@ def test_state_dict_round_trip_during_gated_rejections() -> None:
     a = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
     for r in readings[:42]:  # two ticks into the step: two consecutive rejections so far
         a.update(r, 0.0)
-    assert a._consecutive[0] == 2
+    assert a.consecutive_rejects()[0] == 2
     b = BeamKalmanFilter(KalmanConfig(), PERIOD_S)
     b.load_state_dict(a.state_dict())
     for r in readings[42:]:
