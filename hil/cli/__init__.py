@@ -18,6 +18,7 @@
                    [--variant NAME] [--baselines-window-only] [--jobs N] [--summary PATH] [--plots DIR]
     hil experiment snake-headlift [--seed N] [--episodes 500] [--summary PATH] [--plots DIR]
     hil experiment beam-crosscheck [--seed N] [--summary PATH] [--plots DIR]
+    hil experiment core-equivalence [--config PATH] [--seeds 0-9] [--ticks N | --duration S]
     hil experiment gripper-sensor-failure [--seed N | --seeds A-B] [--tests N] [--offsets MN,...]
                    --summary PATH [--plots DIR]
     hil monitor [--connect ENDPOINT] [--mode peer|client] [--json] [RIG ...]
@@ -173,6 +174,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.experiments import snake_headlift
 
             return snake_headlift.run(args)
+        if args.command == "experiment" and args.experiment == "core-equivalence":
+            from hil.experiments import core_equivalence
+
+            return core_equivalence.run(args)
         if args.command == "experiment" and args.experiment == "faults":
             from hil.experiments import faults
 

@@ -316,6 +316,11 @@ def build_parser() -> argparse.ArgumentParser:
         fill=arguments_of("hil.experiments.beam_crosscheck"),
     )
     exp_sub.add_parser(
+        "core-equivalence",
+        help="the fast core against the reference: the same runs, seed by seed (docs/BENCHMARKS.md)",
+        fill=arguments_of("hil.experiments.core_equivalence"),
+    )
+    exp_sub.add_parser(
         "faults",
         help="the fault matrix (every row: safe commands, checkpoints intact), or --soak",
         fill=arguments_of("hil.experiments.faults"),

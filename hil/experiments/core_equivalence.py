@@ -9,8 +9,10 @@ the learner's state_dict and of the filter's. ``hil experiment core-equivalence`
 
 from __future__ import annotations
 
+import argparse
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -95,3 +97,71 @@ def compare_seed(config: HilConfig, seed: int, **limits: Any) -> SeedComparison:
         (ref_wall, fast_wall),
         mismatched,
     )
+
+
+DEFAULT_CONFIGS = ("deploy/beam-sim.toml", "deploy/gripper-sim.toml")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The experiment's options, for the CLI's ``experiment core-equivalence`` sub-parser."""
+    parser.add_argument(
+        "--config",
+        type=Path,
+        action="append",
+        help="rig config (repeatable; default the analytic beam and gripper)",
+    )
+    parser.add_argument("--seeds", default="0-9", help="seeds, e.g. 0-9 or 1,4,7 (default 0-9)")
+    limit = parser.add_mutually_exclusive_group()
+    limit.add_argument("--ticks", type=int, metavar="N", help="each run's ticks (default: --duration 600)")
+    limit.add_argument("--duration", type=float, default=600.0, metavar="S", help="each run's loop time, s")
+    parser.add_argument("--json", type=Path, metavar="PATH", help="write the table here")
+    parser.add_argument("--quiet", action="store_true", help="no line per seed")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Compare the cores seed by seed; exit 0 if every run is the same, 1 if one differs.
+
+    Raises:
+        SeamError: for a bad ``--seeds``.
+        ConfigError: for a config that does not load.
+    """
+    from hil.common.files import write_json_atomic
+    from hil.config import load_config
+    from hil.experiments.executor import parse_seeds
+
+    seeds = parse_seeds(args.seeds, bare="seed")
+    limits: dict[str, Any] = (
+        {"max_ticks": args.ticks} if args.ticks is not None else {"duration_s": args.duration}
+    )
+    rows: list[dict[str, Any]] = []
+    for path in args.config or [Path(p) for p in DEFAULT_CONFIGS]:
+        config = load_config(path)
+        for seed in seeds:
+            c = compare_seed(config, seed, **limits)
+            row = {
+                "config": str(path),
+                "seed": seed,
+                "same": c.ok(0.0),
+                "failures": list(c.counts["failures"]),
+                "longest_run_ticks": list(c.counts["longest_run_ticks"]),
+                "ticks": list(c.counts["ticks"]),
+                "mismatched": c.mismatched,
+                "learner_max_diff": c.learner_diff,
+                "filter_max_diff": c.filter_diff,
+                "wall_s": [round(w, 3) for w in c.wall_s],
+            }
+            rows.append(row)
+            if not args.quiet:
+                print(
+                    f"{path} seed {seed}: failures {c.counts['failures'][0]} / {c.counts['failures'][1]}, "
+                    f"longest {c.counts['longest_run_ticks'][0]} / {c.counts['longest_run_ticks'][1]}, "
+                    f"state diff {max(c.learner_diff, c.filter_diff):.1e}, "
+                    f"wall {c.wall_s[0]:.1f} / {c.wall_s[1]:.1f} s (reference / fast)"
+                    + ("" if c.ok(0.0) else f"  DIFFERENT: {', '.join(c.mismatched) or 'state'}"),
+                    flush=True,
+                )
+    same = all(r["same"] for r in rows)
+    print(f"core-equivalence: {sum(r['same'] for r in rows)}/{len(rows)} runs the same under both cores")
+    if args.json is not None:
+        write_json_atomic(args.json, {"limits": limits, "runs": rows, "all_same": same})
+    return 0 if same else 1
