@@ -76,6 +76,8 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
         self._kp[[beam_kernel.P_TAU, beam_kernel.P_K, beam_kernel.P_G]] = (self._tau, self._k, self._g)
         self._kp[[beam_kernel.P_END, beam_kernel.P_BUMPER]] = (self._end, self._bumper)
         self._kp[[beam_kernel.P_DAMPING, beam_kernel.P_ROUGHNESS]] = (self._damping, p.roughness_m_s_sqrt_s)
+        if self._kernel is not None:  # compile (or load from numba's cache) now, not on the first tick
+            self._kernel(self._ks.copy(), self._kp, np.zeros(1), 0, 1, 0.001, 0.0)
         self.reset(seed)
 
     # -- contract ------------------------------------------------------------------------------

@@ -26,10 +26,12 @@ def cmd_run(args: argparse.Namespace, command_source: Callable[[float], float] |
     from hil.service.realtime import SlackCollector, SpinClock, apply_realtime
 
     config = load_config(args.config)
-    if getattr(args, "core", None) is not None:  # excite shares these arguments
-        from hil.core import numerics
+    from hil.core import numerics
 
+    if getattr(args, "core", None) is not None:  # excite shares these arguments
         numerics.use(args.core)
+    if numerics.note() is not None:
+        print(f"hil: note: {numerics.note()}", file=sys.stderr)
     if args.sched_fifo is not None or args.cpu is not None:
         if args.sched_fifo is not None and not 0 <= args.sched_fifo <= 99:
             raise ConfigError(args.config, "realtime.sched_fifo_priority", "--sched-fifo must be 0-99")

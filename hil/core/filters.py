@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
+from hil.core import kalman_kernel as kk
 from hil.core import numerics
 
 if TYPE_CHECKING:
@@ -318,7 +319,6 @@ class BeamKalmanFilter(_GatedKalman):
 
     def _fast_buffers(self) -> None:
         """The fast core's buffers (hil/core/kalman_kernel.py): the model in, x and P bound to them."""
-        from hil.core import kalman_kernel as kk
         from learners.jit import compiled
 
         kf = self.kf
@@ -331,12 +331,14 @@ class BeamKalmanFilter(_GatedKalman):
         b[kk.B_GATE2], b[kk.B_BUMPER], b[kk.B_END] = self._gate2, self._bumper, self._end
         ib = np.zeros(kk.I_SIZE, dtype=np.int64)
         ib[kk.I_MAX_REJECTS] = self.config.gate_max_rejects
-        self._b, self._ib, self._kk = b, ib, kk
+        self._b, self._ib = b, ib
         self._kernel = compiled(kk.beam_kalman_tick)
+        # Compile (or load from numba's cache) now, on scratch buffers, not on the loop's first tick.
+        self._kernel(b.copy(), ib.copy(), 0.0, 0.0, 0.0, 0)
 
     def _bind(self) -> None:
         """Copy kf.x and kf.P into the fast core's buffer and make them views of it again."""
-        b, kk, kf = self._b, self._kk, self.kf
+        b, kf = self._b, self.kf
         b[kk.B_X : kk.B_X + 4] = np.asarray(kf.x, dtype=float).ravel()
         b[kk.B_P : kk.B_P + 16] = np.asarray(kf.P, dtype=float).ravel()
         kf.x = b[kk.B_X : kk.B_X + 4].reshape(4, 1)
@@ -355,7 +357,7 @@ class BeamKalmanFilter(_GatedKalman):
 
     def consecutive_rejects(self) -> list[int]:
         if self._kernel is not None:  # the counters live in the kernel's buffer
-            self._consecutive = self._ib[self._kk.I_CONSEC0 : self._kk.I_CONSEC1 + 1].tolist()
+            self._consecutive = self._ib[kk.I_CONSEC0 : kk.I_CONSEC1 + 1].tolist()
         return super().consecutive_rejects()
 
     def state_dict(self) -> dict[str, Any]:
@@ -437,7 +439,7 @@ class BeamKalmanFilter(_GatedKalman):
         switches = len(values) > 3
         right = switches and values[3] > 0.5
         left = switches and values[2] > 0.5
-        b, ib, kk = self._b, self._ib, self._kk
+        b, ib = self._b, self._ib
         if self._kernel(b, ib, command_V, z0, z1, 1 if right else -1 if left else 0) < 0:
             raise np.linalg.LinAlgError("singular innovation covariance")
         nu0, s0, nu1, s1, x0, x2 = b[kk.B_NU0 : kk.B_PRIOR2 + 1].tolist()

@@ -37,14 +37,34 @@ def env_problem() -> str | None:
     return _env_problem
 
 
-def core() -> str:
-    """The selected core: ``"fast"`` or ``"reference"``."""
+def requested() -> str:
+    """The core asked for: ``"fast"`` or ``"reference"``."""
     return _core
 
 
 def fast() -> bool:
-    """True if components built now should use the fast core."""
-    return _core == "fast"
+    """True if components built now should use the fast core: it is asked for and numba can
+    compile here (:func:`learners.jit.available`; else the reference runs, see :func:`note`)."""
+    if _core != "fast":
+        return False
+    from learners import jit
+
+    return jit.available()
+
+
+def core() -> str:
+    """The core that components built now use: ``"fast"`` or ``"reference"``."""
+    return "fast" if fast() else "reference"
+
+
+def note() -> str | None:
+    """One line when the fast core was asked for but cannot run here (the reference runs), else None."""
+    if _core != "fast":
+        return None
+    from learners import jit
+
+    reason = jit.unavailable_reason()
+    return None if reason is None else f"the reference core runs: {reason}"
 
 
 def use(name: str) -> None:

@@ -108,3 +108,19 @@ def test_a_lockstep_run_is_the_same_under_both_cores(seed: int) -> None:
     assert not c.mismatched, c.counts
     assert c.learner_diff == 0.0 and c.filter_diff == 0.0
     assert c.counts["failures"][0] > 5  # a learning run, failures and recoveries included
+
+
+def test_without_a_jit_the_reference_core_runs_and_says_so(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Under systemd's MemoryDenyWriteExecute= numba cannot map code: nothing fails, the
+    components are the reference's, and the run says why in one line."""
+    from learners import jit
+
+    monkeypatch.setattr(jit, "_numba", None)
+    monkeypatch.setattr(jit, "_unavailable", "numba cannot compile here (Operation not permitted)")
+    with numerics.selected("fast"):
+        assert not numerics.fast() and numerics.core() == "reference"
+        assert numerics.note() == "the reference core runs: numba cannot compile here (Operation not permitted)"
+        assert BeamKalmanFilter(BEAM.filter, 0.05)._kernel is None
+        assert BeamSim(BEAM.backend, clock=VirtualClock(), seed=0)._kernel is None  # type: ignore[arg-type]
+    with numerics.selected("reference"):
+        assert numerics.note() is None
