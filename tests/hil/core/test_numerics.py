@@ -119,7 +119,9 @@ def test_without_a_jit_the_reference_core_runs_and_says_so(monkeypatch: pytest.M
     monkeypatch.setattr(jit, "_unavailable", "numba cannot compile here (Operation not permitted)")
     with numerics.selected("fast"):
         assert not numerics.fast() and numerics.core() == "reference"
-        assert numerics.note() == "the reference core runs: numba cannot compile here (Operation not permitted)"
+        assert numerics.note() == (
+            "the reference core runs: numba cannot compile here (Operation not permitted)"
+        )
         assert BeamKalmanFilter(BEAM.filter, 0.05)._kernel is None
         assert BeamSim(BEAM.backend, clock=VirtualClock(), seed=0)._kernel is None  # type: ignore[arg-type]
     with numerics.selected("reference"):
