@@ -326,15 +326,17 @@ class BeamKalmanFilter(_GatedKalman):
         b[kk.B_F : kk.B_F + 16] = kf.F.ravel()
         b[kk.B_B : kk.B_B + 4] = kf.B.ravel()
         b[kk.B_Q : kk.B_Q + 16] = kf.Q.ravel()
-        b[kk.B_H : kk.B_H + 8] = kf.H.ravel()
+        b[kk.B_H : kk.B_H + 8] = kf.H.ravel()  # the kernel takes H as the selection it is (checked)
+        if not np.array_equal(kf.H, [[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]]):
+            raise AssertionError("the beam kernel assumes position and angle are measured directly")
         b[kk.B_R : kk.B_R + 4] = kf.R.ravel()
         b[kk.B_GATE2], b[kk.B_BUMPER], b[kk.B_END] = self._gate2, self._bumper, self._end
         ib = np.zeros(kk.I_SIZE, dtype=np.int64)
         ib[kk.I_MAX_REJECTS] = self.config.gate_max_rejects
-        self._b, self._ib = b, ib
+        self._b, self._ib, self._out = b, ib, np.zeros(kk.O_SIZE)
         self._kernel = compiled(kk.beam_kalman_tick)
         # Compile (or load from numba's cache) now, on scratch buffers, not on the loop's first tick.
-        self._kernel(b.copy(), ib.copy(), 0.0, 0.0, 0.0, 0)
+        self._kernel(b.copy(), ib.copy(), self._out, 0.0, 0.0, 0.0, 0)
 
     def _bind(self) -> None:
         """Copy kf.x and kf.P into the fast core's buffer and make them views of it again."""
@@ -439,18 +441,18 @@ class BeamKalmanFilter(_GatedKalman):
         switches = len(values) > 3
         right = switches and values[3] > 0.5
         left = switches and values[2] > 0.5
-        b, ib = self._b, self._ib
-        if self._kernel(b, ib, command_V, z0, z1, 1 if right else -1 if left else 0) < 0:
+        out = self._out
+        if self._kernel(self._b, self._ib, out, command_V, z0, z1, 1 if right else -1 if left else 0) < 0:
             raise np.linalg.LinAlgError("singular innovation covariance")
-        nu0, s0, nu1, s1, x0, x2 = b[kk.B_NU0 : kk.B_PRIOR2 + 1].tolist()
-        gate0, gate1 = ib[kk.I_GATE0 : kk.I_GATE1 + 1].tolist()
+        nu0, s0, nu1, s1, x0, x2, g0, g1, e0, e1, e2, e3, v0, v1, v2, v3 = out.tolist()
+        gate0, gate1 = int(g0), int(g1)
+        x, variance = np.array((e0, e1, e2, e3)), np.array((v0, v1, v2, v3))
         rejected = (gate0 == GATE_REJECT) + (gate1 == GATE_REJECT)
         self.rejected_total += rejected
         innovation = (
             _innovation(nu0, s0, gate0, right or left or abs(x0) >= self._end),
             _innovation(nu1, s1, gate1, abs(x2) >= self._bumper),
         )
-        x, variance = b[kk.B_X : kk.B_X + 4].copy(), self.kf.P.diagonal().copy()
         return State(reading.t, x, variance, reading, rejected, innovation)
 
     def _project(self, x: list[float], values: list[float]) -> bool:

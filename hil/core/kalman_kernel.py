@@ -8,7 +8,8 @@ gate of each measured component, the joint or the sequential update in Joseph fo
 P = (I - K H) P (I - K H)' + K R K'), and the projection onto the rig's geometry.
 
 Bit for bit, not to rounding: the products are ``np.dot`` in filterpy's order, which numba hands
-to the same BLAS routine (dgemm) numpy calls, and the elementwise steps are filterpy's. It has to
+to the same BLAS routine (dgemm) numpy calls (where one is a selection or an elementwise product
+in disguise it is taken as that: the same numbers), and the elementwise steps are filterpy's. It has to
 be: a difference of 1e-16 in one command grows, through the ball's double integrator and unseen
 below the sensors' quantum, into a different reading after some thousand ticks and from there
 into a different run (measured: plain loops, which round differently, changed 2 of 3 seeds'
@@ -40,15 +41,29 @@ B_SIZE = 77
 I_CONSEC0, I_CONSEC1, I_MAX_REJECTS, I_GATE0, I_GATE1, I_CHANGED = range(6)
 I_SIZE = 6
 
+# The out array: what the caller reads after a tick, in one tolist().
+O_NU0, O_S0, O_NU1, O_S1, O_PRIOR0, O_PRIOR2, O_GATE0, O_GATE1 = range(8)
+O_X, O_VAR = 8, 12
+O_SIZE = 16
+
 GATE_USE, GATE_REJECT, GATE_RESYNC = 0, 1, 2  # as hil.core.filters' (kept equal by a test)
 
 
-def beam_kalman_tick(b: np.ndarray, ib: np.ndarray, u: float, z0: float, z1: float, contact: int) -> int:
+def beam_kalman_tick(
+    b: np.ndarray, ib: np.ndarray, out: np.ndarray, u: float, z0: float, z1: float, contact: int
+) -> int:
     """One predicted tick of the beam's gated Kalman filter, in place on the buffers.
+
+    Products with H (a selection: position and angle are measured directly), with the 1x1 input
+    and with the diagonal R are taken as the selections and elementwise products they are: each
+    sum there has one non-zero term, which BLAS computes exactly as the product itself, so they
+    are bit for bit filterpy's (the tests compare). The other eight products go to BLAS.
 
     Args:
         b: the float buffer (``B_*``): x and P are updated; the innovations are written.
         ib: the int buffer (``I_*``): the reject counters are updated; the gates are written.
+        out: 16 floats written for the caller (``O_*``): innovations, variances, prior position
+            and angle, the two gates, the estimate, its variances (one ``tolist()`` reads them all).
         u: the voltage held since the last tick, V.
         z0, z1: the position (m) and angle (rad) readings, offsets removed (NaN when missing).
         contact: 1 for the right end switch closed, -1 for the left, 0 for neither (or no switches).
@@ -59,14 +74,12 @@ def beam_kalman_tick(b: np.ndarray, ib: np.ndarray, u: float, z0: float, z1: flo
     x = b[B_X : B_X + 4].reshape(4, 1)
     p = b[B_P : B_P + 16].reshape(4, 4)
     f = b[B_F : B_F + 16].reshape(4, 4)
-    bu = b[B_B : B_B + 4].reshape(4, 1)
     q = b[B_Q : B_Q + 16].reshape(4, 4)
-    h = b[B_H : B_H + 8].reshape(2, 4)
     r = b[B_R : B_R + 4].reshape(2, 2)
     # Predict (filterpy's predict): x = F x + B u, P = F P F' + Q.
-    uu = np.empty((1, 1))
-    uu[0, 0] = u
-    x[:, :] = np.dot(f, x) + np.dot(bu, uu)
+    fx = np.dot(f, x)
+    for i in range(4):
+        x[i, 0] = fx[i, 0] + b[B_B + i] * u
     p[:, :] = np.dot(np.dot(f, p), f.T) + q
     r0, r1 = r[0, 0], r[1, 1]
     x0, x2 = x[0, 0], x[2, 0]
@@ -92,37 +105,46 @@ def beam_kalman_tick(b: np.ndarray, ib: np.ndarray, u: float, z0: float, z1: flo
                 g = GATE_RESYNC
         ib[I_GATE0 + c] = g
     ok0, ok1 = ib[I_GATE0] != GATE_REJECT, ib[I_GATE1] != GATE_REJECT
-    eye = np.eye(4)
     if ok0 and ok1:
-        # LeanKalmanFilter.update (filterpy's equations, the 2x2 inverse in closed form).
-        zz = np.empty((2, 1))
-        zz[0, 0], zz[1, 0] = z0, z1
-        pht = np.dot(p, h.T)
-        sm = np.dot(h, pht) + r
-        sa, sb, sc, sd = sm[0, 0], sm[0, 1], sm[1, 0], sm[1, 1]
+        # LeanKalmanFilter.update: K = P H' S^-1 (the 2x2 inverse in closed form, as
+        # hil.core.filters._inverse_2x2), x += K (z - H x), P = (I-KH) P (I-KH)' + K R K'.
+        pht = np.empty((4, 2))  # P H'
+        for i in range(4):
+            pht[i, 0], pht[i, 1] = p[i, 0], p[i, 2]
+        sa, sb = pht[0, 0] + r[0, 0], pht[0, 1] + r[0, 1]  # S = H P H' + R
+        sc, sd = pht[2, 0] + r[1, 0], pht[2, 1] + r[1, 1]
         det = sa * sd - sb * sc
         if det == 0.0:
             return -1
         si = np.empty((2, 2))
         si[0, 0], si[0, 1], si[1, 0], si[1, 1] = sd / det, -sb / det, -sc / det, sa / det
         k = np.dot(pht, si)
-        x[:, :] = x + np.dot(k, zz - np.dot(h, x))
-        i_kh = eye - np.dot(k, h)
-        p[:, :] = np.dot(np.dot(i_kh, p), i_kh.T) + np.dot(np.dot(k, r), k.T)
+        y = np.empty((2, 1))
+        y[0, 0], y[1, 0] = z0 - x0, z1 - x2
+        x[:, :] = x + np.dot(k, y)
+        i_kh = np.eye(4)
+        kr = np.empty((4, 2))  # K R, R diagonal
+        for i in range(4):
+            i_kh[i, 0] -= k[i, 0]
+            i_kh[i, 2] -= k[i, 1]
+            kr[i, 0], kr[i, 1] = k[i, 0] * r[0, 0], k[i, 1] * r[1, 1]
+        p[:, :] = np.dot(np.dot(i_kh, p), i_kh.T) + np.dot(kr, k.T)
     elif ok0 or ok1:
-        # filterpy's update_sequential of the one component taken.
-        c = 0 if ok0 else 1
-        zi = np.empty((1, 1))
-        zi[0, 0] = z0 if ok0 else z1
-        hi = h[c : c + 1, :].copy()  # C-contiguous, as BLAS wants it
-        ri = r[c : c + 1, c : c + 1].copy()
-        yi = zi - np.dot(hi, x)
-        pht = np.dot(p, hi.T)
-        si = np.dot(hi, pht) + ri
-        ki = pht * (1.0 / si)
-        i_kh = eye - np.dot(ki, hi)
-        x[:, :] = x + np.dot(ki, yi)
-        p[:, :] = np.dot(np.dot(i_kh, p), i_kh.T) + np.dot(np.dot(ki, ri), ki.T)
+        # filterpy's update_sequential of the one component h taken: K = P h' / (h P h' + r).
+        h, yi, ri = (0, z0 - x0, r[0, 0]) if ok0 else (2, z1 - x2, r[1, 1])
+        inv = 1.0 / (p[h, h] + ri)
+        ki = np.empty(4)
+        for i in range(4):
+            ki[i] = p[i, h] * inv
+        i_kh = np.eye(4)
+        for i in range(4):
+            i_kh[i, h] -= ki[i]
+            x[i, 0] = x[i, 0] + ki[i] * yi
+        kk = np.empty((4, 4))  # K r K', an outer product: each entry one rounding, as in BLAS
+        for i in range(4):
+            for j in range(4):
+                kk[i, j] = (ki[i] * ri) * ki[j]
+        p[:, :] = np.dot(np.dot(i_kh, p), i_kh.T) + kk
     # What the rig's geometry makes certain (BeamKalmanFilter._project).
     changed = 0
     bumper, end = b[B_BUMPER], b[B_END]
@@ -135,4 +157,9 @@ def beam_kalman_tick(b: np.ndarray, ib: np.ndarray, u: float, z0: float, z1: flo
     elif contact == -1:
         x[0, 0], x[1, 0], changed = -end, max(x[1, 0], 0.0), 1
     ib[I_CHANGED] = changed
+    out[O_NU0], out[O_S0], out[O_NU1], out[O_S1], out[O_PRIOR0], out[O_PRIOR2] = nu0, s0, nu1, s1, x0, x2
+    out[O_GATE0], out[O_GATE1] = ib[I_GATE0], ib[I_GATE1]
+    for i in range(4):
+        out[O_X + i] = x[i, 0]
+        out[O_VAR + i] = p[i, i]
     return 0
