@@ -39,6 +39,10 @@ from collections import deque
 from statistics import NormalDist
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
+
+from hil.core import drift_kernel as dk
+from hil.core import numerics
 from hil.core.filters import GATE_MISSING, GATE_OUTSIDE, GATE_REJECT, GATE_RESYNC, GATE_USE
 
 if TYPE_CHECKING:
@@ -149,6 +153,47 @@ class DriftMonitor:
         self.nis_fits = [math.inf] + [chi2_quantile(1.0 - fits_level, n) / n for n in range(1, n_max + 1)]
         self.bias_drift = [math.inf] + [drift_z / math.sqrt(n) for n in range(1, n_max + 1)]
         self.bias_fits = [math.inf] + [fits_z / math.sqrt(n) for n in range(1, n_max + 1)]
+        self._kernel: Any = None
+        if len(self._channels) == 2 and numerics.fast():
+            self._fast_state()
+
+    def _fast_state(self) -> None:
+        """The fast core's rings and counters (hil/core/drift_kernel.py), for two channels."""
+        from learners.jit import compiled
+
+        w = self.window_ticks
+        self._kinds = np.zeros((2, w), dtype=np.int64)
+        self._zs = np.zeros((2, w))
+        self._nus = np.zeros((2, w))
+        self._ints = np.zeros(dk.I_SIZE, dtype=np.int64)
+        self._sums = np.zeros((2, 3))
+        self._bounds = np.array([self.nis_drift, self.bias_drift, self.nis_fits, self.bias_fits])
+        self._kind_of_gate = np.zeros(max(_KIND_OF_GATE) + 1, dtype=np.int64)
+        for status, kind in _KIND_OF_GATE.items():
+            self._kind_of_gate[status] = kind
+        self._kernel = compiled(dk.drift_tick)
+        # Compile (or load from numba's cache) now on scratch copies, not on the loop's first tick.
+        self._kernel(
+            self._kinds.copy(), self._zs.copy(), self._nus.copy(), self._ints.copy(), self._sums.copy(),
+            self._bounds, self._kind_of_gate, self.gate_sigma, MIN_SAMPLES, False,
+            0.0, 1.0, GATE_USE, 0.0, 1.0, GATE_USE,
+        )  # fmt: skip
+
+    def _sync_channels(self) -> None:
+        """Bring the fast core's arrays into the channel objects (their windows, counts, sums,
+        flags): before anything reads those (events' details, stats, the recomputation)."""
+        if self._kernel is None:
+            return
+        ints = self._ints
+        head, length = int(ints[dk.I_HEAD]), int(ints[dk.I_LENGTH])
+        order = [(head - length + i) % self.window_ticks for i in range(length)]
+        for c, ch in enumerate(self._channels):
+            kinds, zs, nus = self._kinds[c].tolist(), self._zs[c].tolist(), self._nus[c].tolist()
+            ch.window = deque((kinds[i], zs[i], nus[i]) for i in order)
+            base = dk.I_COUNTS + 5 * c
+            ch.counts = ints[base : base + 5].tolist()
+            ch.sum_nis, ch.sum_z, ch.sum_nu = self._sums[c].tolist()
+            ch.drifting = bool(ints[dk.I_DRIFTING + c])
 
     @classmethod
     def for_filter(cls, filt: Filter, config: Any, period_s: float) -> DriftMonitor | None:
@@ -170,7 +215,35 @@ class DriftMonitor:
     @property
     def drifting(self) -> bool:
         """True while any channel's model does not fit (from its ``model_drift`` to its ``model_fits``)."""
+        if self._kernel is not None:
+            return bool(self._ints[dk.I_DRIFTING] or self._ints[dk.I_DRIFTING + 1])
         return any(ch.drifting for ch in self._channels)
+
+    def _update_fast(self, state: State) -> list[tuple[str, dict[str, Any]]]:
+        """:meth:`update` by the compiled kernel (the same arithmetic, bit for bit)."""
+        (v0, s0, g0), (v1, s1, g1) = state.innovation
+        stale = not state.reading.frame_age_s <= self._stale_s
+        code = self._kernel(
+            self._kinds, self._zs, self._nus, self._ints, self._sums, self._bounds, self._kind_of_gate,
+            self.gate_sigma, MIN_SAMPLES, stale, v0, s0, g0, v1, s1, g1,
+        )  # fmt: skip
+        events: list[tuple[str, dict[str, Any]]] = []
+        if code:  # rare: details from the channel objects, brought up to date
+            self._sync_channels()
+            for c, ch in enumerate(self._channels):
+                event = code // 3 if c else code % 3
+                if event:
+                    n = ch.counts[SAMPLE] + ch.counts[RESYNC]
+                    events.append(
+                        ("model_drift" if event == dk.DRIFT_EVENT else "model_fits", self._detail(ch, n))
+                    )
+        if self._ints[dk.I_PUSHES] >= RESUM_TICKS:  # the running sums start afresh from the windows
+            self._ints[dk.I_PUSHES] = 0
+            self._sync_channels()
+            for c, ch in enumerate(self._channels):
+                ch.resum()
+                self._sums[c] = (ch.sum_nis, ch.sum_z, ch.sum_nu)
+        return events
 
     # -- the tick --------------------------------------------------------------------------------
     def update(self, state: State) -> list[tuple[str, dict[str, Any]]]:
@@ -178,6 +251,8 @@ class DriftMonitor:
         innovation = state.innovation
         if not innovation:
             return []
+        if self._kernel is not None and len(innovation) == 2:
+            return self._update_fast(state)
         stale = not state.reading.frame_age_s <= self._stale_s  # NaN age: unknown, so stale
         gate = self.gate_sigma
         n_max = self.window_ticks
@@ -242,6 +317,19 @@ class DriftMonitor:
             "window_s": self.window_s,
         }
 
+    def _channel_numbers(self, c: int, ch: _Channel) -> tuple[list[int], tuple[float, float, float], bool]:
+        """Channel ``c``'s counts, sums (z^2, z, innovation) and drift flag: plain reads of numbers
+        (from the fast core's arrays when it runs), never the window."""
+        if self._kernel is None:
+            return list(ch.counts), (ch.sum_nis, ch.sum_z, ch.sum_nu), ch.drifting
+        base = dk.I_COUNTS + 5 * c
+        sum_nis, sum_z, sum_nu = self._sums[c].tolist()
+        return (
+            self._ints[base : base + 5].tolist(),
+            (sum_nis, sum_z, sum_nu),
+            bool(self._ints[dk.I_DRIFTING + c]),
+        )
+
     # -- what is published -----------------------------------------------------------------------
     def stats(self) -> dict[str, Any]:
         """The window's statistics per channel (telemetry ``stats.model``, ``/status``, metrics).
@@ -249,23 +337,23 @@ class DriftMonitor:
         Read from other threads while the loop updates: plain reads of numbers, never the window.
         """
         channels: dict[str, Any] = {}
-        for ch in self._channels:
-            counts = list(ch.counts)
+        for c, ch in enumerate(self._channels):
+            counts, (sum_nis, sum_z, sum_nu), drifting = self._channel_numbers(c, ch)
             n = counts[SAMPLE] + counts[RESYNC]
             decided = n >= MIN_SAMPLES and n <= self.window_ticks
             channels[ch.name] = {
                 "unit": ch.unit,
                 "samples": n,
-                "nis_mean": ch.sum_nis / n if n else None,
+                "nis_mean": sum_nis / n if n else None,
                 "nis_bound": self.nis_drift[n] if decided else None,
-                "bias": ch.sum_nu / n if n else None,
-                "bias_sigma": ch.sum_z / n if n else None,
+                "bias": sum_nu / n if n else None,
+                "bias_sigma": sum_z / n if n else None,
                 "bias_bound_sigma": self.bias_drift[n] if decided else None,
                 "resynced": counts[RESYNC],
                 "gated": counts[GATED],
                 "outside": counts[OUTSIDE],
                 "missing": counts[MISSING],
-                "drift": ch.drifting,
+                "drift": drifting,
             }
         return {
             "window_s": self.window_s,

@@ -193,6 +193,7 @@ def test_the_running_sums_are_the_windows() -> None:
     rng = np.random.default_rng(6)
     for _ in range(1234):
         m.update(state(fitting(rng), fitting(rng)))
+    m._sync_channels()  # the fast core keeps its windows in arrays
     for ch in m._channels:
         exact = math.fsum(e[1] * e[1] for e in ch.window if e[0] <= 1)
         assert ch.sum_nis == pytest.approx(exact, rel=1e-12, abs=1e-12)

@@ -102,6 +102,42 @@ def test_the_fast_beam_simulator_is_the_reference_bit_for_bit() -> None:
         assert np.array_equal(va, vb) and ta == tb
 
 
+def test_the_fast_drift_watch_is_the_reference_bit_for_bit() -> None:
+    """Fitting innovations, then a bias and an inflated variance (model_drift), then fitting
+    again (model_fits); outliers, resyncs, impacts, missing and stale readings; past the
+    recomputation of the sums (4096 ticks)."""
+    from hil.core.drift import RESUM_TICKS, DriftMonitor
+    from hil.core.filters import GATE_MISSING, GATE_OUTSIDE, Innovation, State
+
+    monitors = []
+    for core in ("reference", "fast"):
+        with numerics.selected(core):
+            monitors.append(DriftMonitor.for_filter(BeamKalmanFilter(BEAM.filter, 0.05), BEAM.filter, 0.05))
+    ref, fast = monitors
+    assert ref is not None and fast is not None and ref._kernel is None and fast._kernel is not None
+    rng = np.random.default_rng(8)
+    statuses = (GATE_USE, GATE_USE, GATE_USE, GATE_USE, GATE_REJECT, GATE_RESYNC, GATE_OUTSIDE, GATE_MISSING)
+    kinds: list[str] = []
+    for k in range(RESUM_TICKS + 3000):
+        drifting = 2000 <= k < 2600
+        innovations = []
+        for sigma in (0.002, 0.0035):
+            s = sigma * sigma
+            value = rng.normal(0.5 * sigma if drifting else 0.0, 2.0 * sigma if drifting else sigma)
+            status = statuses[int(rng.integers(len(statuses)))]
+            innovations.append(Innovation(math.nan if status == GATE_MISSING else value, s, status))
+        age = 0.04 if rng.random() < 0.01 else 0.0  # stale now and then
+        reading = Reading(k * 0.05, np.zeros(4), age)
+        state = State(k * 0.05, np.zeros(4), np.zeros(4), reading, 0, tuple(innovations))
+        a, b = ref.update(state), fast.update(state)
+        assert a == b
+        kinds += [kind for kind, _ in a]
+        if k % 997 == 0:
+            assert ref.stats() == fast.stats()
+    assert "model_drift" in kinds and "model_fits" in kinds
+    assert ref.stats() == fast.stats() and ref.drifting == fast.drifting
+
+
 @pytest.mark.parametrize("seed", range(10))
 def test_a_lockstep_run_is_the_same_under_both_cores(seed: int) -> None:
     c = compare_seed(BEAM, seed, max_ticks=2500)
