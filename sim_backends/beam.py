@@ -30,7 +30,7 @@ from hil.common.errors import BackendError
 from hil.core import numerics
 from hil.core.backend import Command, Fault, Reading, SimulatedBackend
 from learners.jit import compiled
-from sim_backends.beam_sensors import BeamSensorModel, beam_spec
+from sim_backends.beam_sensors import BLOCK, BeamSensorModel, beam_spec
 from sim_backends.faults import FaultInjector
 
 if TYPE_CHECKING:
@@ -76,8 +76,16 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
         self._kp[[beam_kernel.P_TAU, beam_kernel.P_K, beam_kernel.P_G]] = (self._tau, self._k, self._g)
         self._kp[[beam_kernel.P_END, beam_kernel.P_BUMPER]] = (self._end, self._bumper)
         self._kp[[beam_kernel.P_DAMPING, beam_kernel.P_ROUGHNESS]] = (self._damping, p.roughness_m_s_sqrt_s)
+        nz = config.noise
+        self._kp[beam_kernel.P_POS_SIGMA : beam_kernel.P_CONTACT_TOL + 1] = (
+            nz.position_sigma_m, nz.outlier_probability, nz.outlier_max_m, nz.position_quantum_m,
+            nz.angle_sigma_rad, nz.angle_quantum_rad, self.spec.sensors[0].hi, self.end_contact_tol_m,
+        )  # fmt: skip
+        self._no_sample = np.zeros(4)
         if self._kernel is not None:  # compile (or load from numba's cache) now, not on the first tick
-            self._kernel(self._ks.copy(), self._kp, np.zeros(1), 0, 1, 0.001, 0.0)
+            self._kernel(
+                self._ks.copy(), self._kp, np.zeros(1), 0, 1, 0.001, 0.0, np.zeros((1, 4)), 0, np.zeros(4)
+            )
         self.reset(seed)
 
     # -- contract ------------------------------------------------------------------------------
@@ -97,8 +105,32 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
     def read(self) -> Reading:
         if not self._opened:
             raise BackendError("beam sim: read() before open()")
+        if self._kernel is not None:
+            return self._read_compiled()
         self._sync()
         return self._sample()
+
+    def _read_compiled(self) -> Reading:
+        """The fast core's read: the sub-steps up to now and the sample in one kernel call, drawing
+        the same random numbers in the same order as :meth:`_sync` and :meth:`_sample`."""
+        dt = self._clock.now() - self._t
+        n, h = 0, 0.0
+        if dt > 0:
+            n = max(1, math.ceil(dt / self.config.physics.substep_s - 1e-9))
+            h = dt / n
+        s = self._ks
+        s[0], s[1], s[2], s[3] = self._x, self._v, self._th, self._w
+        self._kp[beam_kernel.P_K] = self._motor_gain() if self._gain_faults else self._k
+        walk, i0 = self._roughness_block(n)  # before the sample's refill, as advance() is before _sample()
+        if self._draw >= BLOCK:
+            self._refill()
+        values = np.empty(4)
+        self._kernel(s, self._kp, walk, i0, n, h, self._u, self._noise_array, self._draw, values)  # type: ignore[misc]
+        self._draw += 1
+        self._x, self._v, self._th, self._w = s.tolist()
+        if dt > 0:
+            self._t += dt
+        return self._injector.reading(self._t, values)
 
     def write(self, command: Command) -> None:
         if not self._opened:
@@ -213,7 +245,7 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
         s[0], s[1], s[2], s[3] = self._x, self._v, self._th, self._w
         self._kp[beam_kernel.P_K] = self._motor_gain() if self._gain_faults else self._k
         walk, i0 = self._roughness_block(n)
-        self._kernel(s, self._kp, walk, i0, n, h, self._u)  # type: ignore[misc]
+        self._kernel(s, self._kp, walk, i0, n, h, self._u, self._noise_array, -1, self._no_sample)  # type: ignore[misc]
         self._x, self._v, self._th, self._w = s.tolist()
 
     def _true_position_angle(self) -> tuple[float, float]:

@@ -50,6 +50,7 @@ class BeamSensorModel:
     # Blocks of draws (_refill)
     _normals: list[list[float]]
     _uniforms: list[list[float]]
+    _noise_array: np.ndarray
     _draw: int
     _walk: list[float]
     _walk_array: np.ndarray  # the same draws as _walk, for a compiled kernel
@@ -81,8 +82,11 @@ class BeamSensorModel:
         self._walk_i = 0
 
     def _refill(self) -> None:
-        self._normals = self._rng.standard_normal((BLOCK, 2)).tolist()
-        self._uniforms = self._rng.random((BLOCK, 2)).tolist()
+        normals = self._rng.standard_normal((BLOCK, 2))
+        uniforms = self._rng.random((BLOCK, 2))
+        self._normals = normals.tolist()
+        self._uniforms = uniforms.tolist()
+        self._noise_array = np.hstack((normals, uniforms))  # the same draws, for a compiled kernel
         self._draw = 0
         self._new_walk(BLOCK)
 

@@ -90,7 +90,7 @@ def test_the_fast_beam_simulator_is_the_reference_bit_for_bit() -> None:
             sim.open()
             sims.append((sim, clock))
     rng = np.random.default_rng(6)
-    for k in range(2000):
+    for k in range(9000):  # past two refills of the sensors' and the roughness' blocks
         u = float(rng.uniform(-12.0, 12.0))  # beyond the amplifier's 10 V: saturates, bumpers hit
         dt = 0.05 if k % 97 else 0.0731  # an odd interval: another sub-step count
         rows = []
