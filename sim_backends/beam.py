@@ -52,6 +52,12 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
         seed: seed of the sensor-noise and initial-state generator.
     """
 
+    # The true state (reset() sets it): ball position m and velocity m/s, beam angle rad and rate rad/s.
+    _x: float
+    _v: float
+    _th: float
+    _w: float
+
     def __init__(self, config: BeamSimConfig, *, clock: Clock, seed: int = 0) -> None:
         self.config = config
         self._clock = clock
