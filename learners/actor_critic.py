@@ -30,6 +30,7 @@ import numpy as np
 from learners.base import GaussianStream, Learner
 from learners.base import flush_underflow as _flush_underflow
 from learners.boxes import Boxes
+from learners.traces import SparseTraces
 
 _FLUSH_EVERY = 128
 
@@ -49,6 +50,16 @@ class SRVBoxesActorCritic(Learner):
         sigma_min: floor on sigma (0 is the paper).
         sigma_max: cap on sigma, in action units.
         mean_limit: |mu| is kept within this (the command saturates there anyway); inf = no limit.
+        trace_floor: 0 (the default) updates every weight and decays every trace each tick with
+            dense numpy operations (the reference). > 0: only the boxes whose trace is at or above
+            this (absolute, trace units) are touched (:class:`learners.traces.SparseTraces`),
+            O(active boxes) instead of O(boxes), with the dense arithmetic per box; traces below
+            the floor are dropped where the dense path flushes underflow (every 128 updates).
+            ``learners.base.UNDERFLOW`` (1e-150) gives bit-identical results; a larger floor
+            drops boxes sooner but changes the runs (docs/BENCHMARKS.md).
+
+    Raises:
+        ValueError: if gamma is not in (0, 1), a lambda not in [0, 1), or trace_floor < 0.
     """
 
     kind = "srv-boxes"
@@ -69,12 +80,15 @@ class SRVBoxesActorCritic(Learner):
         sigma_min: float = 0.0,
         sigma_max: float = math.inf,
         mean_limit: float = math.inf,
+        trace_floor: float = 0.0,
     ) -> None:
         if not 0.0 < gamma < 1.0:
             raise ValueError(f"gamma must be in (0, 1), got {gamma}")
         for name, lam in (("lambda_actor", lambda_actor), ("lambda_critic", lambda_critic)):
             if not 0.0 <= lam < 1.0:
                 raise ValueError(f"{name} must be in [0, 1), got {lam}")
+        if not trace_floor >= 0.0:
+            raise ValueError(f"trace_floor must be >= 0, got {trace_floor}")
         self.boxes = boxes
         self.rng = rng
         self.alpha = float(alpha)
@@ -104,6 +118,12 @@ class SRVBoxesActorCritic(Learner):
         self._box = 0
         self._indexed: tuple[float, ...] = ()
         self._indexed_box = 0
+        self.trace_floor = float(trace_floor)
+        self._sparse = SparseTraces(n, self.trace_floor) if self.trace_floor > 0.0 else None
+        # A loaded theta may lie outside mean_limit; the dense update clips all of theta at its
+        # first non-zero error, the sparse one only the boxes it touches, so it does that first
+        # clip of everything once, at the same moment.
+        self._clip_all = False
 
     def _box_of(self, x: np.ndarray) -> int:
         # learn(x_next) and the following act(x_next) see the same state: index it once.
@@ -125,6 +145,8 @@ class SRVBoxesActorCritic(Learner):
         if sigma > 0.0:
             self.actor_trace[j] += (1.0 - self.lambda_actor) * eps
         self.critic_trace[j] += 1.0 - self.lambda_critic
+        if self._sparse is not None:
+            self._sparse.mark(j)
         self._q_prev = q
         self._sigma = sigma
         self._box = j
@@ -135,6 +157,9 @@ class SRVBoxesActorCritic(Learner):
             return
         q_next = 0.0 if failure else float(self.critic[self._box_of(x_next)])
         err = reinforcement + self.gamma * q_next - self._q_prev  # r - r_hat, eq. (21)
+        if self._sparse is not None:
+            self._learn_sparse(err, failure)
+            return
         if err != 0.0:
             # eq. (22): theta += alpha err T_theta, and critic += beta err x_bar, in one operation.
             self._weights += err * (self._rates * self._traces)
@@ -149,8 +174,31 @@ class SRVBoxesActorCritic(Learner):
             if self.updates % _FLUSH_EVERY == 0:
                 _flush_underflow(self._traces)
 
+    def _learn_sparse(self, err: float, failure: bool) -> None:
+        # eqs. (22)-(23) over the active boxes only (same operations per box as learn's dense path).
+        assert self._sparse is not None
+        update = err != 0.0
+        if update and self._clip_all:
+            if self.mean_limit < math.inf:
+                np.clip(self.theta, -self.mean_limit, self.mean_limit, out=self.theta)
+            self._clip_all = False
+        self.updates += 1
+        # The dense path flushes underflowing traces every _FLUSH_EVERY updates: sweep there.
+        sweep = self.updates % _FLUSH_EVERY == 0
+        self._sparse.step(
+            self._weights, self._traces, self._rates, self._decays, err,
+            update=update, decay=not failure, sweep=sweep, limit=self.mean_limit,
+        )  # fmt: skip
+        if failure:
+            self.end_episode()
+        else:
+            self._q_prev = None
+
     def end_episode(self) -> None:
-        self._traces[:] = 0.0
+        if self._sparse is not None:
+            self._sparse.clear(self._traces)  # the other traces are zero already
+        else:
+            self._traces[:] = 0.0
         self._q_prev = None
 
     def parameters(self) -> dict[str, np.ndarray]:
@@ -179,3 +227,4 @@ class SRVBoxesActorCritic(Learner):
 
     def _load_extra_state(self, extra: dict[str, Any]) -> None:
         self.updates = int(extra.get("updates", 0))
+        self._clip_all = self._sparse is not None

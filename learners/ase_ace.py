@@ -22,12 +22,34 @@ import numpy as np
 from learners.base import GaussianStream, Learner
 from learners.base import flush_underflow as _flush_underflow
 from learners.boxes import Boxes
+from learners.traces import SparseTraces
 
 _FLUSH_EVERY = 128
 
 
 class ASEACE(Learner):
-    """Barto, Sutton & Anderson's two-action actor-critic over a boxes layer."""
+    """Barto, Sutton & Anderson's two-action actor-critic over a boxes layer.
+
+    Args:
+        boxes: the boxes layer (here the SRV learner's; the 1983 cart-pole had 162 boxes).
+        rng: source of the ASE's Gaussian noise.
+        alpha, beta: ASE and ACE learning rates.
+        delta: decay of the ASE's eligibility e; lambda_: decay of the ACE's trace x_bar.
+        gamma: discount of r_hat, 0 < gamma < 1.
+        noise_sigma: standard deviation of the ASE's noise (action units before f).
+        action_magnitude: the action is +-this.
+        trace_floor: 0 (the default) updates every weight and decays every trace each tick with
+            dense numpy operations (the reference). > 0: only the boxes whose trace is at or above
+            this (absolute, trace units) are touched (:class:`learners.traces.SparseTraces`),
+            O(active boxes) instead of O(boxes), with the dense arithmetic per box; traces below
+            the floor are dropped where the dense path flushes underflow (every 128 steps).
+            ``learners.base.UNDERFLOW`` (1e-150) gives bit-identical results; a larger floor
+            drops boxes sooner, losing each dropped trace's tail (< floor / (1 - delta) * alpha
+            * |r_hat| per weight).
+
+    Raises:
+        ValueError: if gamma is not in (0, 1) or trace_floor < 0.
+    """
 
     kind = "ase-ace"
     version = 1
@@ -45,9 +67,12 @@ class ASEACE(Learner):
         lambda_: float = 0.8,
         noise_sigma: float = 0.01,
         action_magnitude: float = 1.0,
+        trace_floor: float = 0.0,
     ) -> None:
         if not 0.0 < gamma < 1.0:
             raise ValueError(f"gamma must be in (0, 1), got {gamma}")
+        if not trace_floor >= 0.0:
+            raise ValueError(f"trace_floor must be >= 0, got {trace_floor}")
         self.boxes = boxes
         self.rng = rng
         self.alpha = float(alpha)
@@ -73,6 +98,8 @@ class ASEACE(Learner):
         self._indexed: tuple[float, ...] = ()
         self._indexed_box = 0
         self._steps = 0
+        self.trace_floor = float(trace_floor)
+        self._sparse = SparseTraces(n, self.trace_floor) if self.trace_floor > 0.0 else None
 
     def _box_of(self, x: np.ndarray) -> int:
         # learn(x_next) and the following act(x_next) see the same state: index it once.
@@ -87,6 +114,8 @@ class ASEACE(Learner):
         y = 1.0 if self.w[j] + self.noise_sigma * self._gauss() >= 0.0 else -1.0
         self.e[j] += (1.0 - self.delta) * y  # e(t+1) = delta e(t) + (1 - delta) y x (decay after update)
         self.x_bar[j] += 1.0 - self.lambda_
+        if self._sparse is not None:
+            self._sparse.mark(j)
         self._p_prev = float(self.v[j])
         return np.array([y * self.action_magnitude])
 
@@ -95,6 +124,19 @@ class ASEACE(Learner):
             return
         p = 0.0 if failure else float(self.v[self._box_of(x_next)])
         r_hat = reinforcement + self.gamma * p - self._p_prev
+        if self._sparse is not None:
+            # The same updates over the active boxes only (same operations per box).
+            sweep = not failure and (self._steps + 1) % _FLUSH_EVERY == 0  # where dense flushes
+            self._sparse.step(
+                self._weights, self._traces, self._rates, self._decays, r_hat,
+                update=r_hat != 0.0, decay=not failure, sweep=sweep,
+            )  # fmt: skip
+            if failure:
+                self.end_episode()
+            else:
+                self._p_prev = None
+                self._steps += 1
+            return
         if r_hat != 0.0:
             self._weights += r_hat * (self._rates * self._traces)  # w += alpha r_hat e; v += beta r_hat x_bar
         if failure:
@@ -107,7 +149,10 @@ class ASEACE(Learner):
                 _flush_underflow(self._traces)
 
     def end_episode(self) -> None:
-        self._traces[:] = 0.0
+        if self._sparse is not None:
+            self._sparse.clear(self._traces)  # the other traces are zero already
+        else:
+            self._traces[:] = 0.0
         self._p_prev = None
 
     def parameters(self) -> dict[str, np.ndarray]:

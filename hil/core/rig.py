@@ -28,6 +28,7 @@ from hil.config import (
     SRVBoxesConfig,
 )
 from hil.config.plugins import create_from_plugin, plugin_for
+from hil.core import numerics
 from hil.core.backend import Backend, Fault, FaultKind, SimulatedBackend, create_backend
 from hil.core.clock import Clock
 from hil.core.drift import DriftMonitor
@@ -44,10 +45,25 @@ from hil.core.tasks import Evaluation
 from hil.core.tasks.beam import BeamBalanceTask
 from hil.core.tasks.gripper import GripperGraspTask
 from learners.ase_ace import ASEACE
-from learners.base import Learner
+from learners.base import UNDERFLOW, Learner
 from learners.boxes import Boxes
 
-__all__ = ["LEARNERS", "Rig", "build_learner", "build_rig", "seed_sequence"]
+__all__ = ["LEARNERS", "SPARSE_TRACE_FLOOR", "Rig", "build_learner", "build_rig", "seed_sequence"]
+
+SPARSE_TRACE_FLOOR = UNDERFLOW
+"""Trace floor of the boxes learners under the fast core (``trace_floor``, trace units).
+
+The dense (reference) update already zeroes traces below UNDERFLOW (1e-150) every 128 updates;
+dropping boxes at that same floor and moment makes the sparse update bit-identical to it. A
+larger floor (1e-16 was tried) halves the active boxes but changes the SRV runs by ~1e-3 in the
+weights: a box whose critic stays exactly 0 instead of reaching -1e-40 does not search (sigma =
+s(q) is 0 at q = 0), and then its actor trace misses an increment of full size. Measured in
+docs/BENCHMARKS.md, "Sparse eligibility traces"."""
+
+
+def _trace_floor() -> float:
+    """The ``trace_floor`` for a boxes learner built now: sparse under the fast core, else dense."""
+    return SPARSE_TRACE_FLOOR if numerics.fast() else 0.0
 
 
 def _srv_boxes(cfg: SRVBoxesConfig, rng: np.random.Generator) -> Learner:
@@ -65,6 +81,7 @@ def _srv_boxes(cfg: SRVBoxesConfig, rng: np.random.Generator) -> Learner:
         sigma_min=cfg.sigma_min,
         sigma_max=cfg.sigma_max,
         mean_limit=cfg.mean_limit,
+        trace_floor=_trace_floor(),
     )
 
 
@@ -79,6 +96,7 @@ def _ase_ace(cfg: ASEACEConfig, rng: np.random.Generator) -> Learner:
         lambda_=cfg.lambda_,
         noise_sigma=cfg.noise_sigma,
         action_magnitude=cfg.action_magnitude,
+        trace_floor=_trace_floor(),
     )
 
 
