@@ -163,6 +163,11 @@ class SRVBackpropNetwork(Learner):
             else:
                 w = np.zeros(shape)
             self.hidden_weights.append(w)
+        # One gradient buffer per hidden layer, reused every learn: a fresh (h, h + 1) temporary per
+        # tick is, from ~128 KiB (h ~ 128), an mmap of its own that glibc maps and unmaps each time,
+        # so every page of it faulted in again (225 minor faults per tick at 11-256-256-5, which
+        # tripled the tick's cost there; docs/BENCHMARKS.md, "Learner cost curves").
+        self._grads = [np.empty_like(w) for w in self.hidden_weights]
         n_last = sizes[-1] + extra
         self.theta = np.zeros((self.n_outputs, n_last))  # SRV mean weights (v_i of eq. 10)
         self.phi = np.zeros((self.n_outputs, n_last))  # SRV evaluation weights (eq. 3)
@@ -235,19 +240,21 @@ class SRVBackpropNetwork(Learner):
             # mu = b tanh(p / b): d mu / d p = 1 - (mu / b)^2 scales the error at the linear sum p.
             e_srv = e_srv * (1.0 - (mu / self.mean_bound) ** 2)
         # Back-propagate e_SRV with the weights of step n (eq. 14), last hidden layer first.
-        grads: list[np.ndarray] = [np.empty(0)] * len(self.hidden_weights)
+        grads = self._grads
         d = e_srv
         w_above = self.theta
         for layer in range(len(self.hidden_weights) - 1, -1, -1):
             f = outputs[layer]
             d = f * (1.0 - f) * (w_above[:, : f.size].T @ d)  # v_i f'(y_i) delta, summed over units above
-            grads[layer] = np.outer(d, inputs[layer])  # ... times x_j (eq. 14)
+            np.outer(d, inputs[layer], out=grads[layer])  # ... times x_j (eq. 14)
             w_above = self.hidden_weights[layer]
         top = inputs[-1]
         self.theta += self.alpha_output * np.outer(e_srv, top)  # eq. (16) = eq. (2)
         self.phi += self.beta * np.outer(err, top)  # eq. (3)
         for w, g in zip(self.hidden_weights, grads, strict=True):
-            w += self.alpha_hidden * g  # eq. (14)
+            # eq. (14): w += alpha_hidden * g, in place (the same products and sums, no temporaries)
+            np.multiply(g, self.alpha_hidden, out=g)
+            w += g
         self.updates += 1
         if failure:
             self.end_episode()
