@@ -123,6 +123,12 @@ class SparseTraces:
         #: boxes the learn steps have touched so far (a cost counter for tests and benchmarks).
         self.touched = 0
         self._kernel = compiled(sparse_step)
+        # Compile (or load from numba's disk cache) now, with the argument types of step(): at
+        # the first learn it would stall that tick (~0.35 s to compile, ms to load the cache).
+        two = np.zeros((2, 1))
+        self._kernel(
+            two, two, two, two, self._active, 0, self._member_view, 0.0, False, False, False, 1.0, 1.0
+        )
 
     def mark(self, box: int) -> None:
         """Box ``box``'s trace was just incremented: keep it in the active set."""

@@ -31,6 +31,7 @@
     hil replay run CONFIG --out OUT.mcap [--recording FILE.mcap] [--seed N] [--checkpoint FILE]
     hil replay diff A.mcap B.mcap [--tol 1e-9] [--rig ID]
     hil bench [--json PATH] [--duration S] [--periods 17,50] [--sched-fifo PRIO] [--cpu N]
+              [--only learners,realtime_ratio] [--plot PATH]
     hil bench wire-roundtrip [--transport slcan-pty|udp-multicast|serial-pty] [--n N] [--summary PATH]
 
 Exit codes: 0 done, 1 runtime error (backend, checkpoint), 2 bad config, recording or usage, 130

@@ -289,7 +289,7 @@ def build_parser() -> argparse.ArgumentParser:
         "bench",
         help="measure the product's own numbers (docs/BENCHMARKS.md)",
         description="Without a sub-command: every benchmark in one run (loops, compute, lockstep, "
-        "Zenoh, wire); see hil/experiments/bench.py.",
+        "Zenoh, wire, learners, realtime_ratio; --only picks some); see hil/experiments/bench.py.",
         fill=arguments_of("hil.experiments.bench"),
     )
     bench_sub = bench.add_subparsers(dest="bench", required=False)

@@ -22,6 +22,14 @@ Sections (see docs/BENCHMARKS.md for the table and how to read it):
   thread) and the telemetry thread's own ``put`` of a tick-sized payload on a real peer session.
 * **wire**: command-to-sensor round trip over each emulated transport (:mod:`wire_roundtrip`);
   udp-multicast runs in a network namespace of its own (``unshare -rn``) or is reported skipped.
+* **learners**: per-tick cost of each learner as it grows, in this process
+  (:mod:`hil.experiments.bench_learners`); ``--plot PATH`` draws it.
+* **realtime_ratio**: a fixed small work timed in a tight loop vs once per 17 ms after a sleep,
+  and the real-time / lockstep p50 of each loop stage from this run's loop and lockstep runs
+  (:mod:`hil.experiments.bench_realtime`).
+
+``--only learners,realtime_ratio`` runs just those sections (the per-stage ratios need the loops
+and lockstep sections in the same run: without them only the micro-measurement runs).
 
 Every variant runs in a fresh process with its own checkpoint directory and a free telemetry port,
 so the numbers do not depend on what ran before, and nothing the user has is touched.
@@ -56,6 +64,7 @@ LOCKSTEP_RIGS = {
     "gripper (pybullet)": "deploy/gripper-bullet.toml",
 }
 VARIANTS = ("naive", "hil", "hil_fifo")
+SECTIONS = ("loops", "lockstep", "zenoh", "wire", "learners", "realtime_ratio")
 NAIVE_REALTIME = {"spin_us": 0.0, "gc_freeze": False, "gil_switch_us": 0.0, "sched_fifo_priority": 0}
 HIL_REALTIME = {"sched_fifo_priority": 0}
 
@@ -164,6 +173,8 @@ def run_lockstep(config: str, duration_s: float, tmp: Path) -> dict[str, Any]:
         "ticks": s["ticks"],
         "ticks_per_s": round(float(s["ticks_per_s"]), 0),
         "compute_p99_us": s["loop"]["compute_us"]["p99"],
+        "compute_us": s["loop"]["compute_us"],  # for the realtime_ratio section
+        "stages_us": s["loop"]["stages_us"],
     }
 
 
@@ -317,38 +328,49 @@ def _ratio(a: float | None, b: float | None) -> float | None:
     return round(a / b, 1) if a is not None and b else None
 
 
+def selected_sections(args: argparse.Namespace) -> set[str]:
+    """The sections this run measures: ``--only``'s (default all), minus the ``--skip-*`` ones."""
+    chosen = set(args.only) if args.only else set(SECTIONS)
+    for name in SECTIONS:
+        if getattr(args, f"skip_{name}", False):
+            chosen.discard(name)
+    return chosen
+
+
 def run_bench(args: argparse.Namespace) -> dict[str, Any]:
-    """Every section in order; progress on stderr."""
+    """Every selected section in order; progress on stderr."""
 
     def say(msg: str) -> None:
         if not args.quiet:
             print(f"bench: {msg}", file=sys.stderr, flush=True)
 
+    sections = selected_sections(args)
     cpu = args.cpu if args.cpu is not None else max(os.sched_getaffinity(0))
-    result: dict[str, Any] = {"machine": machine(), "duration_s": args.duration}
+    result: dict[str, Any] = {"machine": machine(), "duration_s": args.duration, "sections": sorted(sections)}
     with tempfile.TemporaryDirectory(prefix="hil-bench-") as tmp_name:
         tmp = Path(tmp_name)
         loops: dict[str, Any] = {}
-        for period in args.periods:
-            row: dict[str, Any] = {}
-            for variant in VARIANTS:
-                say(f"{period} ms loop, {variant}, {args.duration:.0f} s ...")
-                row[variant] = run_loop_variant(period, variant, args.duration, tmp, args.sched_fifo, cpu)
-                lat = row[variant]["lateness_us"]
-                say(f"  lateness p50 {lat['p50']} p99 {lat['p99']} max {lat['max']} us")
-            naive99 = row["naive"]["lateness_us"]["p99"]
-            row["ratio_p99_naive_over_hil"] = _ratio(naive99, row["hil"]["lateness_us"]["p99"])
-            row["ratio_p99_naive_over_hil_fifo"] = _ratio(naive99, row["hil_fifo"]["lateness_us"]["p99"])
-            loops[f"{period}ms"] = row
-        result["loops"] = loops
-        result["compute"] = {
-            LOOP_RIGS[p]: {
-                "total_us": loops[f"{p}ms"]["hil_fifo"]["compute_us"],
-                "stages_us": loops[f"{p}ms"]["hil_fifo"]["stages_us"],
+        if "loops" in sections:
+            for period in args.periods:
+                row: dict[str, Any] = {}
+                for variant in VARIANTS:
+                    say(f"{period} ms loop, {variant}, {args.duration:.0f} s ...")
+                    row[variant] = run_loop_variant(period, variant, args.duration, tmp, args.sched_fifo, cpu)
+                    lat = row[variant]["lateness_us"]
+                    say(f"  lateness p50 {lat['p50']} p99 {lat['p99']} max {lat['max']} us")
+                naive99 = row["naive"]["lateness_us"]["p99"]
+                row["ratio_p99_naive_over_hil"] = _ratio(naive99, row["hil"]["lateness_us"]["p99"])
+                row["ratio_p99_naive_over_hil_fifo"] = _ratio(naive99, row["hil_fifo"]["lateness_us"]["p99"])
+                loops[f"{period}ms"] = row
+            result["loops"] = loops
+            result["compute"] = {
+                LOOP_RIGS[p]: {
+                    "total_us": loops[f"{p}ms"]["hil_fifo"]["compute_us"],
+                    "stages_us": loops[f"{p}ms"]["hil_fifo"]["stages_us"],
+                }
+                for p in args.periods
             }
-            for p in args.periods
-        }
-        if not args.skip_lockstep:
+        if "lockstep" in sections:
             lock: dict[str, Any] = {}
             for label, config in LOCKSTEP_RIGS.items():
                 say(f"lockstep {label} ...")
@@ -357,16 +379,39 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
             say("pybullet peg and snake worlds ...")
             lock["worlds_steps_per_s"] = run_worlds(args.world_steps)
             result["lockstep"] = lock
-        say("zenoh put ...")
-        result["zenoh"] = {
-            "put": run_zenoh_put(args.zenoh_n),
-            "publish_stage_in_loop_us": {
-                f"{p}ms": loops[f"{p}ms"]["hil_fifo"]["stages_us"].get("publish") for p in args.periods
-            },
-        }
-        if not args.skip_wire:
+        if "zenoh" in sections:
+            say("zenoh put ...")
+            result["zenoh"] = {
+                "put": run_zenoh_put(args.zenoh_n),
+                "publish_stage_in_loop_us": {
+                    f"{p}ms": loops[f"{p}ms"]["hil_fifo"]["stages_us"].get("publish")
+                    for p in args.periods
+                    if loops
+                },
+            }
+        if "wire" in sections:
             say("wire round trips ...")
             result["wire"] = run_wire(args.wire_n, tmp)
+    if "learners" in sections:
+        from hil.experiments import bench_learners
+
+        result["learners"] = bench_learners.run_learners(
+            ticks=args.learner_ticks, warmup=args.learner_warmup, repeats=args.learner_repeats,
+            sizes=args.learner_sizes, say=say,
+        )  # fmt: skip
+        if args.plot is not None:
+            bench_learners.plot(result["learners"], args.plot)
+            say(f"learner costs plotted in {args.plot}")
+    if "realtime_ratio" in sections:
+        from hil.experiments import bench_realtime
+
+        say(f"realtime ratio: fixed work, {args.rt_n} samples per mode ...")
+        rt: dict[str, Any] = {"micro": bench_realtime.run_micro(args.rt_n)}
+        if "loops" in result and "lockstep" in result:
+            rt["stages"] = bench_realtime.stage_ratios(result["loops"], result["lockstep"], LOOP_RIGS)
+        else:
+            rt["stages_skipped"] = "needs the loops and lockstep sections in the same run"
+        result["realtime_ratio"] = rt
     return result
 
 
@@ -390,12 +435,15 @@ def format_markdown(result: dict[str, Any]) -> str:
     m = result["machine"]
     lines = [
         f"Measured {m['date']} on {m['cpus']} CPUs ({m['cpu_model']}), Linux {m['kernel']}, Python "
-        f"{m['python']}; load average at start {', '.join(f'{x:.2f}' for x in m['load_average_at_start'])}; "
-        f"{_cell(result['duration_s'])} s per real-time run.",
-        "",
-        "| loop | variant | ticks | lateness p50 us | p99 us | max us | overruns | naive p99 / p99 |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
+        f"{m['python']}; load average at start {', '.join(f'{x:.2f}' for x in m['load_average_at_start'])}"
+        + (f"; {_cell(result['duration_s'])} s per real-time run." if result.get("loops") else "."),
     ]
+    if result.get("loops"):
+        lines += [
+            "",
+            "| loop | variant | ticks | lateness p50 us | p99 us | max us | overruns | naive p99 / p99 |",
+            "|---|---|---:|---:|---:|---:|---:|---:|",
+        ]
     for key, row in result.get("loops", {}).items():
         naive99 = row["naive"]["lateness_us"]["p99"]
         for v in VARIANTS:
@@ -459,7 +507,28 @@ def format_markdown(result: dict[str, Any]) -> str:
                     f"| {w['transport']} | {_cell(w['n'])} | {w['lost']} | {_cell(w['p50_us'])} | "
                     f"{_cell(w['p99_us'])} | {_cell(w['max_us'])} |"
                 )
+    if result.get("learners"):
+        from hil.experiments import bench_learners
+
+        lines += ["", *bench_learners.format_markdown(result["learners"])]
+    if result.get("realtime_ratio"):
+        from hil.experiments import bench_realtime
+
+        lines += ["", *bench_realtime.format_markdown(result["realtime_ratio"])]
     return "\n".join(lines) + "\n"
+
+
+def _sections(text: str) -> tuple[str, ...]:
+    """``--only``'s value: comma-separated section names.
+
+    Raises:
+        argparse.ArgumentTypeError: for a name that is not one of :data:`SECTIONS`.
+    """
+    names = tuple(n.strip().replace("-", "_") for n in text.split(",") if n.strip())
+    bad = [n for n in names if n not in SECTIONS]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"unknown section(s) {bad}: expected some of {', '.join(SECTIONS)}")
+    return names
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -481,8 +550,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--world-steps", type=int, default=300, help="peg/snake steps timed")
     parser.add_argument("--zenoh-n", type=int, default=5000, help="puts timed")
     parser.add_argument("--wire-n", type=int, default=1000, help="round trips per transport")
+    parser.add_argument(
+        "--only",
+        type=_sections,
+        metavar="SECTION[,SECTION]",
+        help=f"run only these sections ({', '.join(SECTIONS)}; default all)",
+    )
     parser.add_argument("--skip-lockstep", action="store_true")
     parser.add_argument("--skip-wire", action="store_true")
+    parser.add_argument("--skip-learners", action="store_true")
+    parser.add_argument("--skip-realtime-ratio", action="store_true")
+    parser.add_argument(
+        "--plot", type=Path, metavar="PATH", help="learners section: draw the cost curves (PNG) here"
+    )
+    parser.add_argument("--learner-ticks", type=int, default=2000, help="timed ticks per learner size")
+    parser.add_argument("--learner-warmup", type=int, default=2000, help="untimed ticks before them")
+    parser.add_argument("--learner-repeats", type=int, default=3, help="sweeps; the median is reported")
+    parser.add_argument("--learner-sizes", type=int, default=6, help="sizes per learner, of 6 (log-spaced)")
+    parser.add_argument("--rt-n", type=int, default=300, help="realtime_ratio: samples per work and mode")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
 
 
@@ -504,12 +589,27 @@ def run(args: argparse.Namespace) -> int:
     if args.markdown is not None:
         args.markdown.parent.mkdir(parents=True, exist_ok=True)
         args.markdown.write_text(format_markdown(result))
-    for key, row in result["loops"].items():
+    for key, row in result.get("loops", {}).items():
         naive, hil, fifo = (row[v]["lateness_us"] for v in VARIANTS)
         print(
             f"{key}: lateness p99 naive {naive['p99']} us, hil {hil['p99']} us, hil+fifo {fifo['p99']} us "
             f"(max {fifo['max']} us); naive/hil {row['ratio_p99_naive_over_hil']}x, "
             f"naive/hil+fifo {row['ratio_p99_naive_over_hil_fifo']}x",
+            file=sys.stderr,
+        )
+    for name, entry in result.get("learners", {}).get("learners", {}).items():
+        rows, slope = entry["rows"], entry["slope"]
+        print(
+            f"{name}: {rows[0]['p50_us']} us/tick at {rows[0]['size']:,} {entry['unit']}, "
+            f"{rows[-1]['p50_us']} us at {rows[-1]['size']:,}; slope {slope['overall']} "
+            f"(two largest {slope['top']})",
+            file=sys.stderr,
+        )
+    for name, r in result.get("realtime_ratio", {}).get("micro", {}).get("works", {}).items():
+        print(
+            f"{name}: p50 {r['tight']['p50_us']} us in a tight loop, {r['sleep']['p50_us']} us after a sleep "
+            f"({r['ratio_p50']['sleep']}x), {r['sleep_spin']['p50_us']} us after sleep+spin "
+            f"({r['ratio_p50']['sleep_spin']}x)",
             file=sys.stderr,
         )
     return 0
