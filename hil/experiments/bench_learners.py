@@ -314,23 +314,26 @@ def format_markdown(section: dict[str, Any]) -> list[str]:
 
 
 def plot(section: dict[str, Any], path: Path) -> None:
-    """Cost per tick against size, log-log, one line per learner, as a PNG at ``path``."""
+    """Mean cost per tick against size, log-log, one line per learner, as a PNG at ``path``.
+
+    The mean, not the p50: the dense boxes learners' cost is bimodal (ticks with a zero error skip
+    the weight update), and which mode the median falls in changes with the size."""
     from hil.experiments.plots import _pyplot
 
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
+    fig, ax = plt.subplots(figsize=(8.4, 4.0), dpi=90)
     for name, entry in section["learners"].items():
         rows = entry["rows"]
         style = "--" if name.endswith("dense") else "-"
         ax.loglog(
-            [r["size"] for r in rows], [r["p50_us"] for r in rows], style, marker="o", markersize=3,
-            label=f"{name} ({entry['unit']}, slope {_cell(entry['slope']['overall'])})",
+            [r["size"] for r in rows], [r["mean_us"] for r in rows], style, marker="o", markersize=3,
+            label=f"{name} ({entry['unit']}, slope {_cell(entry['slope_mean']['overall'])})",
         )  # fmt: skip
     ax.set_xlabel("size (boxes, rules, weights or centres)")
-    ax.set_ylabel("us per tick (act + learn), p50")
+    ax.set_ylabel("us per tick (act + learn), mean")
     ax.set_title("Learner cost as it grows")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))  # off the lines
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
