@@ -59,9 +59,11 @@ from typing import Any, Literal
 
 import numpy as np
 
+from learners import garic_kernels as _kernels
 from learners.base import GaussianStream, Learner
 from learners.base import flush_underflow as _flush_underflow
 from learners.fuzzy import VOLTAGE_MAX, VOLTAGE_MIN, NeurofuzzyNetwork
+from learners.jit import compiled
 
 _FLUSH_EVERY = 128
 ASN_UPDATES = ("aen-gradient", "reinforce")
@@ -115,6 +117,10 @@ class GARIC(Learner):
         initial_voltage: the voltage input of the AEN before any action (and after end_episode).
         asn_update: eq. (1)'s dv/dw: ``"aen-gradient"`` (the chain rule through the AEN, as
             printed) or ``"reinforce"`` (df/dw, the sign from r_hat s); see the module docstring.
+        fast: run act and learn through the compiled kernels of :mod:`learners.garic_kernels`
+            (the same equations and results, ~20x less time per tick) where they apply: a
+            :class:`~learners.fuzzy.NeurofuzzyNetwork` ASN and an AEN without bias (the gripper's
+            GARIC); otherwise, or if False, the numpy code below (the reference).
 
     Raises:
         ValueError: for a parameter outside its range or an unknown ``asn_update``.
@@ -145,6 +151,7 @@ class GARIC(Learner):
         aen_init: float = 0.1,
         initial_voltage: float = 0.0,
         asn_update: AsnUpdate = "aen-gradient",
+        fast: bool = False,
     ) -> None:
         if asn_update not in ASN_UPDATES:
             raise ValueError(f"asn_update must be one of {', '.join(ASN_UPDATES)}, got {asn_update!r}")
@@ -211,6 +218,45 @@ class GARIC(Learner):
         self._s = 0.0
         self._sigma = 1.0
         self._action = self.initial_voltage
+        self._fast = (
+            fast and isinstance(asn, NeurofuzzyNetwork) and not self.aen_bias and len(self.input_scales) == 2
+        )
+        if self._fast:
+            self._fast_setup()
+
+    def _fast_setup(self) -> None:
+        """Move the AEN weights into one buffer (``a``, ``b``, ``c`` become views of it: the kernels
+        take one array, and state_dict loads write through) and pack the kernels' constants."""
+        nh = self.n_hidden
+        asn = self.asn
+        self._aen = np.concatenate((self.a.ravel(), self.b, self.c))
+        self.a = self._aen[: 3 * nh].reshape(3, nh)
+        self.b = self._aen[3 * nh : 3 * nh + 3]
+        self.c = self._aen[3 * nh + 3 :]
+        scale0, scale1 = self.input_scales
+        self._prm = _kernels.pack_parameters(
+            input_scales=(scale0, scale1),
+            n_hidden=nh,
+            voltage_offset=self.voltage_offset,
+            voltage_scale=self.voltage_scale,
+            action_limits=self.action_limits,
+            sigma_limits=(self.sigma_min, self.sigma_max),
+            eta=self.eta,
+            momentum=self.momentum,
+            beta1=self.beta1,
+            beta2=self.beta2,
+            gamma=self.gamma,
+            aen_gradient=self.asn_update == "aen-gradient",
+            default_output=asn.default_output,
+            slip_centres=asn.slip_centres,
+            force_centres=asn.force_centres,
+            areas=asn.areas,
+            centres=asn.centres,
+            area_centres=asn._area_centres,
+        )
+        self._st = np.zeros(_kernels.state_size(nh, asn.n_rules))
+        self._act_kernel = compiled(_kernels.garic_act)
+        self._learn_kernel = compiled(_kernels.garic_learn)
 
     # --- pieces -----------------------------------------------------------------------------------
 
@@ -257,6 +303,8 @@ class GARIC(Learner):
     # --- Learner ------------------------------------------------------------------------------------
 
     def act(self, x: np.ndarray) -> np.ndarray:
+        if self._fast:
+            return self._act_fast(x)
         z = self.aen_inputs_vector(x, self._last_voltage)
         self._y, self._v = self.aen(z)
         self._z = z
@@ -273,6 +321,9 @@ class GARIC(Learner):
 
     def learn(self, reinforcement: float, x_next: np.ndarray, failure: bool) -> None:
         if not self._pending:
+            return
+        if self._fast:
+            self._learn_fast(reinforcement, x_next, failure)
             return
         self._pending = False
         # The state that follows the action, as the AEN sees it: its voltage input is the action.
@@ -313,6 +364,57 @@ class GARIC(Learner):
         else:
             self._r_hat = r_hat  # r_hat(t-1) for the next action's sigma
 
+    # --- the fast core (learners.garic_kernels: the same equations, compiled) -----------------------
+
+    def _act_fast(self, x: np.ndarray) -> np.ndarray:
+        applied = self._act_kernel(
+            x, self._st, self._prm, self._aen, self.asn.w, self._last_voltage, self._r_hat, self._gauss()
+        )
+        if applied != applied:
+            raise ValueError("input is NaN")  # as learners.fuzzy._interval
+        self._action = applied
+        self._last_voltage = applied
+        self._pending = True
+        return np.array([applied])
+
+    def _learn_fast(self, reinforcement: float, x_next: np.ndarray, failure: bool) -> None:
+        self._pending = False
+        code = 2 if self._start else 1 if failure else 0
+        self._start = False
+        r_hat = self._learn_kernel(
+            x_next,
+            self._st,
+            self._prm,
+            self._aen,
+            self.asn.w,
+            self.dw,
+            self._last_voltage,
+            float(reinforcement),
+            code,
+        )
+        self.updates += 1
+        if self.updates % _FLUSH_EVERY == 0:
+            _flush_underflow(self.dw)
+        self._r_hat_shown = r_hat
+        if failure:
+            self.end_episode()
+        else:
+            self._r_hat = r_hat
+
+    def _fast_view(self) -> None:
+        """Copy the kernels' step memory into the reference's attributes (for stats and tests)."""
+        st = self._st
+        nh = self.n_hidden
+        o = _kernels.S_ARRAYS
+        self._v = float(st[_kernels.S_V])
+        self._f = float(st[_kernels.S_F])
+        self._den = float(st[_kernels.S_DEN])
+        self._s = float(st[_kernels.S_S])
+        self._sigma = float(st[_kernels.S_SIGMA])
+        self._z = st[o : o + 3].copy()
+        self._y = st[o + 3 : o + 3 + nh].copy()
+        self._mu = st[o + 3 + nh :].copy()
+
     def end_episode(self) -> None:
         self.dw[:] = 0.0
         self._pending = False
@@ -348,6 +450,8 @@ class GARIC(Learner):
         }
 
     def stats(self) -> dict[str, float]:
+        if self._fast:
+            self._fast_view()
         return {
             "sigma": self._sigma,
             "r_hat": self._r_hat_shown,

@@ -28,6 +28,7 @@ from hil.config import (
     SRVBoxesConfig,
 )
 from hil.config.plugins import create_from_plugin, plugin_for
+from hil.core import numerics
 from hil.core.backend import Backend, Fault, FaultKind, SimulatedBackend, create_backend
 from hil.core.clock import Clock
 from hil.core.drift import DriftMonitor
@@ -139,6 +140,7 @@ def _garic(cfg: GARICConfig, rng: np.random.Generator) -> Learner:
         beta2=cfg.beta2,
         gamma=cfg.gamma,
         asn_update=cfg.asn_update,
+        fast=numerics.fast(),
     )
 
 
@@ -161,6 +163,7 @@ def _hybrid(cfg: HybridConfig, rng: np.random.Generator) -> Learner:
         beta2=cfg.beta2,
         gamma=cfg.gamma,
         asn_update=cfg.asn_update,
+        fast=numerics.fast(),
     )
 
 
