@@ -59,7 +59,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from learners import garic_kernels as _kernels
+import learners.garic_kernels as _kernels
 from learners.base import GaussianStream, Learner
 from learners.base import flush_underflow as _flush_underflow
 from learners.fuzzy import VOLTAGE_MAX, VOLTAGE_MIN, NeurofuzzyNetwork
@@ -370,7 +370,7 @@ class GARIC(Learner):
         applied = self._act_kernel(
             x, self._st, self._prm, self._aen, self.asn.w, self._last_voltage, self._r_hat, self._gauss()
         )
-        if applied != applied:
+        if applied != applied and self._st[_kernels.S_NAN_INPUT]:
             raise ValueError("input is NaN")  # as learners.fuzzy._interval
         self._action = applied
         self._last_voltage = applied

@@ -35,8 +35,9 @@ P_NX, P_NH, P_V_OFFSET, P_V_SCALE, P_LO, P_HI, P_SIGMA_MIN, P_SIGMA_MAX = range(
 P_ETA, P_MOMENTUM, P_BETA1, P_BETA2, P_GAMMA, P_AEN_GRADIENT, P_DEFAULT = range(8, 15)
 P_NS, P_NF, P_NO, P_SCALE0, P_SCALE1 = range(15, 20)
 P_ARRAYS = 20
-# st scalars: v(t-1), f(t-1), the CoS denominator, s(t-1), sigma(t-1), the applied action
-S_V, S_F, S_DEN, S_S, S_SIGMA, S_ACTION = range(6)
+# st scalars: v(t-1), f(t-1), the CoS denominator, s(t-1), sigma(t-1), the applied action, and
+# 1 if the last act was refused for a NaN input
+S_V, S_F, S_DEN, S_S, S_SIGMA, S_ACTION, S_NAN_INPUT = range(7)
 S_ARRAYS = 8
 _EXP_CAP = 700.0  # as learners.garic: math.exp overflows above ~709.78
 
@@ -103,13 +104,16 @@ def garic_act(
 
     ``voltage`` is the action applied before ``x`` (the AEN's third input), ``r_hat`` is
     r_hat(t-1) (it sets sigma), ``noise`` the SAM's standard normal draw. Writes z, y, v, mu, f,
-    the denominator, sigma, s and the action into ``st``. Returns NaN (having written nothing) if
-    slip or force is NaN: the caller raises, as the reference does.
+    the denominator, sigma, s and the action into ``st``. If slip or force is NaN it returns NaN
+    with ``st[S_NAN_INPUT]`` = 1, having written nothing else: the caller raises, as the reference
+    does (a NaN action from NaN weights is returned as the reference returns it).
     """
     slip = x[0]
     force = x[1]
     if slip != slip or force != force:
+        st[S_NAN_INPUT] = 1.0
         return math.nan
+    st[S_NAN_INPUT] = 0.0
     nh = int(prm[P_NH])
     ns = int(prm[P_NS])
     nf = int(prm[P_NF])

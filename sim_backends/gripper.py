@@ -39,10 +39,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+import sim_backends.gripper_kernels as _k
 from hil.common.errors import BackendError
 from hil.core.backend import Command, Fault, Reading, SimulatedBackend
+from learners.jit import compiled
 from sim_backends.faults import FaultInjector
-from sim_backends.gripper_sensors import GripperSensorModel, gripper_spec
+from sim_backends.gripper_sensors import BLOCK, GripperSensorModel, gripper_spec
 
 if TYPE_CHECKING:
     from hil.config.gripper import DisturbanceConfig, GripperSimConfig
@@ -518,4 +520,147 @@ class GripperSim(GripperSensorModel, SimulatedBackend):
         return cfg.force_offset_mN if self._te >= cfg.force_offset_from_s else 0.0
 
 
-__all__ = ["SENSOR_NAMES", "Experimenter", "GripperSim"]
+def _slot(i: int, doc: str) -> property:
+    """An attribute of GripperSim kept as element ``i`` of FastGripperSim's state array."""
+
+    def get(self: FastGripperSim) -> float:
+        return self._st.item(i)  # a Python float (indexing gives a numpy scalar, slow to compute with)
+
+    def set_(self: FastGripperSim, value: float) -> None:
+        self._st[i] = value
+
+    return property(get, set_, doc=doc)
+
+
+class FastGripperSim(GripperSim):
+    """:class:`GripperSim` on the fast core: a read's sub-steps and its sample in one compiled call.
+
+    The same model and results (bit for bit; :mod:`sim_backends.gripper_kernels`): the state that
+    :meth:`GripperSim.advance` and the sensors carry lives in one float64 array, which the kernel
+    updates in place; the attributes of the reference (``_gap``, ``_force``, ...) are views of it,
+    so everything else (truth, reset, the contact update, safe, write) is GripperSim's own code.
+    Built by :func:`sim_backends.create_analytic` when :func:`hil.core.numerics.fast` is True.
+    """
+
+    _gap = _slot(_k.S_GAP, "finger gap, mm")
+    _v = _slot(_k.S_V, "closing speed, mm/s")
+    _force = _slot(_k.S_FORCE, "true grip force, mN")
+    _deform = _slot(_k.S_DEFORM, "permanent deformation of the can, mm")
+    _width = _slot(_k.S_WIDTH, "can width, mm")
+    _z = _slot(_k.S_Z, "distance slid, mm")
+    _w = _slot(_k.S_W, "slip velocity, mm/s")
+    _roller = _slot(_k.S_ROLLER, "roller travel since the last sample, mm")
+    _extra_g = _slot(_k.S_EXTRA, "extra mass, g")
+    _away_since = _slot(_k.S_AWAY_SINCE, "trial time the can left the pads, s")
+    _te = _slot(_k.S_TE, "trial time, s")
+    _t = _slot(_k.S_T, "backend time, s")
+    _u = _slot(_k.S_U, "held motor voltage, V")
+    _sample_t = _slot(_k.S_SAMPLE_T, "backend time of the last sample, s")
+    _slip_reading = _slot(_k.S_SLIP_READING, "last slip reading, mm/s")
+    _deform_sampled = _slot(_k.S_DEFORM_SAMPLED, "deformation at the last sample, mm")
+
+    def __init__(self, config: GripperSimConfig, *, clock: Clock, seed: int = 0) -> None:
+        self._st = np.zeros(_k.S_SIZE)
+        self._normal_block = np.zeros((BLOCK, 3))
+        self._script_of: Experimenter | None = None  # whose events _pulses and _masses hold
+        self._pulses = np.zeros((0, 4))
+        self._masses = np.zeros((0, 2))
+        self._kernel = compiled(_k.gripper_step)
+        super().__init__(config, clock=clock, seed=seed)
+        self._prm = _k.pack_parameters(config, kv=self._kv, stall_inv=self._stall_inv)
+
+    @property
+    def _can(self) -> int:
+        """Where the can is: HELD, GRIPPED or AWAY."""
+        return int(self._st.item(_k.S_CAN))
+
+    @_can.setter
+    def _can(self, value: int) -> None:
+        self._st[_k.S_CAN] = value
+
+    @property
+    def _ramp(self) -> tuple[float, float, float, bool]:
+        """The extra mass ramp: from g, to g, start s, active."""
+        st = self._st
+        return (
+            float(st[_k.S_RAMP_FROM]),
+            float(st[_k.S_RAMP_TO]),
+            float(st[_k.S_RAMP_T0]),
+            bool(st[_k.S_RAMPING]),
+        )
+
+    @_ramp.setter
+    def _ramp(self, value: tuple[float, float, float, bool]) -> None:
+        self._st[_k.S_RAMP_FROM : _k.S_RAMPING + 1] = value
+
+    @property
+    def _draw(self) -> int:
+        """Draws of the normal block used so far."""
+        return int(self._st.item(_k.S_DRAW))
+
+    @_draw.setter
+    def _draw(self, value: int) -> None:
+        self._st[_k.S_DRAW] = value
+
+    def _refill(self) -> None:
+        # The same draws as GripperSensorModel._refill, kept as an array for the kernel.
+        self._normal_block = self._rng.standard_normal((BLOCK, 3))
+        self._draw = 0
+
+    def _step(self, dt_s: float, values: np.ndarray | None) -> None:
+        """Advance ``dt_s`` (if positive), then sample into ``values`` unless None: one kernel call.
+
+        Scalars go in and out of the state array one element at a time, as Python floats: numpy
+        scalars (what indexing returns) would make every comparison in the script's queries slow.
+        """
+        st = self._st
+        script = self.experimenter
+        if dt_s > 0:
+            te1 = st.item(_k.S_TE) + dt_s
+            if te1 >= script.horizon_s:
+                script.ensure(te1)  # (Experimenter.pulse_active is the kernel's, on the arrays)
+            if (
+                script is not self._script_of
+                or len(script.pulses) != len(self._pulses)
+                or len(script.masses) != len(self._masses)
+            ):
+                self._pulses = np.array(script.pulses, dtype=float).reshape(-1, 4)
+                self._masses = np.array(script.masses, dtype=float).reshape(-1, 2)
+                self._script_of = script
+            st[_k.S_DT] = dt_s
+            st[_k.S_PULSE_I] = script._pulse_i
+            st[_k.S_MASS_I] = script._mass_i
+        else:
+            st[_k.S_DT] = 0.0
+        if values is None:
+            st[_k.S_SAMPLE] = 0.0
+            values = st  # unused by the kernel: any float64 vector of the same type
+        else:
+            st[_k.S_SAMPLE] = 1.0
+            if st.item(_k.S_DRAW) >= BLOCK:
+                self._refill()
+        self._kernel(st, self._prm, self._pulses, self._masses, self._normal_block, values)
+        if dt_s > 0:
+            script._pulse_i = int(st.item(_k.S_PULSE_I))
+            script._mass_i = int(st.item(_k.S_MASS_I))
+
+    def advance(self, dt_s: float) -> None:
+        """Integrate ``dt_s`` seconds with the held voltage (GripperSim.advance, compiled)."""
+        if dt_s <= 0:
+            return
+        self._step(dt_s, None)
+
+    def read(self) -> Reading:
+        if not self._opened:
+            raise BackendError("gripper sim: read() before open()")
+        values = np.empty(6)
+        self._step(self._clock.now() - self._st.item(_k.S_T), values)
+        return self._injector.reading(self._st.item(_k.S_T), values)
+
+    def _sample(self) -> Reading:
+        values = np.empty(6)
+        self._step(0.0, values)
+        return self._injector.reading(self._st.item(_k.S_T), values)
+
+
+__all__ = ["SENSOR_NAMES", "Experimenter", "FastGripperSim", "GripperSim"]

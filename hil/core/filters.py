@@ -26,6 +26,9 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
+from hil.core import numerics
+from learners.jit import compiled
+
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
@@ -469,6 +472,24 @@ class GripperKalmanFilter(_GatedKalman):
         self._r = (r_slip, r_force)
         self._z = np.zeros((2, 1))
         self._gate2 = config.gate_sigma**2
+        # The fast core (numerics.fast() when built): the whole tick after initialisation in one
+        # compiled kernel, the same equations written out over the three states.
+        self._fast = numerics.fast()
+        if self._fast:
+            from hil.core import gripper_kalman_kernel as kernel
+
+            self._kernel = compiled(kernel.gripper_kalman_step)
+            self._prm = kernel.pack_parameters(
+                kf.F,
+                kf.Q,
+                r_slip=r_slip,
+                r_force=r_force,
+                gate2=self._gate2,
+                max_rejects=config.gate_max_rejects,
+                force_max=config.force_max_mN,
+                p_rate=(config.force_accel_sigma_mN_s2 * period_s) ** 2,
+            )
+            self._io = np.zeros(kernel.IO_SIZE)
         self.reset()
 
     def _centre(self, slip: float | None, force: float | None) -> None:
@@ -491,6 +512,8 @@ class GripperKalmanFilter(_GatedKalman):
         kf = self.kf
         values = reading.values.tolist()
         slip, force = float(values[0]), float(values[1])
+        if self._fast and self._initialised:
+            return self._update_fast(reading, slip, force)
         if not self._initialised:
             self.kf.x = np.zeros((3, 1))
             self.kf.P = np.eye(3)
@@ -534,6 +557,27 @@ class GripperKalmanFilter(_GatedKalman):
         estimate = np.array((x[2, 0], x[0, 0]))
         variance = np.array((kf.P[2, 2], kf.P[0, 0]))
         return State(reading.t, estimate, variance, reading, rejected, innovation)
+
+    def _update_fast(self, reading: Reading, slip: float, force: float) -> State:
+        """:meth:`update` after initialisation through :mod:`hil.core.gripper_kalman_kernel`."""
+        io = self._io
+        consecutive = self._consecutive
+        io[0:4] = (slip, force, consecutive[0], consecutive[1])
+        kf = self.kf
+        self._kernel(kf.x, kf.P, self._prm, io)
+        (_, _, c0, c1, gate_slip, gate_force, nu_slip, s_slip, nu_force, s_force, x_force, rejected,
+         est_slip, est_force, var_slip, var_force) = io.tolist()  # fmt: skip
+        consecutive[0] = int(c0)
+        consecutive[1] = int(c1)
+        innovation = (
+            _innovation(nu_slip, s_slip, int(gate_slip), False),
+            _innovation(nu_force, s_force, int(gate_force), not 0.0 <= x_force <= self.config.force_max_mN),
+        )
+        n_rejected = int(rejected)
+        self.rejected_total += n_rejected
+        estimate = np.array((est_slip, est_force))
+        variance = np.array((var_slip, var_force))
+        return State(reading.t, estimate, variance, reading, n_rejected, innovation)
 
 
 def _innovation(value: float, variance: float, gate: int, outside: bool) -> Innovation:
