@@ -594,6 +594,10 @@ class RawFilter(Filter):
 
     def __init__(self, n: int = 2) -> None:
         self.n = n
+        # The fast core (numerics.fast() when built): the same values with fewer numpy calls (a
+        # reading with every value finite needs no mask; the NaN variance is a copy, not a fill).
+        self._fast = numerics.fast()
+        self._unknown = np.full(n, math.nan)
         self.reset()
 
     def state_channels(self, sensors: Sequence[ChannelSpec]) -> tuple[tuple[str, str], ...]:
@@ -605,6 +609,12 @@ class RawFilter(Filter):
         self.rejected_total = 0
 
     def update(self, reading: Reading, command_V: float) -> State:
+        if self._fast:
+            values = reading.values[: self.n].tolist()
+            if all(map(math.isfinite, values)):
+                x = np.array(values, dtype=float)
+                self._last = x
+                return State(reading.t, x, self._unknown.copy(), reading, 0)
         x = np.array(reading.values[: self.n], dtype=float)
         bad = ~np.isfinite(x)
         rejected = int(bad.sum())
