@@ -257,6 +257,11 @@ class GARIC(Learner):
         self._st = np.zeros(_kernels.state_size(nh, asn.n_rules))
         self._act_kernel = compiled(_kernels.garic_act)
         self._learn_kernel = compiled(_kernels.garic_learn)
+        # Compile (or load from numba's cache) now, on scratch copies of the arrays: the first
+        # call costs ~0.5 s, which would otherwise land in the loop's first tick.
+        x, st, aen, w = np.zeros(2), self._st.copy(), self._aen.copy(), asn.w.copy()
+        self._act_kernel(x, st, self._prm, aen, w, 0.0, 0.0, 0.0)
+        self._learn_kernel(x, st, self._prm, aen, w, self.dw.copy(), 0.0, 0.0, 0)
 
     # --- pieces -----------------------------------------------------------------------------------
 

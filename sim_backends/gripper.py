@@ -568,6 +568,11 @@ class FastGripperSim(GripperSim):
         self._kernel = compiled(_k.gripper_step)
         super().__init__(config, clock=clock, seed=seed)
         self._prm = _k.pack_parameters(config, kv=self._kv, stall_inv=self._stall_inv)
+        # Compile (or load from numba's cache) now, on a copy of the state that asks for nothing:
+        # the first call costs ~0.5 s, which would otherwise land in the loop's first tick.
+        idle = self._st.copy()
+        idle[_k.S_DT] = idle[_k.S_SAMPLE] = 0.0
+        self._kernel(idle, self._prm, self._pulses, self._masses, self._normal_block, np.empty(6))
 
     @property
     def _can(self) -> int:

@@ -490,6 +490,9 @@ class GripperKalmanFilter(_GatedKalman):
                 p_rate=(config.force_accel_sigma_mN_s2 * period_s) ** 2,
             )
             self._io = np.zeros(kernel.IO_SIZE)
+            # Compile (or load from numba's cache) now, on scratch arrays: the first call costs
+            # ~0.5 s, which would otherwise land in the loop's first tick.
+            self._kernel(np.zeros((3, 1)), np.eye(3), self._prm, np.zeros(kernel.IO_SIZE))
         self.reset()
 
     def _centre(self, slip: float | None, force: float | None) -> None:
