@@ -655,6 +655,20 @@ class FastGripperSim(GripperSim):
             return
         self._step(dt_s, None)
 
+    def write(self, command: Command) -> None:
+        # GripperSim.write with the state array read and written directly (its properties cost
+        # ~0.1 us an access, a third of a write).
+        if not self._opened:
+            raise BackendError("gripper sim: write() before open()")
+        st = self._st
+        dt_s = self._clock.now() - st.item(_k.S_T)
+        if dt_s > 0:
+            self._step(dt_s, None)  # the previous command acted until this very moment
+        u = float(command.values[0]) if command.enable else 0.0
+        if not math.isfinite(u):
+            raise BackendError(f"gripper sim: non-finite motor voltage {u!r}")
+        st[_k.S_U] = min(max(u, self._umin), self._umax)  # the amplifier saturates
+
     def read(self) -> Reading:
         if not self._opened:
             raise BackendError("gripper sim: read() before open()")

@@ -166,8 +166,12 @@ def test_fast_simulator_reads_and_writes_as_the_reference(which: int, interprete
         _same_reading(ref.read(), fast.read())
         if k % 11 == 0:  # a second read at the same time: the slip reading held, a new draw
             _same_reading(ref.read(), fast.read())
-        ref.write(Command(np.array([u])))
-        fast.write(Command(np.array([u])))
+        if k % 13 == 0:  # a write later than the read: the write advances the simulator first
+            t += 0.005
+            for clock in clocks:
+                clock.sleep_until(t)
+        ref.write(Command(np.array([u]), enable=k % 29 != 0))
+        fast.write(Command(np.array([u]), enable=k % 29 != 0))
         assert fast.truth == ref.truth
         if k == ticks // 2:
             ref.reset(3)
