@@ -157,6 +157,7 @@ def _garic(cfg: GARICConfig, rng: np.random.Generator) -> Learner:
         beta2=cfg.beta2,
         gamma=cfg.gamma,
         asn_update=cfg.asn_update,
+        fast=numerics.fast(),
     )
 
 
@@ -179,6 +180,7 @@ def _hybrid(cfg: HybridConfig, rng: np.random.Generator) -> Learner:
         beta2=cfg.beta2,
         gamma=cfg.gamma,
         asn_update=cfg.asn_update,
+        fast=numerics.fast(),
     )
 
 
