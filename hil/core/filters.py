@@ -320,7 +320,6 @@ class BeamKalmanFilter(_GatedKalman):
 
     def _fast_buffers(self) -> None:
         """The fast core's buffers (hil/core/kalman_kernel.py): the model in, x and P bound to them."""
-
         kf = self.kf
         b = np.zeros(kk.B_SIZE)
         b[kk.B_F : kk.B_F + 16] = kf.F.ravel()
