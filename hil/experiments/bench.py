@@ -3,13 +3,15 @@
 Sections (see docs/BENCHMARKS.md for the table and how to read it):
 
 * **loops**: the real daemon (``hil run`` in a child process, telemetry on, HTTP off) at 17 ms
-  (the gripper: GARIC) and 50 ms (the beam: SRV + boxes, Kalman filter), each three ways:
+  (the gripper: GARIC) and 50 ms (the beam: SRV + boxes, Kalman filter), each four ways:
 
   - ``naive``: every punctuality measure of :mod:`hil.service.realtime` off, i.e. ``time.sleep`` to
     absolute deadlines with Python's default GC and GIL switch interval. This is the loop a careful
     user writes by hand (absolute deadlines, so no drift); a ``time.sleep(period)`` loop would
     also drift by the compute time every tick.
   - ``hil``: sleep-then-spin, GC in the slack, GIL switch interval 200 us; SCHED_OTHER.
+  - ``hil_reference``: ``hil`` with the reference numerical core (``HIL_CORE=reference``): the
+    original code's compute and lateness beside the fast core's, in the same run.
   - ``hil_fifo``: the same plus SCHED_FIFO (``--sched-fifo``, default 50) and the loop pinned to
     one CPU (``--cpu``, default the last one), where permitted.
 
@@ -17,7 +19,8 @@ Sections (see docs/BENCHMARKS.md for the table and how to read it):
 * **compute**: per-stage compute p50/p99 (read, filter, learn, safety, write, publish) and the
   total per tick, from the ``hil_fifo`` runs of the beam and the gripper.
 * **lockstep**: ticks per second of each simulated rig on virtual time (``hil run --lockstep``),
-  and steps per second of the pybullet peg and snake worlds.
+  under the fast and the reference core (the speed-up, and whether the two runs agree), and steps
+  per second of the pybullet peg and snake worlds.
 * **zenoh**: the in-loop publish cost (the ``publish`` stage: queueing a tick for the telemetry
   thread) and the telemetry thread's own ``put`` of a tick-sized payload on a real peer session.
 * **wire**: command-to-sensor round trip over each emulated transport (:mod:`wire_roundtrip`);
@@ -63,7 +66,10 @@ LOCKSTEP_RIGS = {
     "beam (pybullet)": "deploy/beam-bullet.toml",
     "gripper (pybullet)": "deploy/gripper-bullet.toml",
 }
-VARIANTS = ("naive", "hil", "hil_fifo")
+VARIANTS = ("naive", "hil_reference", "hil", "hil_fifo")
+# The core each variant's daemon runs (hil/core/numerics.py): hil_reference is hil with the reference
+# core, so the two rows are the fast and the original numerical core in the same loop, same run.
+VARIANT_CORE = {"naive": "fast", "hil_reference": "reference", "hil": "fast", "hil_fifo": "fast"}
 SECTIONS = ("loops", "lockstep", "zenoh", "wire", "learners", "realtime_ratio")
 NAIVE_REALTIME = {"spin_us": 0.0, "gc_freeze": False, "gil_switch_us": 0.0, "sched_fifo_priority": 0}
 HIL_REALTIME = {"sched_fifo_priority": 0}
@@ -99,9 +105,12 @@ def variant_config(
     return out
 
 
-def _hil(*args: str, timeout_s: float) -> subprocess.CompletedProcess[str]:
+def _hil(*args: str, timeout_s: float, core: str = "fast") -> subprocess.CompletedProcess[str]:
     cmd = [sys.executable, "-m", "hil.cli", *args]
-    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s, check=False)
+    env = {**os.environ, "HIL_CORE": core}
+    return subprocess.run(
+        cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s, check=False, env=env
+    )
 
 
 def run_loop_variant(
@@ -131,7 +140,7 @@ def run_loop_variant(
             extra += ["--cpu", str(cpu)]
     proc = _hil(
         "run", str(config), "--duration", str(duration_s), "--quiet", "--summary", str(summary), *extra,
-        timeout_s=duration_s * 2 + 120,
+        timeout_s=duration_s * 2 + 120, core=VARIANT_CORE[variant],
     )  # fmt: skip
     if proc.returncode != 0 or not summary.exists():
         raise RuntimeError(f"{name}: hil run exited {proc.returncode}: {proc.stderr.strip()[-500:]}")
@@ -142,6 +151,7 @@ def run_loop_variant(
         "learner": s.get("learner", {}).get("kind")
         if isinstance(s.get("learner"), dict)
         else s.get("learner"),
+        "core": s.get("core"),
         "ticks": loop["ticks"],
         "overruns": loop["overruns"],
         "lateness_us": loop["lateness_us"],
@@ -153,29 +163,44 @@ def run_loop_variant(
     }
 
 
-def run_lockstep(config: str, duration_s: float, tmp: Path) -> dict[str, Any]:
-    """Ticks per second of ``config``'s simulated rig on virtual time (learning on)."""
+def run_lockstep(config: str, duration_s: float, tmp: Path, core: str = "fast") -> dict[str, Any]:
+    """Ticks per second of ``config``'s simulated rig on virtual time (learning on), ``core``'s."""
     base = ROOT / config
     if not base.exists():
         return {"config": config, "skipped": "no such config"}
-    name = "bench-lockstep-" + base.stem
+    name = f"bench-lockstep-{base.stem}-{core}"
     cfg = variant_config(base, tmp / f"{name}.toml", name, tmp / name / "checkpoints", {})
     summary = tmp / f"{name}.json"
     proc = _hil(
         "run", str(cfg), "--lockstep", "--duration", str(duration_s), "--quiet", "--no-telemetry",
-        "--summary", str(summary), timeout_s=600,
+        "--summary", str(summary), timeout_s=600, core=core,
     )  # fmt: skip
     if proc.returncode != 0 or not summary.exists():
         return {"config": config, "error": proc.stderr.strip()[-300:]}
     s = json.loads(summary.read_text())
     return {
         "config": config,
+        "core": s.get("core"),
         "ticks": s["ticks"],
+        "failures": s["failures"],
+        "longest_run_ticks": s["longest_run_ticks"],
         "ticks_per_s": round(float(s["ticks_per_s"]), 0),
         "compute_p99_us": s["loop"]["compute_us"]["p99"],
         "compute_us": s["loop"]["compute_us"],  # for the realtime_ratio section
         "stages_us": s["loop"]["stages_us"],
     }
+
+
+def run_lockstep_both(config: str, duration_s: float, tmp: Path) -> dict[str, Any]:
+    """:func:`run_lockstep` under the fast core (the row's own keys) and the reference core
+    (``reference``), with the speed-up and whether the two runs agree (failures, longest run)."""
+    row = run_lockstep(config, duration_s, tmp, "fast")
+    ref = run_lockstep(config, duration_s, tmp, "reference")
+    row["reference"] = ref
+    row["speedup"] = _ratio(row.get("ticks_per_s"), ref.get("ticks_per_s"))
+    keys = ("ticks", "failures", "longest_run_ticks")
+    row["same_run"] = all(k in row and row.get(k) == ref.get(k) for k in keys)
+    return row
 
 
 def run_worlds(steps: int) -> dict[str, Any]:
@@ -374,8 +399,12 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
             lock: dict[str, Any] = {}
             for label, config in LOCKSTEP_RIGS.items():
                 say(f"lockstep {label} ...")
-                lock[label] = run_lockstep(config, args.lockstep_duration, tmp)
-                say(f"  {lock[label].get('ticks_per_s', lock[label])} ticks/s")
+                lock[label] = run_lockstep_both(config, args.lockstep_duration, tmp)
+                ref = lock[label].get("reference", {})
+                say(
+                    f"  {lock[label].get('ticks_per_s', lock[label])} ticks/s (reference core "
+                    f"{ref.get('ticks_per_s', ref)}; same run: {lock[label].get('same_run')})"
+                )
             say("pybullet peg and snake worlds ...")
             lock["worlds_steps_per_s"] = run_worlds(args.world_steps)
             result["lockstep"] = lock
@@ -441,8 +470,9 @@ def format_markdown(result: dict[str, Any]) -> str:
     if result.get("loops"):
         lines += [
             "",
-            "| loop | variant | ticks | lateness p50 us | p99 us | max us | overruns | naive p99 / p99 |",
-            "|---|---|---:|---:|---:|---:|---:|---:|",
+            "| loop | variant | core | ticks | lateness p50 us | p99 us | max us | overruns "
+            "| naive p99 / p99 | compute p50 us | p99 us |",
+            "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|",
         ]
     for key, row in result.get("loops", {}).items():
         naive99 = row["naive"]["lateness_us"]["p99"]
@@ -450,9 +480,11 @@ def format_markdown(result: dict[str, Any]) -> str:
             r = row[v]
             lat = r["lateness_us"]
             ratio = "" if v == "naive" else f"{_ratio(naive99, lat['p99'])}x"
+            comp = r["compute_us"]
             lines.append(
-                f"| {key} ({Path(r['rig']).stem}, {r['learner']}) | {v} | {_cell(r['ticks'])} | "
-                f"{_hist(lat)} | {r['overruns']} | {ratio} |"
+                f"| {key} ({Path(r['rig']).stem}, {r['learner']}) | {v} | {r.get('core') or '-'} | "
+                f"{_cell(r['ticks'])} | {_hist(lat)} | {r['overruns']} | {ratio} | {_cell(comp['p50'])} | "
+                f"{_cell(comp['p99'])} |"
             )
     if result.get("compute"):
         lines += ["", "| rig | stage | p50 us | p99 us | max us |", "|---|---|---:|---:|---:|"]
@@ -467,18 +499,23 @@ def format_markdown(result: dict[str, Any]) -> str:
     if lock:
         lines += [
             "",
-            "| simulated rig (lockstep, learning) | ticks | ticks/s | compute p99 us |",
-            "|---|---:|---:|---:|",
+            "| simulated rig (lockstep, learning) | ticks | failures | ticks/s | compute p99 us "
+            "| reference core ticks/s | compute p99 us | speed-up | same run |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---|",
         ]
         for label, r in lock.items():
             if label == "worlds_steps_per_s":
                 continue
+            ref = r.get("reference", {})
+            same = {True: "yes", False: "**no**"}.get(r.get("same_run"), "-")
             lines.append(
-                f"| {label} | {_cell(r.get('ticks'))} | {_cell(r.get('ticks_per_s'))} | "
-                f"{_cell(r.get('compute_p99_us'))} |"
+                f"| {label} | {_cell(r.get('ticks'))} | {_cell(r.get('failures'))} | "
+                f"{_cell(r.get('ticks_per_s'))} | {_cell(r.get('compute_p99_us'))} | "
+                f"{_cell(ref.get('ticks_per_s'))} | {_cell(ref.get('compute_p99_us'))} | "
+                f"{_cell(r.get('speedup'))}x | {same} |"
             )
         for label, rate in lock.get("worlds_steps_per_s", {}).items():
-            lines.append(f"| {label} | | {_cell(rate)} steps/s | |")
+            lines.append(f"| {label} | | | {_cell(rate)} steps/s | | | | | |")
     z = result.get("zenoh")
     if z:
         put = z["put"]
@@ -590,9 +627,10 @@ def run(args: argparse.Namespace) -> int:
         args.markdown.parent.mkdir(parents=True, exist_ok=True)
         args.markdown.write_text(format_markdown(result))
     for key, row in result.get("loops", {}).items():
-        naive, hil, fifo = (row[v]["lateness_us"] for v in VARIANTS)
+        naive, hil_ref, hil, fifo = (row[v]["lateness_us"] for v in VARIANTS)
         print(
-            f"{key}: lateness p99 naive {naive['p99']} us, hil {hil['p99']} us, hil+fifo {fifo['p99']} us "
+            f"{key}: lateness p99 naive {naive['p99']} us, hil (reference core) {hil_ref['p99']} us, "
+            f"hil {hil['p99']} us, hil+fifo {fifo['p99']} us "
             f"(max {fifo['max']} us); naive/hil {row['ratio_p99_naive_over_hil']}x, "
             f"naive/hil+fifo {row['ratio_p99_naive_over_hil_fifo']}x",
             file=sys.stderr,

@@ -46,10 +46,11 @@ def test_bench_runs_every_variant_and_writes_json_and_markdown(tmp_path: Path) -
         assert set(row[v]["stages_us"]) == {"read", "filter", "learn", "safety", "write", "publish"}
     assert row["naive"]["realtime"]["spin_us"] == 0.0 and row["naive"]["realtime"]["gc"] is None
     assert row["hil"]["realtime"]["gc"]["frozen_objects"] > 0
+    assert row["hil_reference"]["core"] == "reference" and row["hil"]["core"] == "fast"
     assert result["zenoh"]["put"]["received"] == 50
     text = md.read_text()
     assert text == format_markdown(result)
-    assert text.count("| 50ms (beam-sim, srv-boxes) |") == 3 and "put to a subscriber" in text
+    assert text.count("| 50ms (beam-sim, srv-boxes) |") == 4 and "put to a subscriber" in text
 
 
 def test_unknown_period_is_refused() -> None:
@@ -58,3 +59,18 @@ def test_unknown_period_is_refused() -> None:
         cwd=ROOT, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert proc.returncode == 2 and "no rig for [20] ms" in proc.stderr
+
+
+def test_the_lockstep_rows_run_both_cores_and_say_whether_the_runs_agree(tmp_path: Path) -> None:
+    from hil.experiments.bench import run_lockstep_both
+
+    row = run_lockstep_both("deploy/beam-sim.toml", 60.0, tmp_path)  # 1,200 ticks each
+    assert row["core"] == "fast" and row["reference"]["core"] == "reference"
+    assert row["ticks"] == row["reference"]["ticks"] == 1200 and row["failures"] > 0
+    assert row["same_run"] is True and row["speedup"] > 0
+    text = format_markdown(
+        {"machine": {"date": "d", "cpus": 2, "cpu_model": "c", "kernel": "k", "python": "p",
+                     "load_average_at_start": [0.0, 0.0, 0.0]},
+         "lockstep": {"beam (analytic)": row}}
+    )  # fmt: skip
+    assert "| beam (analytic) | 1,200 |" in text and "| yes |" in text
