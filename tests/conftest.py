@@ -2,11 +2,21 @@
 
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+
+from hil.core import numerics  # reads HIL_CORE now: the test process keeps its core (fast by default)
+
+# The `hil` processes the tests start run the reference core unless a test asks for the fast one
+# (HIL_CORE=fast in its environment): each would otherwise spend ~1 s importing numba and loading
+# its kernels, in ~150 processes, for runs that are the same bit for bit under either core
+# (tests/hil/core/test_numerics.py and test_numerics_gripper.py check that, in this process, and
+# the in-process tests build the fast core).
+os.environ.setdefault(numerics.ENV, "reference")
 
 ROOT = Path(__file__).resolve().parents[1]
 BEAM_SIM = ROOT / "deploy" / "beam-sim.toml"

@@ -83,9 +83,13 @@ def use(name: str) -> None:
 @contextmanager
 def selected(name: str) -> Iterator[None]:
     """Build with core ``name`` inside the block, then restore the previous choice."""
-    previous = _core
+    previous, previous_env = _core, os.environ.get(ENV)
     use(name)
     try:
         yield
     finally:
         use(previous)
+        if previous_env is None:  # the environment as it was, for the processes started later
+            os.environ.pop(ENV, None)
+        else:
+            os.environ[ENV] = previous_env

@@ -11,8 +11,10 @@ work moves single sweeps). Learners are built directly, not through a rig:
   four segment counts of the beam's grid grown together. Inputs: an Ornstein-Uhlenbeck wander
   over the beam's state ranges, a failure (reinforcement -1, episode ends) when the position
   leaves its range.
-* ``garic`` (seed 001, :mod:`learners.garic` over :class:`learners.fuzzy.NeurofuzzyNetwork`):
-  20 -> 500 rules, slip and force centres grown together; inputs a wander over 0-80 mm/s and
+* ``garic reference`` and ``garic fast`` (seed 001, :mod:`learners.garic` over
+  :class:`learners.fuzzy.NeurofuzzyNetwork`; numpy passes, the reference core's, and the compiled
+  kernels of :mod:`learners.garic_kernels`, the fast core's): 20 -> 500 rules, slip and force
+  centres grown together; inputs a wander over 0-80 mm/s and
   0-2500 mN, a failure every ~300 ticks.
 * ``peg`` (seed 000's peg-in-hole network, :class:`learners.srv_backprop.SRVBackpropNetwork`):
   11-30-30-5 -> 11-256-256-5; the size is the number of weights. Inputs uniform in [-1, 1],
@@ -36,6 +38,8 @@ from typing import Any
 
 import numpy as np
 
+from learners import jit
+
 BEAM_RANGES = ((-0.19, 0.19), (-0.3, 0.3), (-0.105, 0.105), (-1.0, 1.0))
 BOX_SEGMENTS = ((5, 6, 3, 2), (8, 6, 5, 2), (10, 10, 6, 2), (15, 12, 6, 3), (20, 20, 10, 2), (20, 20, 10, 5))
 GARIC_CENTRES = ((5, 4), (8, 5), (10, 8), (15, 10), (20, 14), (25, 20))  # slip x force = rules
@@ -46,7 +50,8 @@ SIZE_UNIT = {
     "srv-boxes sparse": "boxes",
     "ase-ace dense": "boxes",
     "ase-ace sparse": "boxes",
-    "garic": "rules",
+    "garic reference": "rules",
+    "garic fast": "rules",
     "peg": "weights",
     "cacla": "centres",
 }
@@ -105,7 +110,7 @@ def _boxes(name: str, segments: tuple[int, ...], floor: float, seed: int, n: int
     return learner, _chain(states, [-1.0 if f else 0.0 for f in failures], failures), boxes.size
 
 
-def _garic(centres: tuple[int, int], seed: int, n: int) -> Built:
+def _garic(centres: tuple[int, int], seed: int, n: int, fast: bool) -> Built:
     from learners.fuzzy import NeurofuzzyNetwork
     from learners.garic import GARIC
 
@@ -115,7 +120,7 @@ def _garic(centres: tuple[int, int], seed: int, n: int) -> Built:
         force_centres=np.linspace(0.0, 2500.0, n_force).tolist(),
         rng=np.random.default_rng(seed),
     )
-    learner = GARIC(net, np.random.default_rng(seed + 1))
+    learner = GARIC(net, np.random.default_rng(seed + 1), fast=fast)
     rng = np.random.default_rng(seed + 2)
     scale = np.array([40.0, 1250.0])  # half of 0-80 mm/s slip and 0-2500 mN force
     states = [scale.copy()] + [np.clip((u + 1.0) * scale, 0.0, 2.0 * scale) for u in _wander(rng, n, 2)]
@@ -201,7 +206,12 @@ def _builders(n_sizes: int, floor: float, seed: int, n: int) -> dict[str, list[C
             out[f"{name} {variant}"] = [
                 functools.partial(_boxes, name, s, fl, seed, n) for s in _pick(BOX_SEGMENTS, n_sizes)
             ]
-    out["garic"] = [functools.partial(_garic, c, seed, n) for c in _pick(GARIC_CENTRES, n_sizes)]
+    # GARIC's numpy passes (the reference core's) and its compiled kernels (the fast core's, what the
+    # rig builds by default; the numpy passes again where numba cannot compile).
+    for variant, fast in (("reference", False), ("fast", jit.available())):
+        out[f"garic {variant}"] = [
+            functools.partial(_garic, c, seed, n, fast) for c in _pick(GARIC_CENTRES, n_sizes)
+        ]
     out["peg"] = [functools.partial(_peg, h, seed, n) for h in _pick(PEG_HIDDEN, n_sizes)]
     out["cacla"] = [functools.partial(_cacla, t, seed, n) for t in _pick(CACLA_CENTRES, n_sizes)]
     return out

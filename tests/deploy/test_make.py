@@ -33,6 +33,10 @@ def read_until(proc: subprocess.Popen[bytes], text: bytearray, needle: bytes, ti
             text += chunk
 
 
+def _sigint_default() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.skipif(shutil.which("make") is None, reason="needs make")
 @pytest.mark.skipif(not (VENV / "bin" / "hil").exists(), reason="needs the hil script in the test venv")
 def test_ctrl_c_stops_make_emulate_cleanly(tmp_path: Path) -> None:
@@ -50,6 +54,9 @@ def test_ctrl_c_stops_make_emulate_cleanly(tmp_path: Path) -> None:
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         start_new_session=True,  # its own process group, as a terminal's foreground job
+        # A terminal's job gets SIGINT at its default; a runner started in the background (nohup ...
+        # &) passes it on ignored, and make, the shell and their traps would then never see Ctrl-C.
+        preexec_fn=_sigint_default,
     )  # fmt: skip
     text = bytearray()
     try:

@@ -129,6 +129,9 @@ def test_progress_off_a_terminal_is_plain_lines_with_the_mode_and_the_rate_of_th
         capture_output=True,
         text=True,
         timeout=60.0,
+        # The fast core, as a user runs it: its kernels load when the rig is built, not in the first
+        # tick (a first tick that compiled would show as ~2 ticks/s on the first line).
+        env={**os.environ, "HIL_CORE": "fast"},
     )
     assert proc.returncode == 0, proc.stderr
     assert "\r" not in proc.stderr

@@ -35,7 +35,8 @@ def test_bench_runs_every_variant_and_writes_json_and_markdown(tmp_path: Path) -
     js, md = tmp_path / "b.json", tmp_path / "b.md"
     proc = subprocess.run(
         [sys.executable, "-m", "hil.cli", "bench", "--duration", "1", "--periods", "50", "--skip-lockstep",
-         "--skip-wire", "--zenoh-n", "50", "--sched-fifo", "0", "--json", str(js), "--markdown", str(md)],
+         "--skip-wire", "--skip-learners", "--skip-realtime-ratio",  # each has its own test
+         "--zenoh-n", "50", "--sched-fifo", "0", "--json", str(js), "--markdown", str(md)],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr

@@ -26,7 +26,8 @@ def test_every_learner_is_measured_at_its_smallest_and_largest_size(section: dic
     expected = {
         "srv-boxes dense": (180, 20_000),
         "ase-ace sparse": (180, 20_000),
-        "garic": (20, 500),
+        "garic reference": (20, 500),
+        "garic fast": (20, 500),
         "peg": (1_600, 71_434),  # 11-30-30-5 and 11-256-256-5, with the bias weights
     }
     for name, (small, large) in expected.items():
