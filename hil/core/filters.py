@@ -441,7 +441,9 @@ class BeamKalmanFilter(_GatedKalman):
         right = switches and values[3] > 0.5
         left = switches and values[2] > 0.5
         out = self._out
-        if self._kernel(self._b, self._ib, out, command_V, z0, z1, 1 if right else -1 if left else 0) < 0:
+        # float(): an int or a numpy scalar would make numba compile another version, in the loop.
+        u = float(command_V)
+        if self._kernel(self._b, self._ib, out, u, z0, z1, 1 if right else -1 if left else 0) < 0:
             raise np.linalg.LinAlgError("singular innovation covariance")
         nu0, s0, nu1, s1, x0, x2, g0, g1, e0, e1, e2, e3, v0, v1, v2, v3 = out.tolist()
         gate0, gate1 = int(g0), int(g1)
