@@ -1,12 +1,13 @@
 """Which numerical core runs the loop's hot path: ``fast`` (the default) or ``reference``.
 
-``reference`` is the project's original code: filterpy's Kalman filter, numpy's dense trace
-updates, the simulators' interpreted sub-steps. ``fast`` runs the same equations through
-kernels specialised to each model's structure, compiled by numba (:mod:`learners.jit`), and
-eligibility traces that touch only the boxes whose trace is above a floor. The two give the
-same failures, runs and learned state (to 1e-9; ``tests/hil/core/test_numerics.py``); the
-reference stays selectable to check that, and to measure the fast core against
-(docs/BENCHMARKS.md).
+``reference`` is the project's original code: filterpy's Kalman filters, numpy's dense trace
+updates, the simulators' interpreted sub-steps, GARIC's numpy passes. ``fast`` runs the same
+equations as kernels compiled by numba (:mod:`learners.jit`), repeating the reference's
+floating-point operations in its order, and eligibility traces that touch only the boxes whose
+trace is not yet flushed. The two give the same runs bit for bit: failures, runs and learned
+state (``hil experiment core-equivalence``; ``tests/hil/core/test_numerics.py`` and
+``test_numerics_gripper.py``); the reference stays selectable to check that, to measure the
+fast core against (docs/BENCHMARKS.md), and where numba cannot compile.
 
 The choice is made per process: the ``HIL_CORE`` environment variable (inherited by the
 experiments' worker processes), or ``hil run --core``; components read it when they are built.
