@@ -117,26 +117,38 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
         return self._sample()
 
     def _read_compiled(self) -> Reading:
-        """The fast core's read: the sub-steps up to now and the sample in one kernel call, drawing
-        the same random numbers in the same order as :meth:`_sync` and :meth:`_sample`."""
+        """The fast core's read: the sub-steps up to now and the sample in one kernel call."""
         dt = self._clock.now() - self._t
-        n, h = 0, 0.0
-        if dt > 0:
-            n = max(1, math.ceil(dt / self.config.physics.substep_s - 1e-9))
-            h = dt / n
-        s = self._ks
-        s[0], s[1], s[2], s[3] = self._x, self._v, self._th, self._w
-        self._kp[beam_kernel.P_K] = self._motor_gain() if self._gain_faults else self._k
-        walk, i0 = self._roughness_block(n)  # before the sample's refill, as advance() is before _sample()
-        if self._draw >= BLOCK:
-            self._refill()
+        n, h = self._substeps(dt) if dt > 0 else (0, 0.0)
         values = np.empty(4)
-        self._kernel(s, self._kp, walk, i0, n, h, self._u, self._noise_array, self._draw, values)  # type: ignore[misc]
-        self._draw += 1
-        self._x, self._v, self._th, self._w = s.tolist()
+        self._run_kernel(n, h, values)
         if dt > 0:
             self._t += dt
         return self._injector.reading(self._t, values)
+
+    def _run_kernel(self, n: int, h: float, sample: np.ndarray | None) -> None:
+        """``n`` sub-steps of ``h`` s by the compiled kernel, then the sensors sampled into
+        ``sample`` (None: no sample), drawing the same random numbers in the same order as
+        :meth:`advance` and :meth:`_sample`: the sub-steps' roughness first, then the sample's
+        block refill."""
+        s = self._ks
+        s[0], s[1], s[2], s[3] = self._x, self._v, self._th, self._w
+        self._kp[beam_kernel.P_K] = self._motor_gain() if self._gain_faults else self._k
+        walk, i0 = self._roughness_block(n)
+        draw = -1
+        if sample is not None:
+            if self._draw >= BLOCK:
+                self._refill()
+            draw = self._draw
+            self._draw += 1
+        out = self._no_sample if sample is None else sample
+        self._kernel(s, self._kp, walk, i0, n, h, self._u, self._noise_array, draw, out)  # type: ignore[misc]
+        self._x, self._v, self._th, self._w = s.tolist()
+
+    def _substeps(self, dt_s: float) -> tuple[int, float]:
+        """The equal sub-steps of ``dt_s`` > 0 seconds, each at most ``substep_s``: (count, length s)."""
+        n = max(1, math.ceil(dt_s / self.config.physics.substep_s - 1e-9))
+        return n, dt_s / n
 
     def write(self, command: Command) -> None:
         if not self._opened:
@@ -202,10 +214,9 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
         """Integrate ``dt_s`` seconds with the held voltage, in equal sub-steps <= ``substep_s``."""
         if dt_s <= 0:
             return
-        n = max(1, math.ceil(dt_s / self.config.physics.substep_s - 1e-9))
-        h = dt_s / n
+        n, h = self._substeps(dt_s)
         if self._kernel is not None:
-            self._advance_compiled(n, h)
+            self._run_kernel(n, h, None)
             self._t += dt_s
             return
         tau = self._tau
@@ -244,15 +255,6 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
             th, w = th1, w1
         self._x, self._v, self._th, self._w = x, v, th, w
         self._t += dt_s
-
-    def _advance_compiled(self, n: int, h: float) -> None:
-        """The fast core's :meth:`advance` of ``n`` sub-steps of ``h`` s (the kernel's, compiled)."""
-        s = self._ks
-        s[0], s[1], s[2], s[3] = self._x, self._v, self._th, self._w
-        self._kp[beam_kernel.P_K] = self._motor_gain() if self._gain_faults else self._k
-        walk, i0 = self._roughness_block(n)
-        self._kernel(s, self._kp, walk, i0, n, h, self._u, self._noise_array, -1, self._no_sample)  # type: ignore[misc]
-        self._x, self._v, self._th, self._w = s.tolist()
 
     def _true_position_angle(self) -> tuple[float, float]:
         return self._x, self._th
