@@ -57,6 +57,7 @@ from typing import Any
 import numpy as np
 
 from hil.config.tomlwrite import toml_value
+from hil.experiments.table_cells import cell
 
 ROOT = Path(__file__).resolve().parents[2]
 LOOP_RIGS = {17: "deploy/gripper-sim.toml", 50: "deploy/beam-sim.toml"}
@@ -444,19 +445,9 @@ def run_bench(args: argparse.Namespace) -> dict[str, Any]:
     return result
 
 
-def _cell(v: Any) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float):
-        return f"{v:,.1f}" if abs(v) < 1000 else f"{v:,.0f}"
-    if isinstance(v, int):
-        return f"{v:,}"
-    return str(v)
-
-
 def _hist(h: dict[str, Any]) -> str:
     """A histogram summary's p50, p99 and max as three table cells."""
-    return f"{_cell(h['p50'])} | {_cell(h['p99'])} | {_cell(h['max'])}"
+    return f"{cell(h['p50'])} | {cell(h['p99'])} | {cell(h['max'])}"
 
 
 def format_markdown(result: dict[str, Any]) -> str:
@@ -465,7 +456,7 @@ def format_markdown(result: dict[str, Any]) -> str:
     lines = [
         f"Measured {m['date']} on {m['cpus']} CPUs ({m['cpu_model']}), Linux {m['kernel']}, Python "
         f"{m['python']}; load average at start {', '.join(f'{x:.2f}' for x in m['load_average_at_start'])}"
-        + (f"; {_cell(result['duration_s'])} s per real-time run." if result.get("loops") else "."),
+        + (f"; {cell(result['duration_s'])} s per real-time run." if result.get("loops") else "."),
     ]
     if result.get("loops"):
         lines += [
@@ -483,8 +474,8 @@ def format_markdown(result: dict[str, Any]) -> str:
             comp = r["compute_us"]
             lines.append(
                 f"| {key} ({Path(r['rig']).stem}, {r['learner']}) | {v} | {r.get('core') or '-'} | "
-                f"{_cell(r['ticks'])} | {_hist(lat)} | {r['overruns']} | {ratio} | {_cell(comp['p50'])} | "
-                f"{_cell(comp['p99'])} |"
+                f"{cell(r['ticks'])} | {_hist(lat)} | {r['overruns']} | {ratio} | {cell(comp['p50'])} | "
+                f"{cell(comp['p99'])} |"
             )
     if result.get("compute"):
         lines += ["", "| rig | stage | p50 us | p99 us | max us |", "|---|---|---:|---:|---:|"]
@@ -493,7 +484,7 @@ def format_markdown(result: dict[str, Any]) -> str:
                 lines.append(f"| {Path(rig).stem} | {stage} | {_hist(h)} |")
             t = c["total_us"]
             lines.append(
-                f"| {Path(rig).stem} | **tick** | {_cell(t['p50'])} | {_cell(t['p99'])} | {_cell(t['max'])} |"
+                f"| {Path(rig).stem} | **tick** | {cell(t['p50'])} | {cell(t['p99'])} | {cell(t['max'])} |"
             )
     lock = result.get("lockstep")
     if lock:
@@ -509,13 +500,13 @@ def format_markdown(result: dict[str, Any]) -> str:
             ref = r.get("reference", {})
             same = {True: "yes", False: "**no**"}.get(r.get("same_run"), "-")
             lines.append(
-                f"| {label} | {_cell(r.get('ticks'))} | {_cell(r.get('failures'))} | "
-                f"{_cell(r.get('ticks_per_s'))} | {_cell(r.get('compute_p99_us'))} | "
-                f"{_cell(ref.get('ticks_per_s'))} | {_cell(ref.get('compute_p99_us'))} | "
-                f"{_cell(r.get('speedup'))}x | {same} |"
+                f"| {label} | {cell(r.get('ticks'))} | {cell(r.get('failures'))} | "
+                f"{cell(r.get('ticks_per_s'))} | {cell(r.get('compute_p99_us'))} | "
+                f"{cell(ref.get('ticks_per_s'))} | {cell(ref.get('compute_p99_us'))} | "
+                f"{cell(r.get('speedup'))}x | {same} |"
             )
         for label, rate in lock.get("worlds_steps_per_s", {}).items():
-            lines.append(f"| {label} | | | {_cell(rate)} steps/s | | | | | |")
+            lines.append(f"| {label} | | | {cell(rate)} steps/s | | | | | |")
     z = result.get("zenoh")
     if z:
         put = z["put"]
@@ -524,7 +515,7 @@ def format_markdown(result: dict[str, Any]) -> str:
             "| Zenoh | p50 us | p99 us | max us |",
             "|---|---:|---:|---:|",
             f"| put to a subscriber in another session ({put.get('received', '?')}/{put['n']} received) | "
-            f"{_cell(put['p50_us'])} | {_cell(put['p99_us'])} | {_cell(put['max_us'])} |",
+            f"{cell(put['p50_us'])} | {cell(put['p99_us'])} | {cell(put['max_us'])} |",
         ]
         for key, h in z["publish_stage_in_loop_us"].items():
             if h:
@@ -541,8 +532,8 @@ def format_markdown(result: dict[str, Any]) -> str:
                 lines.append(f"| {w['transport']} | skipped: {w['skipped']} | | | | |")
             else:
                 lines.append(
-                    f"| {w['transport']} | {_cell(w['n'])} | {w['lost']} | {_cell(w['p50_us'])} | "
-                    f"{_cell(w['p99_us'])} | {_cell(w['max_us'])} |"
+                    f"| {w['transport']} | {cell(w['n'])} | {w['lost']} | {cell(w['p50_us'])} | "
+                    f"{cell(w['p99_us'])} | {cell(w['max_us'])} |"
                 )
     if result.get("learners"):
         from hil.experiments import bench_learners

@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from hil.experiments.table_cells import cell
 from learners import jit
 
 BEAM_RANGES = ((-0.19, 0.19), (-0.3, 0.3), (-0.105, 0.105), (-1.0, 1.0))
@@ -277,13 +278,7 @@ def run_learners(
 
 
 def _cell(v: Any) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float):
-        return f"{v:,.2f}" if abs(v) < 100 else f"{v:,.0f}"
-    if isinstance(v, int):
-        return f"{v:,}"
-    return str(v)
+    return cell(v, digits=2, plain_below=100.0)  # per-tick costs: microseconds to 0.01
 
 
 def format_markdown(section: dict[str, Any]) -> list[str]:

@@ -24,6 +24,8 @@ from typing import Any
 
 import numpy as np
 
+from hil.experiments.table_cells import cell
+
 MODES = ("tight", "sleep", "sleep_spin")
 
 
@@ -163,22 +165,14 @@ def stage_ratios(loops: dict[str, Any], lockstep: dict[str, Any], rigs: dict[int
     return out
 
 
-def _cell(v: Any) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float):
-        return f"{v:,.1f}" if abs(v) < 1000 else f"{v:,.0f}"
-    return str(v)
-
-
 def format_markdown(section: dict[str, Any]) -> list[str]:
     """The micro table and the per-stage ratio table."""
     lines: list[str] = []
     micro = section.get("micro")
     if micro:
         lines += [
-            f"Fixed work, once per {_cell(micro['period_ms'])} ms after a sleep vs in a tight loop "
-            f"(sleep-then-spin: the last {_cell(micro['spin_us'])} us spun):",
+            f"Fixed work, once per {cell(micro['period_ms'])} ms after a sleep vs in a tight loop "
+            f"(sleep-then-spin: the last {cell(micro['spin_us'])} us spun):",
             "",
             "| work | tight p50 us | p99 | after sleep p50 us | p99 | after sleep+spin p50 us | p99 | "
             "sleep / tight | sleep+spin / tight |",
@@ -187,7 +181,7 @@ def format_markdown(section: dict[str, Any]) -> list[str]:
         for name, r in micro["works"].items():
             cells = [name]
             for mode in MODES:
-                cells += [_cell(r[mode]["p50_us"]), _cell(r[mode]["p99_us"])]
+                cells += [cell(r[mode]["p50_us"]), cell(r[mode]["p99_us"])]
             cells += [f"{r['ratio_p50']['sleep']}x", f"{r['ratio_p50']['sleep_spin']}x"]
             lines.append("| " + " | ".join(cells) + " |")
     stages = section.get("stages")
@@ -200,10 +194,10 @@ def format_markdown(section: dict[str, Any]) -> list[str]:
         ]
         for key, entry in stages.items():
             for stage, cells in entry["stages"].items():
-                row = [key, f"**{stage}**" if stage == "tick" else stage, _cell(entry["lockstep_us"][stage])]
+                row = [key, f"**{stage}**" if stage == "tick" else stage, cell(entry["lockstep_us"][stage])]
                 for variant in ("hil", "hil_fifo"):
                     c = cells.get(variant)
-                    row += [_cell(c["realtime_p50_us"]), f"{c['ratio']}x"] if c else ["-", "-"]
+                    row += [cell(c["realtime_p50_us"]), f"{c['ratio']}x"] if c else ["-", "-"]
                 lines.append("| " + " | ".join(row) + " |")
     elif "stages_skipped" in section:
         lines += ["", f"(per-stage ratios: {section['stages_skipped']})"]
