@@ -22,6 +22,18 @@ from contextlib import contextmanager
 CORES = ("fast", "reference")
 ENV = "HIL_CORE"
 
+KERNEL_MODULES = (
+    "sim_backends.beam_kernel",
+    "sim_backends.gripper_kernels",
+    "hil.core.kalman_kernel",
+    "hil.core.gripper_kalman_kernel",
+    "hil.core.drift_kernel",
+    "learners.traces",
+    "learners.garic_kernels",
+)
+"""Every module that defines kernels (:func:`learners.jit.kernel`): ``hil kernels`` compiles them
+all (``make`` runs it after installing, so that the first run loads them from numba's cache)."""
+
 
 def _from_env() -> tuple[str, str | None]:
     value = os.environ.get(ENV, "fast").strip().lower() or "fast"
