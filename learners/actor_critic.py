@@ -51,12 +51,14 @@ class SRVBoxesActorCritic(Learner):
         sigma_max: cap on sigma, in action units.
         mean_limit: |mu| is kept within this (the command saturates there anyway); inf = no limit.
         trace_floor: 0 (the default) updates every weight and decays every trace each tick with
-            dense numpy operations (the reference). > 0: only the boxes whose trace is at or above
+            dense numpy operations (the papers' bookkeeping, O(boxes) a tick). > 0: only the boxes whose trace is at or above
             this (absolute, trace units) are touched (:class:`learners.traces.SparseTraces`),
             O(active boxes) instead of O(boxes), with the dense arithmetic per box; traces below
             the floor are dropped where the dense path flushes underflow (every 128 updates).
             ``learners.base.UNDERFLOW`` (1e-150) gives bit-identical results; a larger floor
             drops boxes sooner but changes the runs (docs/BENCHMARKS.md).
+        fast: the sparse step compiled (numba) instead of interpreted: the same results
+            (:mod:`learners.jit`); the rig passes ``hil.core.numerics.fast()``.
 
     Raises:
         ValueError: if gamma is not in (0, 1), a lambda not in [0, 1), or trace_floor < 0.
@@ -81,6 +83,7 @@ class SRVBoxesActorCritic(Learner):
         sigma_max: float = math.inf,
         mean_limit: float = math.inf,
         trace_floor: float = 0.0,
+        fast: bool = False,
     ) -> None:
         if not 0.0 < gamma < 1.0:
             raise ValueError(f"gamma must be in (0, 1), got {gamma}")
@@ -119,7 +122,7 @@ class SRVBoxesActorCritic(Learner):
         self._indexed: tuple[float, ...] = ()
         self._indexed_box = 0
         self.trace_floor = float(trace_floor)
-        self._sparse = SparseTraces(n, self.trace_floor) if self.trace_floor > 0.0 else None
+        self._sparse = SparseTraces(n, self.trace_floor, fast=fast) if self.trace_floor > 0.0 else None
         # A loaded theta may lie outside mean_limit; the dense update clips all of theta at its
         # first non-zero error, the sparse one only the boxes it touches, so it does that first
         # clip of everything once, at the same moment.

@@ -39,13 +39,15 @@ class ASEACE(Learner):
         noise_sigma: standard deviation of the ASE's noise (action units before f).
         action_magnitude: the action is +-this.
         trace_floor: 0 (the default) updates every weight and decays every trace each tick with
-            dense numpy operations (the reference). > 0: only the boxes whose trace is at or above
+            dense numpy operations (the papers' bookkeeping, O(boxes) a tick). > 0: only the boxes whose trace is at or above
             this (absolute, trace units) are touched (:class:`learners.traces.SparseTraces`),
             O(active boxes) instead of O(boxes), with the dense arithmetic per box; traces below
             the floor are dropped where the dense path flushes underflow (every 128 steps).
             ``learners.base.UNDERFLOW`` (1e-150) gives bit-identical results; a larger floor
             drops boxes sooner, losing each dropped trace's tail (< floor / (1 - delta) * alpha
             * |r_hat| per weight).
+        fast: the sparse step compiled (numba) instead of interpreted: the same results
+            (:mod:`learners.jit`); the rig passes ``hil.core.numerics.fast()``.
 
     Raises:
         ValueError: if gamma is not in (0, 1) or trace_floor < 0.
@@ -68,6 +70,7 @@ class ASEACE(Learner):
         noise_sigma: float = 0.01,
         action_magnitude: float = 1.0,
         trace_floor: float = 0.0,
+        fast: bool = False,
     ) -> None:
         if not 0.0 < gamma < 1.0:
             raise ValueError(f"gamma must be in (0, 1), got {gamma}")
@@ -99,7 +102,7 @@ class ASEACE(Learner):
         self._indexed_box = 0
         self._steps = 0
         self.trace_floor = float(trace_floor)
-        self._sparse = SparseTraces(n, self.trace_floor) if self.trace_floor > 0.0 else None
+        self._sparse = SparseTraces(n, self.trace_floor, fast=fast) if self.trace_floor > 0.0 else None
 
     def _box_of(self, x: np.ndarray) -> int:
         # learn(x_next) and the following act(x_next) see the same state: index it once.

@@ -28,9 +28,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from learners.jit import compiled
+from learners import jit
 
 
+@jit.kernel(
+    "int64(float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], int64[::1], int64, uint8[::1],"
+    " float64, boolean, boolean, boolean, float64, float64)"
+)
 def sparse_step(
     weights: np.ndarray,
     traces: np.ndarray,
@@ -55,8 +59,8 @@ def sparse_step(
     is set to zero (the dense code's :func:`learners.base.flush_underflow`), and a box whose two
     traces are zero is unmarked in ``member`` and removed (``active`` is compacted in place).
 
-    The plain function is the interpreted reference of the compiled kernel (:mod:`learners.jit`);
-    both do the same IEEE operations in the same order (no fast-math, so no fused multiply-add).
+    The one implementation of the sparse step: run as it is (the reference core) or compiled
+    (:mod:`learners.jit`, the fast core): the same IEEE operations in the same order either way.
     """
     r0 = rates[0, 0]
     r1 = rates[1, 0]
@@ -104,6 +108,7 @@ class SparseTraces:
         floor: on a sweep, traces below this are zeroed and a box with none left leaves the active
             set (trace units, > 0; the traces' increments are ``1 - lambda``, 0.1-0.2 in the
             papers' settings; :data:`learners.base.UNDERFLOW` gives the dense code's results).
+        fast: run the step compiled (:func:`learners.jit.select`), else interpreted.
 
     Raises:
         ValueError: if ``floor`` is not a positive finite number.
@@ -111,7 +116,7 @@ class SparseTraces:
 
     __slots__ = ("_active", "_kernel", "_member", "_member_view", "floor", "n_active", "touched")
 
-    def __init__(self, size: int, floor: float) -> None:
+    def __init__(self, size: int, floor: float, *, fast: bool = False) -> None:
         if not (np.isfinite(floor) and floor > 0.0):
             raise ValueError(f"trace floor must be a positive finite number, got {floor}")
         self.floor = float(floor)
@@ -122,13 +127,7 @@ class SparseTraces:
         self.n_active = 0
         #: boxes the learn steps have touched so far (a cost counter for tests and benchmarks).
         self.touched = 0
-        self._kernel = compiled(sparse_step)
-        # Compile (or load from numba's disk cache) now, with the argument types of step(): at
-        # the first learn it would stall that tick (~0.35 s to compile, ms to load the cache).
-        two = np.zeros((2, 1))
-        self._kernel(
-            two, two, two, two, self._active, 0, self._member_view, 0.0, False, False, False, 1.0, 1.0
-        )
+        self._kernel = jit.select(sparse_step, fast)
 
     def mark(self, box: int) -> None:
         """Box ``box``'s trace was just incremented: keep it in the active set."""
@@ -156,7 +155,8 @@ class SparseTraces:
         if self.n_active:
             self.n_active = self._kernel(
                 weights, traces, rates, decays, self._active, self.n_active,
-                self._member_view, float(err), update, decay, sweep, self.floor, float(limit),
+                self._member_view, float(err), bool(update), bool(decay), bool(sweep), self.floor,
+                float(limit),
             )  # fmt: skip
 
     def clear(self, traces: np.ndarray) -> None:

@@ -16,6 +16,9 @@ Sensors (what the firmware would report): pressure-strip ball position with Gaus
 fraction of outliers uniformly spread over +-outlier_max_m (the ball jumps), quantised to the ADC
 step; potentiometer beam angle with Gaussian noise, quantised; the two end-contact switches. The
 velocities are not measured, as on the paper's rig.
+
+Both are :mod:`sim_backends.beam_kernel`'s, the one implementation: run interpreted by the
+reference core and compiled by the fast core (:mod:`hil.core.numerics`).
 """
 
 from __future__ import annotations
@@ -29,15 +32,15 @@ import sim_backends.beam_kernel as beam_kernel
 from hil.common.errors import BackendError
 from hil.core import numerics
 from hil.core.backend import Command, Fault, Reading, SimulatedBackend
-from learners.jit import compiled
-from sim_backends.beam_sensors import BLOCK, BeamSensorModel, beam_spec
+from learners import jit
+from sim_backends.beam_sensors import BeamSensorModel, beam_spec
 from sim_backends.faults import FaultInjector
 
 if TYPE_CHECKING:
     from hil.config import BeamSimConfig
     from hil.core.clock import Clock
 
-BALL_FACTOR = 5.0 / 7.0  # solid sphere rolling without slipping: m / (m + I/r^2)
+BALL_FACTOR = beam_kernel.BALL_FACTOR  # solid sphere rolling without slipping: m / (m + I/r^2)
 
 SENSOR_NAMES = ("ball_position_m", "beam_angle_rad", "left_contact", "right_contact")
 POSITION, ANGLE, LEFT, RIGHT = range(4)
@@ -67,31 +70,21 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
         self._g = p.g_m_s2
         self._end = p.end_m
         self._bumper = math.radians(p.bumper_deg)
-        self._damping = p.ball_damping_per_s
         self._umax = p.voltage_max_V
         self.spec = beam_spec(p, self._bumper)
         self._opened = False
         self._injector = FaultInjector(self.spec, np.random.default_rng(seed))
         self._gain_faults: list[Fault] = []  # the motor's: the injector handles the sensors' faults
-        # The fast core integrates in a compiled kernel (sim_backends/beam_kernel.py, the same
-        # operations as advance() below, which stays the reference); its state and parameters
-        # live in two small arrays for the call.
-        self._kernel = compiled(beam_kernel.advance_beam) if numerics.fast() else None
+        # The kernel's state and parameters live in two small arrays for the call (the sensors'
+        # parameters are filled by _sensor_setup, the physics' here).
+        self._sensor_setup()
+        kp = self._kp
+        kp[beam_kernel.P_TAU], kp[beam_kernel.P_K], kp[beam_kernel.P_G] = self._tau, self._k, self._g
+        kp[beam_kernel.P_BUMPER], kp[beam_kernel.P_DAMPING] = self._bumper, p.ball_damping_per_s
+        kp[beam_kernel.P_ROUGHNESS] = p.roughness_m_s_sqrt_s
+        self._kernel = jit.select(beam_kernel.advance_beam, numerics.fast())
         self._ks = np.zeros(4)
-        self._kp = np.zeros(beam_kernel.N_PARAMS)
-        self._kp[[beam_kernel.P_TAU, beam_kernel.P_K, beam_kernel.P_G]] = (self._tau, self._k, self._g)
-        self._kp[[beam_kernel.P_END, beam_kernel.P_BUMPER]] = (self._end, self._bumper)
-        self._kp[[beam_kernel.P_DAMPING, beam_kernel.P_ROUGHNESS]] = (self._damping, p.roughness_m_s_sqrt_s)
-        nz = config.noise
-        self._kp[beam_kernel.P_POS_SIGMA : beam_kernel.P_CONTACT_TOL + 1] = (
-            nz.position_sigma_m, nz.outlier_probability, nz.outlier_max_m, nz.position_quantum_m,
-            nz.angle_sigma_rad, nz.angle_quantum_rad, self.spec.sensors[0].hi, self.end_contact_tol_m,
-        )  # fmt: skip
         self._no_sample = np.zeros(4)
-        if self._kernel is not None:  # compile (or load from numba's cache) now, not on the first tick
-            self._kernel(
-                self._ks.copy(), self._kp, np.zeros(1), 0, 1, 0.001, 0.0, np.zeros((1, 4)), 0, np.zeros(4)
-            )
         self.reset(seed)
 
     # -- contract ------------------------------------------------------------------------------
@@ -109,15 +102,13 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
         self._u = 0.0
 
     def read(self) -> Reading:
+        """The sensors at the clock's time: the sub-steps up to now and the sample in one kernel call.
+
+        Raises:
+            BackendError: before ``open``.
+        """
         if not self._opened:
             raise BackendError("beam sim: read() before open()")
-        if self._kernel is not None:
-            return self._read_compiled()
-        self._sync()
-        return self._sample()
-
-    def _read_compiled(self) -> Reading:
-        """The fast core's read: the sub-steps up to now and the sample in one kernel call."""
         dt = self._clock.now() - self._t
         n, h = self._substeps(dt) if dt > 0 else (0, 0.0)
         values = np.empty(4)
@@ -127,22 +118,16 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
         return self._injector.reading(self._t, values)
 
     def _run_kernel(self, n: int, h: float, sample: np.ndarray | None) -> None:
-        """``n`` sub-steps of ``h`` s by the compiled kernel, then the sensors sampled into
-        ``sample`` (None: no sample), drawing the same random numbers in the same order as
-        :meth:`advance` and :meth:`_sample`: the sub-steps' roughness first, then the sample's
-        block refill."""
+        """``n`` sub-steps of ``h`` s by the kernel, then the sensors sampled into ``sample`` (None:
+        no sample), drawing the random numbers in a fixed order: the sub-steps' roughness first,
+        then the sample's row of the sensors' block (refilled when used up)."""
         s = self._ks
         s[0], s[1], s[2], s[3] = self._x, self._v, self._th, self._w
         self._kp[beam_kernel.P_K] = self._motor_gain() if self._gain_faults else self._k
         walk, i0 = self._roughness_block(n)
-        draw = -1
-        if sample is not None:
-            if self._draw >= BLOCK:
-                self._refill()
-            draw = self._draw
-            self._draw += 1
+        draw = -1 if sample is None else self._next_draw()
         out = self._no_sample if sample is None else sample
-        self._kernel(s, self._kp, walk, i0, n, h, self._u, self._noise_array, draw, out)  # type: ignore[misc]
+        self._kernel(s, self._kp, walk, i0, n, h, self._u, self._noise_array, draw, out)
         self._x, self._v, self._th, self._w = s.tolist()
 
     def _substeps(self, dt_s: float) -> tuple[int, float]:
@@ -211,49 +196,12 @@ class BeamSim(BeamSensorModel, SimulatedBackend):
             self.advance(dt)
 
     def advance(self, dt_s: float) -> None:
-        """Integrate ``dt_s`` seconds with the held voltage, in equal sub-steps <= ``substep_s``."""
+        """Integrate ``dt_s`` seconds with the held voltage, in equal sub-steps <= ``substep_s``
+        (:func:`sim_backends.beam_kernel.advance_beam`)."""
         if dt_s <= 0:
             return
         n, h = self._substeps(dt_s)
-        if self._kernel is not None:
-            self._run_kernel(n, h, None)
-            self._t += dt_s
-            return
-        tau = self._tau
-        e = math.exp(-h / tau)
-        k = self._motor_gain() if self._gain_faults else self._k
-        w_ss = k * self._u  # steady-state beam rate for this voltage, rad/s
-        drift = w_ss * h
-        relax = tau * (1.0 - e)
-        k_gravity = BALL_FACTOR * self._g
-        end = self._end
-        bumper = self._bumper
-        c = self._damping
-        kick = self.config.physics.roughness_m_s_sqrt_s * math.sqrt(h)
-        x, v, th, w = self._x, self._v, self._th, self._w
-        for rough in self._roughness(n):
-            # Exact solution of th'' = (K u - th')/tau over h with u constant.
-            w1 = w_ss + (w - w_ss) * e
-            th1 = th + drift + (w - w_ss) * relax
-            if th1 >= bumper:
-                th1, w1 = bumper, 0.0  # inelastic bumper: the beam stops dead
-            elif th1 <= -bumper:
-                th1, w1 = -bumper, 0.0
-            wm = 0.5 * (w + w1)
-            a = BALL_FACTOR * x * wm * wm - k_gravity * math.sin(0.5 * (th + th1)) - c * v
-            dv = a * h + kick * rough
-            x += (v + 0.5 * dv) * h  # exact for the sub-step's constant acceleration (2nd order overall)
-            v += dv
-            if x >= end:
-                x = end
-                if v > 0:
-                    v = 0.0  # inelastic end bumper
-            elif x <= -end:
-                x = -end
-                if v < 0:
-                    v = 0.0
-            th, w = th1, w1
-        self._x, self._v, self._th, self._w = x, v, th, w
+        self._run_kernel(n, h, None)
         self._t += dt_s
 
     def _true_position_angle(self) -> tuple[float, float]:

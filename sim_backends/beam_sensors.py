@@ -2,8 +2,9 @@
 
 Pressure-strip ball position with Gaussian noise and a fraction of outliers (the ball jumps),
 quantised to the ADC step and clipped to the strip; potentiometer angle with noise, quantised; the
-two end-contact switches. Random numbers are drawn in blocks of ``BLOCK`` (one numpy call per few
-thousand ticks instead of three per tick), in a fixed order, so a seed gives the same readings.
+two end-contact switches: :func:`sim_backends.beam_kernel.beam_sample`, the one implementation.
+Random numbers are drawn in blocks of ``BLOCK`` (one numpy call per few thousand ticks instead of
+three per tick), in a fixed order, so a seed gives the same readings.
 """
 
 from __future__ import annotations
@@ -12,7 +13,10 @@ from typing import Any
 
 import numpy as np
 
+import sim_backends.beam_kernel as beam_kernel
+from hil.core import numerics
 from hil.core.backend import BackendSpec, ChannelSpec, Reading
+from learners import jit
 
 BLOCK = 4096
 POSITION = 0  # index of the ball position in the spec's sensors
@@ -32,10 +36,11 @@ def beam_spec(physics: Any, bumper_rad: float) -> BackendSpec:
 
 
 class BeamSensorModel:
-    """Mixin for a beam backend; it provides ``_refill``, ``_roughness`` and ``_sample``.
+    """Mixin for a beam backend; it provides ``_sensor_setup``, ``_refill``, ``_roughness`` and
+    ``_sample`` (the model itself is :func:`sim_backends.beam_kernel.beam_sample`).
 
     The backend supplies ``_rng``, ``config.noise``, ``spec``, ``_end`` (m), ``_injector``, ``_t`` (s)
-    and :meth:`_true_position_angle`.
+    and :meth:`_true_position_angle`, and calls :meth:`_sensor_setup` once when built.
     """
 
     end_contact_tol_m = 0.0
@@ -47,14 +52,24 @@ class BeamSensorModel:
     _end: float
     _injector: Any
     _t: float
+    _kp: np.ndarray  # the kernels' parameters (beam_kernel.P_*): the sensors', and the analytic physics
+    _sample_kernel: Any
     # Blocks of draws (_refill)
-    _normals: list[list[float]]
-    _uniforms: list[list[float]]
-    _noise_array: np.ndarray
+    _noise_array: np.ndarray  # rows [position normal, angle normal, outlier uniform, outlier size uniform]
     _draw: int
     _walk: list[float]
-    _walk_array: np.ndarray  # the same draws as _walk, for a compiled kernel
+    _walk_array: np.ndarray  # the same draws as _walk, for a kernel
     _walk_i: int
+
+    def _sensor_setup(self) -> None:
+        """The kernels' parameter array with the sensors' part filled, and the sample kernel of the
+        core selected now (:func:`hil.core.numerics.fast`)."""
+        self._kp = np.zeros(beam_kernel.N_PARAMS)
+        beam_kernel.pack_sensor_parameters(
+            self._kp, self.config.noise, self.spec.sensors[POSITION].hi, self._end, self.end_contact_tol_m
+        )
+        self._sample_kernel = jit.select(beam_kernel.beam_sample, numerics.fast())
+        self._sample_values = np.empty(4)
 
     def _true_position_angle(self) -> tuple[float, float]:
         """The true ball position (m) and beam angle (rad) now."""
@@ -69,7 +84,7 @@ class BeamSensorModel:
         return self._walk[i : i + n]
 
     def _roughness_block(self, n: int) -> tuple[np.ndarray, int]:
-        """The same draws as :meth:`_roughness`, as (block, first index) for a compiled kernel."""
+        """The same draws as :meth:`_roughness`, as (block, first index) for a kernel."""
         if self._walk_i + n > len(self._walk):
             self._new_walk(n)
         i = self._walk_i
@@ -84,33 +99,20 @@ class BeamSensorModel:
     def _refill(self) -> None:
         normals = self._rng.standard_normal((BLOCK, 2))
         uniforms = self._rng.random((BLOCK, 2))
-        self._normals = normals.tolist()
-        self._uniforms = uniforms.tolist()
-        self._noise_array = np.hstack((normals, uniforms))  # the same draws, for a compiled kernel
+        self._noise_array = np.ascontiguousarray(np.hstack((normals, uniforms)))
         self._draw = 0
         self._new_walk(BLOCK)
 
-    def _sample(self) -> Reading:
-        noise = self.config.noise
+    def _next_draw(self) -> int:
+        """The row of the block of sensor draws the next sample uses (refilled when used up)."""
         if self._draw >= BLOCK:
             self._refill()
-        n_pos, n_ang = self._normals[self._draw]
-        u_out, u_mag = self._uniforms[self._draw]
-        self._draw += 1
+        draw = self._draw
+        self._draw = draw + 1
+        return draw
+
+    def _sample(self) -> Reading:
         x, th = self._true_position_angle()
-        pos = x + noise.position_sigma_m * n_pos
-        if u_out < noise.outlier_probability:
-            pos += (2.0 * u_mag - 1.0) * noise.outlier_max_m  # the ball jumps on the pressure strip
-        ang = th + noise.angle_sigma_rad * n_ang
-        q = noise.position_quantum_m
-        if q > 0:
-            pos = round(pos / q) * q
-        q = noise.angle_quantum_rad
-        if q > 0:
-            ang = round(ang / q) * q
-        lim = self.spec.sensors[POSITION].hi
-        pos = min(max(pos, -lim), lim)
-        tol = self.end_contact_tol_m
-        left = 1.0 if x <= -self._end + tol else 0.0
-        right = 1.0 if x >= self._end - tol else 0.0
-        return self._injector.reading(self._t, np.array((pos, ang, left, right)))
+        values = np.empty(4)
+        self._sample_kernel(float(x), float(th), self._kp, self._noise_array, self._next_draw(), values)
+        return self._injector.reading(self._t, values)

@@ -35,7 +35,6 @@ state). The filters without a model (differencing, raw) predict nothing and have
 from __future__ import annotations
 
 import math
-from collections import deque
 from statistics import NormalDist
 from typing import TYPE_CHECKING, Any
 
@@ -44,6 +43,7 @@ import numpy as np
 from hil.core import drift_kernel as dk
 from hil.core import numerics
 from hil.core.filters import GATE_MISSING, GATE_OUTSIDE, GATE_REJECT, GATE_RESYNC, GATE_USE
+from learners import jit
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -61,7 +61,7 @@ subtractions of numbers of at most gate^2 err by far less than the statistics re
 recomputation costs a pass over the windows (not to be paid every tick)."""
 
 # What one tick of one channel is in the window, and what each gate status makes of it.
-SAMPLE, RESYNC, GATED, OUTSIDE, MISSING = range(5)
+SAMPLE, RESYNC, GATED, OUTSIDE, MISSING = dk.SAMPLE, dk.RESYNC, dk.GATED, dk.OUTSIDE, dk.MISSING
 _KIND_OF_GATE = {
     GATE_USE: SAMPLE,
     GATE_RESYNC: RESYNC,
@@ -83,34 +83,11 @@ def chi2_quantile(p: float, k: int) -> float:
     return k * max(0.0, 1.0 - c + normal_quantile(p) * math.sqrt(c)) ** 3
 
 
-class _Channel:
-    """One measured channel's window: per tick (kind, z, innovation), both clipped to the gate, and
-    running sums over the samples of z^2 (the NIS), z and the innovation."""
-
-    __slots__ = ("counts", "drifting", "name", "sum_nis", "sum_nu", "sum_z", "unit", "window")
-
-    def __init__(self, name: str, unit: str) -> None:
-        self.name, self.unit = name, unit
-        self.window: deque[tuple[int, float, float]] = deque()
-        self.counts = [0, 0, 0, 0, 0]  # ticks of each kind in the window (SAMPLE .. MISSING)
-        self.sum_nis = self.sum_z = self.sum_nu = 0.0
-        self.drifting = False
-
-    @property
-    def samples(self) -> int:
-        return self.counts[SAMPLE] + self.counts[RESYNC]
-
-    def resum(self) -> None:
-        """Recompute the sums from the window (the running ones collect rounding error)."""
-        entries = [e for e in self.window if e[0] <= RESYNC]
-        self.sum_nis = math.fsum(e[1] * e[1] for e in entries)
-        self.sum_z = math.fsum(e[1] for e in entries)
-        self.sum_nu = math.fsum(e[2] for e in entries)
-
-
 class DriftMonitor:
     """Per measured channel the NIS mean and bias over a sliding window; events when the model
-    stops fitting and when it fits again (see the module docstring).
+    stops fitting and when it fits again (see the module docstring). The tick is
+    :func:`hil.core.drift_kernel.drift_tick` (interpreted by the reference core, compiled by the
+    fast one); the windows, counts and sums live in its arrays.
 
     Args:
         channels: (name, unit) of each measured channel, in :attr:`State.innovation` order.
@@ -121,7 +98,8 @@ class DriftMonitor:
         fits_level: tail probability of the ``model_fits`` bounds (larger than ``false_alarm``).
 
     Raises:
-        ValueError: for ``fits_level`` not above ``false_alarm``, or either outside (0, 1).
+        ValueError: for ``fits_level`` not above ``false_alarm``, or either outside (0, 1), or no
+            channel.
     """
 
     def __init__(
@@ -136,6 +114,8 @@ class DriftMonitor:
     ) -> None:
         if not 0.0 < false_alarm < fits_level < 1.0:
             raise ValueError(f"need 0 < false_alarm < fits_level < 1, got {false_alarm}, {fits_level}")
+        if not channels:
+            raise ValueError("a drift monitor needs at least one measured channel")
         self.period_s = period_s
         self.window_ticks = max(1, round(window_s / period_s))
         self.window_s = self.window_ticks * period_s
@@ -143,8 +123,7 @@ class DriftMonitor:
         self.false_alarm = false_alarm
         self.fits_level = fits_level
         self._stale_s = 0.5 * period_s
-        self._channels = [_Channel(name, unit) for name, unit in channels]
-        self._pushes = 0
+        self._names = [(str(name), str(unit)) for name, unit in channels]
         # Bounds for every sample count a window can hold (index n): NIS mean and |bias| / sqrt(S).
         n_max = self.window_ticks
         drift_z = normal_quantile(1.0 - false_alarm / 2.0)
@@ -153,47 +132,20 @@ class DriftMonitor:
         self.nis_fits = [math.inf] + [chi2_quantile(1.0 - fits_level, n) / n for n in range(1, n_max + 1)]
         self.bias_drift = [math.inf] + [drift_z / math.sqrt(n) for n in range(1, n_max + 1)]
         self.bias_fits = [math.inf] + [fits_z / math.sqrt(n) for n in range(1, n_max + 1)]
-        self._kernel: Any = None
-        if len(self._channels) == 2 and numerics.fast():
-            self._fast_state()
-
-    def _fast_state(self) -> None:
-        """The fast core's rings and counters (hil/core/drift_kernel.py), for two channels."""
-        from learners.jit import compiled
-
-        w = self.window_ticks
-        self._kinds = np.zeros((2, w), dtype=np.int64)
-        self._zs = np.zeros((2, w))
-        self._nus = np.zeros((2, w))
-        self._ints = np.zeros(dk.I_SIZE, dtype=np.int64)
-        self._sums = np.zeros((2, 3))
+        c = len(self._names)
+        self._kinds = np.zeros((c, n_max), dtype=np.int64)
+        self._zs = np.zeros((c, n_max))
+        self._nus = np.zeros((c, n_max))
+        self._ints = np.zeros(dk.state_size(c), dtype=np.int64)
+        self._counts = dk.counts_offset(c)
+        self._sums = np.zeros((c, 3))
         self._bounds = np.array([self.nis_drift, self.bias_drift, self.nis_fits, self.bias_fits])
         self._kind_of_gate = np.zeros(max(_KIND_OF_GATE) + 1, dtype=np.int64)
         for status, kind in _KIND_OF_GATE.items():
             self._kind_of_gate[status] = kind
-        self._kernel = compiled(dk.drift_tick)
-        # Compile (or load from numba's cache) now on scratch copies, not on the loop's first tick.
-        self._kernel(
-            self._kinds.copy(), self._zs.copy(), self._nus.copy(), self._ints.copy(), self._sums.copy(),
-            self._bounds, self._kind_of_gate, self.gate_sigma, MIN_SAMPLES, False,
-            0.0, 1.0, GATE_USE, 0.0, 1.0, GATE_USE,
-        )  # fmt: skip
-
-    def _sync_channels(self) -> None:
-        """Bring the fast core's arrays into the channel objects (their windows, counts, sums,
-        flags): before anything reads those (events' details, stats, the recomputation)."""
-        if self._kernel is None:
-            return
-        ints = self._ints
-        head, length = int(ints[dk.I_HEAD]), int(ints[dk.I_LENGTH])
-        order = [(head - length + i) % self.window_ticks for i in range(length)]
-        for c, ch in enumerate(self._channels):
-            kinds, zs, nus = self._kinds[c].tolist(), self._zs[c].tolist(), self._nus[c].tolist()
-            ch.window = deque((kinds[i], zs[i], nus[i]) for i in order)
-            base = dk.I_COUNTS + 5 * c
-            ch.counts = ints[base : base + 5].tolist()
-            ch.sum_nis, ch.sum_z, ch.sum_nu = self._sums[c].tolist()
-            ch.drifting = bool(ints[dk.I_DRIFTING + c])
+        self._innovations = np.zeros((c, 3))
+        self._events = np.zeros(c, dtype=np.int64)
+        self._kernel = jit.select(dk.drift_tick, numerics.fast())
 
     @classmethod
     def for_filter(cls, filt: Filter, config: Any, period_s: float) -> DriftMonitor | None:
@@ -215,120 +167,78 @@ class DriftMonitor:
     @property
     def drifting(self) -> bool:
         """True while any channel's model does not fit (from its ``model_drift`` to its ``model_fits``)."""
-        if self._kernel is not None:
-            return bool(self._ints[dk.I_DRIFTING] or self._ints[dk.I_DRIFTING + 1])
-        return any(ch.drifting for ch in self._channels)
-
-    def _update_fast(self, state: State) -> list[tuple[str, dict[str, Any]]]:
-        """:meth:`update` by the compiled kernel (the same arithmetic, bit for bit)."""
-        (v0, s0, g0), (v1, s1, g1) = state.innovation
-        stale = not state.reading.frame_age_s <= self._stale_s
-        code = self._kernel(
-            self._kinds, self._zs, self._nus, self._ints, self._sums, self._bounds, self._kind_of_gate,
-            self.gate_sigma, MIN_SAMPLES, stale, v0, s0, g0, v1, s1, g1,
-        )  # fmt: skip
-        events: list[tuple[str, dict[str, Any]]] = []
-        if code:  # rare: details from the channel objects, brought up to date
-            self._sync_channels()
-            for c, ch in enumerate(self._channels):
-                event = code // 3 if c else code % 3
-                if event:
-                    n = ch.counts[SAMPLE] + ch.counts[RESYNC]
-                    events.append(
-                        ("model_drift" if event == dk.DRIFT_EVENT else "model_fits", self._detail(ch, n))
-                    )
-        if self._ints[dk.I_PUSHES] >= RESUM_TICKS:  # the running sums start afresh from the windows
-            self._ints[dk.I_PUSHES] = 0
-            self._sync_channels()
-            for c, ch in enumerate(self._channels):
-                ch.resum()
-                self._sums[c] = (ch.sum_nis, ch.sum_z, ch.sum_nu)
-        return events
+        return bool(self._ints[dk.I_DRIFTING : dk.I_DRIFTING + len(self._names)].any())
 
     # -- the tick --------------------------------------------------------------------------------
     def update(self, state: State) -> list[tuple[str, dict[str, Any]]]:
-        """Take one tick's innovations; the events (kind, detail) it causes, usually none."""
+        """Take one tick's innovations; the events (kind, detail) it causes, usually none.
+
+        Raises:
+            ValueError: if ``state`` reports another number of innovations than the channels.
+        """
         innovation = state.innovation
         if not innovation:
             return []
-        if self._kernel is not None and len(innovation) == 2:
-            return self._update_fast(state)
+        inn = self._innovations
+        if len(innovation) != inn.shape[0]:
+            raise ValueError(f"{len(innovation)} innovations for {inn.shape[0]} measured channels")
+        for c, (value, variance, status) in enumerate(innovation):
+            inn[c, 0] = value
+            inn[c, 1] = variance
+            inn[c, 2] = status
         stale = not state.reading.frame_age_s <= self._stale_s  # NaN age: unknown, so stale
-        gate = self.gate_sigma
-        n_max = self.window_ticks
-        sqrt = math.sqrt
+        happened = self._kernel(
+            self._kinds, self._zs, self._nus, self._ints, self._sums, self._bounds, self._kind_of_gate,
+            float(self.gate_sigma), MIN_SAMPLES, bool(stale), inn, self._events,
+        )  # fmt: skip
         events: list[tuple[str, dict[str, Any]]] = []
-        for ch, (value, variance, status) in zip(self._channels, innovation, strict=False):
-            kind = MISSING if stale or not variance > 0.0 else _KIND_OF_GATE[status]
-            window = ch.window
-            counts = ch.counts
-            counts[kind] += 1
-            if kind <= RESYNC:
-                sd = sqrt(variance)
-                z = value / sd
-                if z > gate:  # one real step weighs at most gate^2
-                    z = gate
-                elif z < -gate:
-                    z = -gate
-                window.append((kind, z, z * sd))
-                ch.sum_nis += z * z
-                ch.sum_z += z
-                ch.sum_nu += z * sd
-            else:
-                window.append((kind, 0.0, 0.0))
-            if len(window) > n_max:
-                old_kind, old_z, old_nu = window.popleft()
-                counts[old_kind] -= 1
-                if old_kind <= RESYNC:
-                    ch.sum_nis -= old_z * old_z
-                    ch.sum_z -= old_z
-                    ch.sum_nu -= old_nu
-            n = counts[SAMPLE] + counts[RESYNC]
-            if n < MIN_SAMPLES:
-                continue
-            nis = ch.sum_nis / n
-            bias = abs(ch.sum_z) / n
-            if not ch.drifting:
-                if nis > self.nis_drift[n] or bias > self.bias_drift[n]:
-                    ch.drifting = True
-                    events.append(("model_drift", self._detail(ch, n)))
-            elif nis <= self.nis_fits[n] and bias <= self.bias_fits[n]:
-                ch.drifting = False
-                events.append(("model_fits", self._detail(ch, n)))
-        self._pushes += 1
-        if self._pushes >= RESUM_TICKS:  # the running sums start afresh from the window's entries
-            self._pushes = 0
-            for ch in self._channels:
-                ch.resum()
+        if happened:  # rare: the details
+            for c, event in enumerate(self._events.tolist()):
+                if event:
+                    kind = "model_drift" if event == dk.DRIFT_EVENT else "model_fits"
+                    events.append((kind, self._detail(c)))
+        if self._ints[dk.I_PUSHES] >= RESUM_TICKS:  # the running sums start afresh from the windows
+            self._ints[dk.I_PUSHES] = 0
+            self._resum()
         return events
 
-    def _detail(self, ch: _Channel, n: int) -> dict[str, Any]:
+    def _resum(self) -> None:
+        """Recompute the sums from the windows (the running ones collect rounding error): each
+        exactly rounded (``math.fsum``), so the order of the window's entries does not matter."""
+        length = int(self._ints[dk.I_LENGTH])
+        for c in range(len(self._names)):
+            kinds = self._kinds[c, :length].tolist()
+            zs = self._zs[c, :length].tolist()
+            nus = self._nus[c, :length].tolist()
+            taken = [i for i, kind in enumerate(kinds) if kind <= RESYNC]
+            self._sums[c, 0] = math.fsum(zs[i] * zs[i] for i in taken)
+            self._sums[c, 1] = math.fsum(zs[i] for i in taken)
+            self._sums[c, 2] = math.fsum(nus[i] for i in taken)
+
+    def _channel_numbers(self, c: int) -> tuple[list[int], tuple[float, float, float], bool]:
+        """Channel ``c``'s counts, sums (z^2, z, innovation) and drift flag: plain reads of numbers
+        from the kernel's arrays, never the window."""
+        base = self._counts + dk.N_KINDS * c
+        sum_nis, sum_z, sum_nu = self._sums[c].tolist()
+        counts = self._ints[base : base + dk.N_KINDS].tolist()
+        return counts, (sum_nis, sum_z, sum_nu), bool(self._ints[dk.I_DRIFTING + c])
+
+    def _detail(self, c: int) -> dict[str, Any]:
         """An event's detail: the channel, its window statistics and the bounds they were held to."""
-        drifting = ch.drifting
+        counts, (sum_nis, sum_z, sum_nu), drifting = self._channel_numbers(c)
+        n = counts[SAMPLE] + counts[RESYNC]
+        name, unit = self._names[c]
         return {
-            "channel": ch.name,
-            "unit": ch.unit,
-            "nis_mean": ch.sum_nis / n,
+            "channel": name,
+            "unit": unit,
+            "nis_mean": sum_nis / n,
             "nis_bound": (self.nis_drift if drifting else self.nis_fits)[n],
-            "bias": ch.sum_nu / n,
-            "bias_sigma": ch.sum_z / n,
+            "bias": sum_nu / n,
+            "bias_sigma": sum_z / n,
             "bias_bound_sigma": (self.bias_drift if drifting else self.bias_fits)[n],
             "samples": n,
             "window_s": self.window_s,
         }
-
-    def _channel_numbers(self, c: int, ch: _Channel) -> tuple[list[int], tuple[float, float, float], bool]:
-        """Channel ``c``'s counts, sums (z^2, z, innovation) and drift flag: plain reads of numbers
-        (from the fast core's arrays when it runs), never the window."""
-        if self._kernel is None:
-            return list(ch.counts), (ch.sum_nis, ch.sum_z, ch.sum_nu), ch.drifting
-        base = dk.I_COUNTS + 5 * c
-        sum_nis, sum_z, sum_nu = self._sums[c].tolist()
-        return (
-            self._ints[base : base + 5].tolist(),
-            (sum_nis, sum_z, sum_nu),
-            bool(self._ints[dk.I_DRIFTING + c]),
-        )
 
     # -- what is published -----------------------------------------------------------------------
     def stats(self) -> dict[str, Any]:
@@ -337,12 +247,12 @@ class DriftMonitor:
         Read from other threads while the loop updates: plain reads of numbers, never the window.
         """
         channels: dict[str, Any] = {}
-        for c, ch in enumerate(self._channels):
-            counts, (sum_nis, sum_z, sum_nu), drifting = self._channel_numbers(c, ch)
+        for c, (name, unit) in enumerate(self._names):
+            counts, (sum_nis, sum_z, sum_nu), drifting = self._channel_numbers(c)
             n = counts[SAMPLE] + counts[RESYNC]
             decided = n >= MIN_SAMPLES and n <= self.window_ticks
-            channels[ch.name] = {
-                "unit": ch.unit,
+            channels[name] = {
+                "unit": unit,
                 "samples": n,
                 "nis_mean": sum_nis / n if n else None,
                 "nis_bound": self.nis_drift[n] if decided else None,

@@ -4,8 +4,9 @@ The beam's ball position (pressure strip, sigma 2 mm, 1 % outliers up to +-30 mm
 (potentiometer, sigma 0.2 deg) are measured; the two velocities are not. Two estimators give the
 4-vector [ball position m, ball velocity m/s, beam angle rad, beam rate rad/s]:
 
-* :class:`BeamKalmanFilter` - a filterpy ``KalmanFilter`` on the beam's linearised model with the
-  held motor voltage as control input, and innovation gating that rejects the outliers. The model,
+* :class:`BeamKalmanFilter` - a Kalman filter (filterpy's equations, in one kernel) on the beam's
+  linearised model with the held motor voltage as control input, and innovation gating that
+  rejects the outliers. The model,
   noise and geometry are the filter's own (``[filter]``, nominal values by default), never the
   simulated rig's physics: a real rig's motor and noise are only known approximately;
 * :class:`DifferencingFilter` - seed 000's own estimator: "Both velocities are calculated by
@@ -28,6 +29,7 @@ import numpy as np
 
 from hil.core import kalman_kernel as kk
 from hil.core import numerics
+from learners import jit
 from learners.jit import compiled
 
 if TYPE_CHECKING:
@@ -136,19 +138,47 @@ class Filter(abc.ABC):
         return self.STATE_CHANNELS
 
 
+def _matmul(a: list[list[float]], b: list[list[float]]) -> list[list[float]]:
+    """a b for square matrices as lists of rows, each sum in index order (no BLAS: its summation
+    order and fused multiply-adds depend on the CPU, and the model feeds every tick)."""
+    n = len(a)
+    out = []
+    for i in range(n):
+        row = a[i]
+        out_row = []
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += row[k] * b[k][j]
+            out_row.append(acc)
+        out.append(out_row)
+    return out
+
+
 def _expm(a: np.ndarray) -> np.ndarray:
-    """Matrix exponential by scaling and squaring of a Taylor series (small, well-scaled matrices)."""
-    norm = float(np.max(np.sum(np.abs(a), axis=1)))
+    """Matrix exponential by scaling and squaring of a Taylor series (small, well-scaled matrices),
+    in plain floating-point operations in a fixed order: the same matrix on every machine."""
+    n = a.shape[0]
+    rows = [[float(v) for v in r] for r in a.tolist()]
+    norm = max(math.fsum(abs(v) for v in r) for r in rows)
     squarings = max(0, math.ceil(math.log2(norm)) + 1) if norm > 0.5 else 0
-    a = a / (2.0**squarings)
-    result = np.eye(a.shape[0])
-    term = np.eye(a.shape[0])
+    scale = 2.0**squarings
+    rows = [[v / scale for v in r] for r in rows]
+    result = [[1.0 if i == j else 0.0 for j in range(n)] for i in range(n)]
+    term = [r[:] for r in result]
     for k in range(1, 20):
-        term = term @ a / k
-        result = result + term
+        term = [[v / k for v in r] for r in _matmul(term, rows)]
+        result = [[result[i][j] + term[i][j] for j in range(n)] for i in range(n)]
     for _ in range(squarings):
-        result = result @ result
-    return result
+        result = _matmul(result, result)
+    return np.array(result)
+
+
+def white_noise_q(dt_s: float, variance: float) -> np.ndarray:
+    """The 2x2 process noise of a constant-rate model driven by white noise in its second
+    derivative of ``variance`` (unit^2/s^4) over ``dt_s`` s: filterpy's ``Q_discrete_white_noise(2,
+    dt, var)``, element by element ([[dt^4/4, dt^3/2], [dt^3/2, dt^2]] var)."""
+    return np.array([[0.25 * dt_s**4, 0.5 * dt_s**3], [0.5 * dt_s**3, dt_s**2]]) * variance
 
 
 def _inverse_2x2(s: np.ndarray) -> np.ndarray:
@@ -266,8 +296,25 @@ class _GatedKalman(Filter):
         self._consecutive = [int(v) for v in np.asarray(state.get("consecutive_rejects", (0, 0))).tolist()]
 
 
+class _Matrices:
+    """The beam filter's model and estimate as views of the kernel's buffer, under filterpy's
+    names (``x`` 4x1, ``P``, ``F``, ``Q`` 4x4, ``B`` 4x1, ``H`` 2x4, ``R`` 2x2): what
+    :class:`_GatedKalman`'s checkpoint and the tests read as ``kf``."""
+
+    __slots__ = ("B", "F", "H", "P", "Q", "R", "x")
+
+    def __init__(self, buffer: np.ndarray) -> None:
+        self.x = buffer[kk.B_X : kk.B_X + 4].reshape(4, 1)
+        self.P = buffer[kk.B_P : kk.B_P + 16].reshape(4, 4)
+        self.F = buffer[kk.B_F : kk.B_F + 16].reshape(4, 4)
+        self.B = buffer[kk.B_B : kk.B_B + 4].reshape(4, 1)
+        self.Q = buffer[kk.B_Q : kk.B_Q + 16].reshape(4, 4)
+        self.H = buffer[kk.B_H : kk.B_H + 8].reshape(2, 4)
+        self.R = buffer[kk.B_R : kk.B_R + 4].reshape(2, 2)
+
+
 class BeamKalmanFilter(_GatedKalman):
-    """Linear Kalman filter (filterpy) for the beam, gating outliers on the innovation.
+    """Linear Kalman filter for the beam, gating outliers on the innovation.
 
     A measurement component whose innovation exceeds ``gate_sigma`` standard deviations of its
     innovation covariance is rejected for this tick (the ball "jumped" on the strip). After
@@ -275,6 +322,10 @@ class BeamKalmanFilter(_GatedKalman):
     real step (or a filter that has lost track) re-synchronises instead of coasting forever.
     Known constraints are projected after each update: the beam cannot move into a bumper it rests
     on, and the ball cannot move into an end it touches.
+
+    The tick is :func:`hil.core.kalman_kernel.beam_kalman_tick` (filterpy's predict and Joseph-form
+    update, the gate and the projection), interpreted by the reference core and compiled by the
+    fast one; filterpy itself is the tests' oracle.
 
     Args:
         config: the assumed model (motor gain, time constant, g, bumpers, end stops), the assumed
@@ -286,59 +337,34 @@ class BeamKalmanFilter(_GatedKalman):
     STATE_CHANNELS = BEAM_STATE_CHANNELS
     MEASURED_CHANNELS = (("ball_position_m", "m"), ("beam_angle_rad", "rad"))
     dim = 4
+    kf: Any  # _Matrices: the buffer's views under filterpy's names
 
     def __init__(self, config: KalmanConfig, period_s: float) -> None:
         self.config = config
         self.period_s = period_s
-        from hil.core.kalman_lean import LeanKalmanFilter, Q_discrete_white_noise  # filterpy: scipy, ~1 s
-
-        kf = LeanKalmanFilter(dim_x=4, dim_z=2, dim_u=1)
-        kf.F, kf.B = beam_model(
+        b = np.zeros(kk.B_SIZE)
+        kf = _Matrices(b)
+        kf.F[:, :], kf.B[:, :] = beam_model(
             config.model_motor_gain_rad_s_per_V, config.model_tau_s, config.model_g_m_s2, period_s
         )
-        kf.H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
-        kf.R = np.diag([config.position_sigma_m**2, config.angle_sigma_rad**2])
-        q = np.zeros((4, 4))
-        q[0:2, 0:2] = Q_discrete_white_noise(2, dt=period_s, var=config.ball_accel_sigma_m_s2**2)
-        q[2:4, 2:4] = Q_discrete_white_noise(2, dt=period_s, var=config.beam_accel_sigma_rad_s2**2)
-        kf.Q = q
-        # filterpy lets the inverse be swapped; S is 2x2 here, where the closed form is exact and
-        # several times cheaper than the general LAPACK call (the filter runs every tick).
-        kf.inv = _inverse_2x2
-        self.kf = kf
-        self._u = np.zeros((1, 1))
-        self._z = np.zeros((2, 1))
+        kf.H[:, :] = ((1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0))  # the kernel takes H as this selection
+        kf.R[0, 0], kf.R[1, 1] = config.position_sigma_m**2, config.angle_sigma_rad**2
+        kf.Q[0:2, 0:2] = white_noise_q(period_s, config.ball_accel_sigma_m_s2**2)
+        kf.Q[2:4, 2:4] = white_noise_q(period_s, config.beam_accel_sigma_rad_s2**2)
         self._gate2 = config.gate_sigma**2
-        self._r0 = config.position_sigma_m**2
-        self._r1 = config.angle_sigma_rad**2
         self._bumper = math.radians(config.model_bumper_deg)
         self._end = config.model_end_m
-        self._kernel: Any = None
-        if numerics.fast():
-            self._fast_buffers()
-        self.reset()
-
-    def _fast_buffers(self) -> None:
-        """The fast core's buffers (hil/core/kalman_kernel.py): the model in, x and P bound to them."""
-        kf = self.kf
-        b = np.zeros(kk.B_SIZE)
-        b[kk.B_F : kk.B_F + 16] = kf.F.ravel()
-        b[kk.B_B : kk.B_B + 4] = kf.B.ravel()
-        b[kk.B_Q : kk.B_Q + 16] = kf.Q.ravel()
-        b[kk.B_H : kk.B_H + 8] = kf.H.ravel()  # the kernel takes H as the selection it is (checked)
-        if not np.array_equal(kf.H, [[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]]):
-            raise AssertionError("the beam kernel assumes position and angle are measured directly")
-        b[kk.B_R : kk.B_R + 4] = kf.R.ravel()
         b[kk.B_GATE2], b[kk.B_BUMPER], b[kk.B_END] = self._gate2, self._bumper, self._end
         ib = np.zeros(kk.I_SIZE, dtype=np.int64)
-        ib[kk.I_MAX_REJECTS] = self.config.gate_max_rejects
+        ib[kk.I_MAX_REJECTS] = config.gate_max_rejects
         self._b, self._ib, self._out = b, ib, np.zeros(kk.O_SIZE)
-        self._kernel = compiled(kk.beam_kalman_tick)
-        # Compile (or load from numba's cache) now, on scratch buffers, not on the loop's first tick.
-        self._kernel(b.copy(), ib.copy(), self._out, 0.0, 0.0, 0.0, 0)
+        self.kf = kf
+        self._kernel = jit.select(kk.beam_kalman_tick, numerics.fast())
+        self.reset()
 
     def _bind(self) -> None:
-        """Copy kf.x and kf.P into the fast core's buffer and make them views of it again."""
+        """Copy kf.x and kf.P into the kernel's buffer and make them views of it again (after a
+        checkpoint's load replaced them), and the reject counters with them."""
         b, kf = self._b, self.kf
         b[kk.B_X : kk.B_X + 4] = np.asarray(kf.x, dtype=float).ravel()
         b[kk.B_P : kk.B_P + 16] = np.asarray(kf.P, dtype=float).ravel()
@@ -348,130 +374,59 @@ class BeamKalmanFilter(_GatedKalman):
 
     def reset(self) -> None:
         super().reset()
-        if self._kernel is not None:
-            self._bind()
+        self._bind()
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         super().load_state_dict(state)
-        if self._kernel is not None:
-            self._bind()
+        self._bind()
 
     def consecutive_rejects(self) -> list[int]:
-        if self._kernel is not None:  # the counters live in the kernel's buffer
-            self._consecutive = self._ib[kk.I_CONSEC0 : kk.I_CONSEC1 + 1].tolist()
+        self._consecutive = self._ib[kk.I_CONSEC0 : kk.I_CONSEC1 + 1].tolist()  # the kernel's counters
         return super().consecutive_rejects()
 
     def state_dict(self) -> dict[str, Any]:
-        self.consecutive_rejects()  # brings the fast core's counters into _consecutive
+        self.consecutive_rejects()  # brings the kernel's counters into _consecutive
         return super().state_dict()
 
-    def _initialise(self, reading: Reading) -> None:
+    def _initialise(self, pos: float, ang: float) -> None:
+        """The estimate from a first reading (offsets removed): positions as read (0 where
+        missing), velocities 0; variances a few times the sensors' (the velocities' wide)."""
         c = self.config
-        pos = float(reading.values[0]) - c.position_offset_m
-        ang = float(reading.values[1]) - c.angle_offset_rad
         kf = self.kf
-        kf.x = np.array(
-            [[pos if math.isfinite(pos) else 0.0], [0.0], [ang if math.isfinite(ang) else 0.0], [0.0]]
-        )
-        kf.P = np.diag([c.position_sigma_m**2 * 4, 0.25, c.angle_sigma_rad**2 * 4, 1.0])
+        kf.x[:, 0] = (pos if math.isfinite(pos) else 0.0, 0.0, ang if math.isfinite(ang) else 0.0, 0.0)
+        kf.P[:, :] = np.diag([c.position_sigma_m**2 * 4, 0.25, c.angle_sigma_rad**2 * 4, 1.0])
         self._initialised = True
 
     def update(self, reading: Reading, command_V: float) -> State:
-        if self._kernel is None:
-            return self._update_reference(reading, command_V)
-        if self._initialised:
-            return self._update_fast(reading, command_V)
-        state = self._update_reference(reading, command_V)  # the initialising tick: rare
-        self._bind()
-        return state
-
-    def _update_reference(self, reading: Reading, command_V: float) -> State:
-        """The tick with filterpy's predict and update (the reference core's, and every first tick)."""
-        kf = self.kf
         values = reading.values.tolist()  # Python floats: scalar numpy indexing costs ~0.1 us each
-        values[0] -= self.config.position_offset_m  # the sensors' offsets ([filter], hil identify)
-        values[1] -= self.config.angle_offset_rad
-        predicted = self._initialised
-        if not predicted:
-            self._initialise(reading)
-        else:
-            self._u[0, 0] = command_V
-            kf.predict(u=self._u)
-        z0, z1 = values[0], values[1]
-        x0, _, x2, _ = kf.x[:, 0].tolist()
-        p0, _, p2, _ = kf.P.diagonal().tolist()
-        nu0, s0, nu1, s1 = z0 - x0, p0 + self._r0, z1 - x2, p2 + self._r1
-        gate0 = self._gate(0, z0, nu0, s0)
-        gate1 = self._gate(1, z1, nu1, s1)
-        ok0 = gate0 != GATE_REJECT  # a resync is taken as is
-        ok1 = gate1 != GATE_REJECT
-        if ok0 and ok1:
-            z = self._z
-            z[0, 0] = z0
-            z[1, 0] = z1
-            # Passing H skips filterpy's reshape of z (z is already a column): a third of update's cost.
-            kf.update(z, H=kf.H)
-        elif ok0:
-            kf.update_sequential(0, z0)
-        elif ok1:
-            kf.update_sequential(1, z1)
-        estimate = kf.x[:, 0].tolist()
-        if self._project(estimate, values):
-            kf.x[:, 0] = estimate
-        rejected = (not ok0) + (not ok1)
-        self.rejected_total += rejected
-        innovation: tuple[Innovation, ...] = ()  # the initialising tick predicted nothing
-        if predicted:
-            # The linear model knows no end stops or bumpers: a prior beyond them (the ball hit an
-            # end between two samples, the beam rests on a bumper) or a closed end switch is an
-            # impact, not a measure of the model's fit.
-            contact = len(values) > 3 and (values[2] > 0.5 or values[3] > 0.5)
-            innovation = (
-                _innovation(nu0, s0, gate0, contact or abs(x0) >= self._end),
-                _innovation(nu1, s1, gate1, abs(x2) >= self._bumper),
-            )
-        return State(reading.t, np.array(estimate), kf.P.diagonal().copy(), reading, rejected, innovation)
-
-    def _update_fast(self, reading: Reading, command_V: float) -> State:
-        """:meth:`update` of a predicting tick, by the compiled kernel (same equations, same gate)."""
-        values = reading.values.tolist()
-        z0 = values[0] - self.config.position_offset_m
+        z0 = values[0] - self.config.position_offset_m  # the sensors' offsets ([filter], hil identify)
         z1 = values[1] - self.config.angle_offset_rad
         switches = len(values) > 3
         right = switches and values[3] > 0.5
         left = switches and values[2] > 0.5
+        predicted = self._initialised
+        if not predicted:
+            self._initialise(z0, z1)
         out = self._out
-        # float(): an int or a numpy scalar would make numba compile another version, in the loop.
-        u = float(command_V)
-        if self._kernel(self._b, self._ib, out, u, z0, z1, 1 if right else -1 if left else 0) < 0:
+        # float(): the kernel is compiled for a float voltage (an int or a numpy scalar is refused).
+        contact = 1 if right else -1 if left else 0
+        if self._kernel(self._b, self._ib, out, float(command_V), z0, z1, contact, predicted) < 0:
             raise np.linalg.LinAlgError("singular innovation covariance")
         nu0, s0, nu1, s1, x0, x2, g0, g1, e0, e1, e2, e3, v0, v1, v2, v3 = out.tolist()
         gate0, gate1 = int(g0), int(g1)
         x, variance = np.array((e0, e1, e2, e3)), np.array((v0, v1, v2, v3))
         rejected = (gate0 == GATE_REJECT) + (gate1 == GATE_REJECT)
         self.rejected_total += rejected
-        innovation = (
-            _innovation(nu0, s0, gate0, right or left or abs(x0) >= self._end),
-            _innovation(nu1, s1, gate1, abs(x2) >= self._bumper),
-        )
+        innovation: tuple[Innovation, ...] = ()  # the initialising tick predicted nothing
+        if predicted:
+            # The linear model knows no end stops or bumpers: a prior beyond them (the ball hit an
+            # end between two samples, the beam rests on a bumper) or a closed end switch is an
+            # impact, not a measure of the model's fit.
+            innovation = (
+                _innovation(nu0, s0, gate0, right or left or abs(x0) >= self._end),
+                _innovation(nu1, s1, gate1, abs(x2) >= self._bumper),
+            )
         return State(reading.t, x, variance, reading, rejected, innovation)
-
-    def _project(self, x: list[float], values: list[float]) -> bool:
-        """Enforce what the rig's geometry makes certain (bumpers and end stops) on estimate ``x``.
-
-        Returns True if ``x`` was changed.
-        """
-        changed = False
-        if x[2] >= self._bumper:
-            x[2], x[3], changed = self._bumper, min(x[3], 0.0), True
-        elif x[2] <= -self._bumper:
-            x[2], x[3], changed = -self._bumper, max(x[3], 0.0), True
-        if len(values) > 3:
-            if values[3] > 0.5:  # right end contact: the ball is at +end and cannot go further
-                x[0], x[1], changed = self._end, min(x[1], 0.0), True
-            elif values[2] > 0.5:
-                x[0], x[1], changed = -self._end, max(x[1], 0.0), True
-        return changed
 
 
 class DifferencingFilter(Filter):

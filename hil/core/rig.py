@@ -51,19 +51,16 @@ from learners.boxes import Boxes
 __all__ = ["LEARNERS", "SPARSE_TRACE_FLOOR", "Rig", "build_learner", "build_rig", "seed_sequence"]
 
 SPARSE_TRACE_FLOOR = UNDERFLOW
-"""Trace floor of the boxes learners under the fast core (``trace_floor``, trace units).
+"""Trace floor of the rigs' boxes learners (``trace_floor``, trace units): sparse traces, whose
+step is one kernel (interpreted by the reference core, compiled by the fast one).
 
-The dense (reference) update already zeroes traces below UNDERFLOW (1e-150) every 128 updates;
-dropping boxes at that same floor and moment makes the sparse update bit-identical to it. A
+The dense update (``trace_floor = 0``, the papers' bookkeeping) zeroes traces below UNDERFLOW
+(1e-150) every 128 updates; dropping boxes at that same floor and moment makes the sparse update
+bit-identical to it (tests/learners/test_sparse_traces.py). A
 larger floor (1e-16 was tried) halves the active boxes but changes the SRV runs by ~1e-3 in the
 weights: a box whose critic stays exactly 0 instead of reaching -1e-40 does not search (sigma =
 s(q) is 0 at q = 0), and then its actor trace misses an increment of full size. Measured in
 docs/BENCHMARKS.md, "Sparse eligibility traces"."""
-
-
-def _trace_floor() -> float:
-    """The ``trace_floor`` for a boxes learner built now: sparse under the fast core, else dense."""
-    return SPARSE_TRACE_FLOOR if numerics.fast() else 0.0
 
 
 def _srv_boxes(cfg: SRVBoxesConfig, rng: np.random.Generator) -> Learner:
@@ -81,7 +78,8 @@ def _srv_boxes(cfg: SRVBoxesConfig, rng: np.random.Generator) -> Learner:
         sigma_min=cfg.sigma_min,
         sigma_max=cfg.sigma_max,
         mean_limit=cfg.mean_limit,
-        trace_floor=_trace_floor(),
+        trace_floor=SPARSE_TRACE_FLOOR,
+        fast=numerics.fast(),
     )
 
 
@@ -96,7 +94,8 @@ def _ase_ace(cfg: ASEACEConfig, rng: np.random.Generator) -> Learner:
         lambda_=cfg.lambda_,
         noise_sigma=cfg.noise_sigma,
         action_magnitude=cfg.action_magnitude,
-        trace_floor=_trace_floor(),
+        trace_floor=SPARSE_TRACE_FLOOR,
+        fast=numerics.fast(),
     )
 
 

@@ -92,6 +92,7 @@ class BulletBeam(BeamSensorModel, BulletClientBackend):
         self._umax = ph.voltage_max_V
         self._h = config.timestep_s
         self.spec = beam_spec(ph, self._bumper)
+        self._sensor_setup()
         self._opened = False
         self._cid = -1
         self._rng = np.random.default_rng(seed)

@@ -172,7 +172,7 @@ def test_interpreted_kernel_matches_the_compiled_one() -> None:
     rng = np.random.default_rng(9)
     n = 50
     out = []
-    for kernel in (sparse_step, SparseTraces(n, UNDERFLOW)._kernel):
+    for kernel in (sparse_step, SparseTraces(n, UNDERFLOW, fast=True)._kernel):
         weights = np.zeros((2, n))
         traces = np.abs(rng.standard_normal((2, n))) * 1e-151
         traces[:, :5] = 0.3
@@ -184,6 +184,7 @@ def test_interpreted_kernel_matches_the_compiled_one() -> None:
         )  # fmt: skip
         out.append((kept, weights.copy(), traces.copy(), member.copy()))
         rng = np.random.default_rng(9)
+    assert SparseTraces(n, UNDERFLOW)._kernel is sparse_step  # the reference core: interpreted
     assert out[0][0] == out[1][0] == 5
     for a, b in zip(out[0][1:], out[1][1:], strict=True):
         np.testing.assert_array_equal(a, b)

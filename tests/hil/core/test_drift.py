@@ -193,11 +193,11 @@ def test_the_running_sums_are_the_windows() -> None:
     rng = np.random.default_rng(6)
     for _ in range(1234):
         m.update(state(fitting(rng), fitting(rng)))
-    m._sync_channels()  # the fast core keeps its windows in arrays
-    for ch in m._channels:
-        exact = math.fsum(e[1] * e[1] for e in ch.window if e[0] <= 1)
-        assert ch.sum_nis == pytest.approx(exact, rel=1e-12, abs=1e-12)
-        assert len(ch.window) == m.window_ticks == 20
+    assert m._ints[0 + 1] == m.window_ticks == 20  # the rings are full
+    for c in range(2):  # the kernel's windows are rings in arrays: kind, z clipped to the gate
+        taken = m._kinds[c] <= 1  # SAMPLE, RESYNC
+        exact = math.fsum(z * z for z in m._zs[c][taken].tolist())
+        assert m._sums[c, 0] == pytest.approx(exact, rel=1e-12, abs=1e-12)
 
 
 # ---------------------------------------------------------------------- a rig's monitor
