@@ -20,8 +20,8 @@ $(VENV)/bin/python:
 $(STAMP): pyproject.toml | $(VENV)/bin/python
 	@echo "make: installing hil into $(VENV) (the daemon and its dependencies)"
 	$(BIN)/python -m pip install -e .
-	@echo "make: compiling the fast core's kernels (numba, cached on disk: once, about a minute)"
-	$(BIN)/hil experiment core-equivalence --seeds 0 --ticks 20 --quiet
+	@echo "make: compiling the fast core's kernels (numba, cached on disk: once per machine)"
+	$(BIN)/hil kernels --quiet
 	touch $(STAMP)
 
 $(STAMP_TEST): $(STAMP) pyproject.toml

@@ -7,6 +7,7 @@
                    [--link PATH] [--fault KIND[:k=v,...]] [--duration S] [--summary PATH] [--echo]
     hil teach CONFIG --out DIR [--seed N] [--trials N]
     hil rules CHECKPOINT [--threshold C]
+    hil kernels [--quiet]
     hil experiment beam-learning --seeds N [--first-seed S] [--filter kalman|differencing] [--learner KIND]
                    [--baseline open-loop|untrained|search-only|lqr] --summary PATH --plots DIR
                    [--config PATH] [--jobs N]
@@ -153,6 +154,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from hil.cli import replay
 
             return replay.run(args)
+        if args.command == "kernels":
+            from hil.cli import kernels
+
+            return kernels.run(args)
         if args.command == "plot":
             from hil.telemetry import plot_mcap
 

@@ -167,6 +167,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--config", type=Path, help="for a rules.npz of hil teach: the rig config whose term centres it used"
     )
 
+    sub.add_parser(
+        "kernels",
+        help="compile the fast core's kernels now (or load them from numba's cache); make runs it",
+        fill=arguments_of("hil.cli.kernels"),
+    )
+
     exp = sub.add_parser("experiment", help="reproduce a paper's experiment")
     exp_sub = exp.add_subparsers(dest="experiment", required=True)
     # --executor, --results, --resume: added on first use (hil --help imports no experiment module).

@@ -379,3 +379,28 @@ def test_print_rules_ends_quietly_when_the_reader_has_gone(monkeypatch: pytest.M
         monkeypatch.undo()
         with contextlib.suppress(OSError):
             stream.close()
+
+
+def test_hil_kernels_compiles_every_kernel_and_never_fails_without_numba(tmp_path: Path) -> None:
+    """make's install step: one line per kernel, exit 0; where numba cannot import (here: a numba
+    that raises ImportError shadows the real one) it says so in one line and still exits 0."""
+    from hil.core import numerics
+    from learners import jit
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil", "kernels"], capture_output=True, text=True, timeout=600
+    )
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    count = sum(len(list(jit.kernels_of(__import__(m, fromlist=["_"])))) for m in numerics.KERNEL_MODULES)
+    assert len(lines) == count + 1 and lines[-1].startswith(f"hil kernels: {count} kernels compiled")
+    (tmp_path / "numba").mkdir()
+    (tmp_path / "numba" / "__init__.py").write_text("raise ImportError('no numba here')\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), *sys.path])}
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil", "kernels"], capture_output=True, text=True, timeout=120, env=env
+    )
+    assert proc.returncode == 0 and proc.stdout == ""
+    assert proc.stderr == (
+        "hil kernels: nothing compiled: numba is not installed (the kernels run interpreted)\n"
+    )
