@@ -2,14 +2,19 @@
 
 For each seed the rig of one config is built and run twice in this process, once per core, on
 virtual time with the same limits; what must be equal: failures, the longest and the final run,
-the control modes' tick counts and the safety trips; what must agree to ``tol``: every array of
-the learner's state_dict and of the filter's. ``hil experiment core-equivalence`` prints the table
-(docs/BENCHMARKS.md); tests/hil/core/test_numerics.py runs it at CI size.
+the control modes' tick counts and the safety trips, and every array of the learner's state_dict
+and of the filter's. Each run also gets a digest (sha256 of those counts and the arrays' bytes):
+the same digest under another process's CPU-feature settings (numpy's and OpenBLAS's code paths,
+numba's target) means the same run there too (tests/hil/core/test_cpu_settings.py compares them).
+``hil experiment core-equivalence`` prints the table (docs/BENCHMARKS.md);
+tests/hil/core/test_numerics.py runs it at CI size.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,9 +39,11 @@ class SeedComparison:
     filter_diff: float
     wall_s: tuple[float, float]
     mismatched: list[str] = field(default_factory=list)
+    digests: tuple[str, str] = ("", "")  # of the reference's and the fast run (see run_digest)
 
     def ok(self, tol: float) -> bool:
-        return not self.mismatched and self.learner_diff <= tol and self.filter_diff <= tol
+        same = tol > 0.0 or self.digests[0] == self.digests[1]
+        return not self.mismatched and self.learner_diff <= tol and self.filter_diff <= tol and same
 
 
 def _arrays(state: Any, prefix: str = "") -> dict[str, np.ndarray]:
@@ -70,6 +77,24 @@ def max_difference(a: Any, b: Any) -> float:
     return worst
 
 
+def run_digest(counts: dict[str, Any], learner: Any, filt: Any) -> str:
+    """sha256 (hex) of a run: its counts (as JSON) and the bytes of every array of the learner's
+    and the filter's state, by key; equal digests mean the same run bit for bit."""
+    h = hashlib.sha256(json.dumps(counts, sort_keys=True, default=str).encode())
+    for prefix, state in (("learner.", learner), ("filter.", filt)):
+        for key, value in sorted(_arrays(state, prefix).items()):
+            h.update(key.encode())
+            h.update(np.ascontiguousarray(value, dtype=np.float64).tobytes())
+    return h.hexdigest()
+
+
+def _counts(summary: dict[str, Any]) -> dict[str, Any]:
+    counts = {k: summary.get(k) for k in EQUAL_KEYS}
+    counts["mode_ticks"] = summary["control_mode"]["ticks"]
+    counts["trips"] = summary["safety"]["by_kind"]
+    return counts
+
+
 def _one(
     config: HilConfig, seed: int, core: str, limits: dict[str, Any]
 ) -> tuple[dict[str, Any], Any, Any, float]:
@@ -78,16 +103,14 @@ def _one(
         session, summary = run_lockstep(config, seed=seed, **limits)
         wall = time.perf_counter() - t0
     rig = session.rig
-    return summary, rig.learner.state_dict(), rig.filter.state_dict(), wall
+    return _counts(summary), rig.learner.state_dict(), rig.filter.state_dict(), wall
 
 
 def compare_seed(config: HilConfig, seed: int, **limits: Any) -> SeedComparison:
     """Run ``config`` at ``seed`` under both cores with the same ``limits`` (run_lockstep's)."""
     ref, ref_learner, ref_filter, ref_wall = _one(config, seed, "reference", limits)
     fast, fast_learner, fast_filter, fast_wall = _one(config, seed, "fast", limits)
-    counts = {k: (ref.get(k), fast.get(k)) for k in EQUAL_KEYS}
-    counts["mode_ticks"] = (ref["control_mode"]["ticks"], fast["control_mode"]["ticks"])
-    counts["trips"] = (ref["safety"]["by_kind"], fast["safety"]["by_kind"])
+    counts = {k: (ref[k], fast[k]) for k in ref}
     mismatched = [k for k, (a, b) in counts.items() if a != b]
     return SeedComparison(
         seed,
@@ -96,6 +119,7 @@ def compare_seed(config: HilConfig, seed: int, **limits: Any) -> SeedComparison:
         max_difference(ref_filter, fast_filter),
         (ref_wall, fast_wall),
         mismatched,
+        (run_digest(ref, ref_learner, ref_filter), run_digest(fast, fast_learner, fast_filter)),
     )
 
 
@@ -148,6 +172,7 @@ def run(args: argparse.Namespace) -> int:
                 "mismatched": c.mismatched,
                 "learner_max_diff": c.learner_diff,
                 "filter_max_diff": c.filter_diff,
+                "digests": list(c.digests),
                 "wall_s": [round(w, 3) for w in c.wall_s],
             }
             rows.append(row)
