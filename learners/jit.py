@@ -100,9 +100,37 @@ def _load() -> Any:
             _unavailable = f"numba cannot compile here ({exc.strerror or exc})"
         else:
             _numba = numba
+            _load_registries_without_blas()
             for fn in _helpers:
                 _register(fn)
     return _numba
+
+
+def _load_registries_without_blas() -> None:
+    """Load numba's numpy support now, telling it that SciPy's BLAS is absent.
+
+    numba loads it at the first compile or cache load, and on the way imports
+    ``scipy.linalg.cython_blas`` to see whether ``np.dot`` can be compiled: about 0.75 s of
+    SciPy on this project's VM, in every process. No kernel may call BLAS (its results depend on
+    the CPU), so the check is answered "no" at once. Where SciPy's BLAS is already imported, or
+    numba's internals differ, this does nothing and numba loads as it would.
+    """
+    import sys
+
+    name = "scipy.linalg.cython_blas"
+    if name in sys.modules:
+        return
+    sys.modules[name] = None  # type: ignore[assignment]  # makes that import raise ImportError
+    try:
+        from numba.core.registry import cpu_target
+
+        cpu_target.target_context.refresh()
+        cpu_target.typing_context.refresh()
+    except Exception:  # an optimisation only: numba loads them itself otherwise
+        pass
+    finally:
+        if sys.modules.get(name, 0) is None:
+            del sys.modules[name]
 
 
 def _register(fn: Callable[..., Any]) -> None:
