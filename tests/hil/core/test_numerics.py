@@ -304,3 +304,32 @@ def test_without_a_jit_the_kernels_run_interpreted_and_say_so(monkeypatch: pytes
         assert sim._kernel is beam_kernel.advance_beam
     with numerics.selected("reference"):
         assert numerics.note() is None
+
+
+def test_no_kernel_calls_numpy_maths_or_blas() -> None:
+    """What keeps a kernel independent of the CPU: inside the functions marked kernel or helper,
+    numpy is used for arrays and exact scalar operations only (no ufunc such as np.exp, whose loop
+    numpy picks per CPU; no np.dot or @, which OpenBLAS sums in its own order)."""
+    import ast
+    import importlib
+    import inspect
+
+    allowed = {"ndarray", "empty", "zeros", "floor", "int64", "float64", "uint8", "nan", "inf"}
+    for name in numerics.KERNEL_MODULES:
+        module = importlib.import_module(name)
+        tree = ast.parse(inspect.getsource(module))
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.FunctionDef):
+                continue
+            marks = {ast.unparse(d).split("(")[0] for d in node.decorator_list}
+            if not marks & {"kernel", "jit.kernel", "helper", "jit.helper"}:
+                continue
+            for inner in ast.walk(node):
+                if (
+                    isinstance(inner, ast.Attribute)
+                    and isinstance(inner.value, ast.Name)
+                    and inner.value.id == "np"
+                ):
+                    assert inner.attr in allowed, f"{name}.{node.name} uses np.{inner.attr}"
+                assert not (isinstance(inner, ast.BinOp) and isinstance(inner.op, ast.MatMult)), node.name
+                assert not (isinstance(inner, ast.Attribute) and inner.attr == "dot"), node.name
