@@ -25,9 +25,8 @@ def create_analytic(config: Any, *, clock: Clock, seed: int = 0) -> SimulatedBac
 
         return BeamSim(config, clock=clock, seed=seed)
     if config.model == "gripper":
-        from hil.core import numerics
-        from sim_backends.gripper import FastGripperSim, GripperSim
+        from sim_backends.gripper import GripperSim
 
-        # The fast core: the same simulator, its read compiled (sim_backends.gripper_kernels).
-        return (FastGripperSim if numerics.fast() else GripperSim)(config, clock=clock, seed=seed)
+        # Compiled or interpreted as the core selected now asks (sim_backends.gripper_kernels).
+        return GripperSim(config, clock=clock, seed=seed)
     raise BackendError(f"no analytic simulator for model {config.model!r}")

@@ -1,7 +1,8 @@
 """Analytic two-finger gripper holding a thin-walled can (seed 001 section 2; docs/icd.md "The rigs").
 
 Physics, integrated with fixed sub-steps of at most ``substep_s`` (parameters and the reasons for
-them in :mod:`hil.config.gripper`):
+them in :mod:`hil.config.gripper`; the implementation, for both cores, is
+:func:`sim_backends.gripper_kernels.gripper_step`):
 
 * finger drive: closing speed v (mm/s, positive closes the gap), v' = (v* - v) / tau with
   v* = K_v (u - F / stall_force_per_V), solved exactly over each sub-step (u held: zero-order hold,
@@ -42,9 +43,8 @@ import numpy as np
 import sim_backends.gripper_kernels as _k
 from hil.common.errors import BackendError
 from hil.core.backend import Command, Fault, Reading, SimulatedBackend
-from learners.jit import compiled
 from sim_backends.faults import FaultInjector
-from sim_backends.gripper_sensors import BLOCK, GripperSensorModel, gripper_spec
+from sim_backends.gripper_sensors import BLOCK, GripperSensorModel, gripper_spec, slot
 
 if TYPE_CHECKING:
     from hil.config.gripper import DisturbanceConfig, GripperSimConfig
@@ -69,7 +69,8 @@ class Experimenter:
 
     Events are played in time order; the "paper" pattern is drawn ``_CHUNK_S`` ahead at a time from
     three generators of its own (majors, minors, masses), so it depends on the seed only, never on
-    how often the rig is read or on the sensor noise.
+    how often the rig is read or on the sensor noise. The queries are the kernels' own
+    (:mod:`sim_backends.gripper_kernels`), on ``pulse_table`` and ``mass_table``: the script as arrays.
     """
 
     def __init__(self, config: DisturbanceConfig, seed: int) -> None:
@@ -79,6 +80,7 @@ class Experimenter:
             (s, s + d, a * 1000.0, math.pi / d) for s, a, d in config.pulses
         )
         self.masses: list[tuple[float, float]] = sorted(config.mass_changes, key=lambda e: e[0])
+        self._tables()
         self._pulse_i = 0  # pulses before this index have ended
         self._mass_i = 0  # the next mass change to play
         self.horizon_s = math.inf
@@ -151,50 +153,34 @@ class Experimenter:
         # the played prefix (and the indices into it) survive the re-sort.
         self.pulses = sorted(self.pulses + new_pulses)
         self.masses = sorted(self.masses + new_masses, key=lambda e: e[0])
+        self._tables()
+
+    def _tables(self) -> None:
+        """The script as the kernels read it (sim_backends.gripper_kernels): a new array each time
+        the script grows, so a holder of the old one can tell by identity."""
+        self.pulse_table = np.array(self.pulses, dtype=float).reshape(-1, 4)
+        self.mass_table = np.array(self.masses, dtype=float).reshape(-1, 2)
 
     # -- queries (trial time only moves forward) --------------------------------------------------
     def next_mass_time(self) -> float:
         """Trial time of the next mass change, s (inf if none)."""
-        return self.masses[self._mass_i][0] if self._mass_i < len(self.masses) else math.inf
+        return _k.next_mass_time(self.mass_table, self._mass_i)
 
     def take_mass(self, t: float) -> float | None:
         """The extra mass (g) set by changes due at or before ``t`` (the last one), None if none."""
-        mass = None
-        masses = self.masses
         i = self._mass_i
-        while i < len(masses) and masses[i][0] <= t:
-            mass = masses[i][1]
-            i += 1
-        self._mass_i = i
-        return mass
+        due = self._mass_i = _k.masses_due(self.mass_table, i, t)
+        return float(self.mass_table[due - 1, 1]) if due > i else None
 
     def pulse_active(self, t0: float, t1: float) -> bool:
         """True if any pulse acts during (t0, t1)."""
-        pulses = self.pulses
-        i = self._pulse_i
-        while i < len(pulses) and pulses[i][1] <= t0:
-            i += 1
-        self._pulse_i = i
-        while i < len(pulses) and pulses[i][0] < t1:
-            if pulses[i][1] > t0:
-                return True
-            i += 1
-        return False
+        i = self._pulse_i = _k.pulses_from(self.pulse_table, self._pulse_i, t0)
+        return _k.pulse_active(self.pulse_table, i, t0, t1)
 
     def pulse_mN(self, t: float) -> float:
         """The experimenter's force on the can at trial time ``t``, mN (positive down)."""
-        pulses = self.pulses
-        i = self._pulse_i
-        while i < len(pulses) and pulses[i][1] <= t:
-            i += 1
-        self._pulse_i = i
-        total = 0.0
-        while i < len(pulses) and pulses[i][0] <= t:
-            start, end, amp, w = pulses[i]
-            if t < end:
-                total += amp * math.sin(w * (t - start))
-            i += 1
-        return total
+        i = self._pulse_i = _k.pulses_from(self.pulse_table, self._pulse_i, t)
+        return _k.pulse_sum(self.pulse_table, i, t)
 
     def events(self, until_s: float) -> tuple[list[tuple[float, float]], list[tuple[float, float, float]]]:
         """The script up to ``until_s``: mass changes (t_s, extra_g) and pulses (start_s, N, duration_s)."""
@@ -207,31 +193,68 @@ class Experimenter:
 class GripperSim(GripperSensorModel, SimulatedBackend):
     """The two-finger gripper and its can as an analytic model behind the backend contract.
 
+    The physics and the sensors are :func:`sim_backends.gripper_kernels.gripper_step`, run as the
+    core selected when the sim is built asks (:func:`hil.core.numerics.fast`: compiled, else the
+    same function interpreted): a read's sub-steps and its sample are one call. The whole state
+    lives in one float64 array, which the kernel updates in place; the attributes (``_gap``,
+    ``_force``, ...) are views of it.
+
     Args:
         config: physics, sensors, experimenter and initial state.
         clock: the loop's clock; the physics is advanced to ``clock.now()`` on every read and write.
         seed: seed of the sensor noise (and of the experimenter unless its config pins one).
     """
 
+    _gap = slot(_k.S_GAP, "finger gap, mm")
+    _v = slot(_k.S_V, "closing speed, mm/s")
+    _force = slot(_k.S_FORCE, "true grip force, mN")
+    _deform = slot(_k.S_DEFORM, "permanent deformation of the can, mm")
+    _width = slot(_k.S_WIDTH, "can width, mm")
+    _z = slot(_k.S_Z, "distance slid, mm")
+    _w = slot(_k.S_W, "slip velocity, mm/s")
+    _roller = slot(_k.S_ROLLER, "roller travel since the last sample, mm")
+    _extra_g = slot(_k.S_EXTRA, "extra mass, g")
+    _away_since = slot(_k.S_AWAY_SINCE, "trial time the can left the pads, s")
+    _te = slot(_k.S_TE, "trial time, s")
+    _t = slot(_k.S_T, "backend time, s")
+    _u = slot(_k.S_U, "held motor voltage, V")
+
     def __init__(self, config: GripperSimConfig, *, clock: Clock, seed: int = 0) -> None:
         self.config = config
         self._clock = clock
         p = config.physics
-        n = config.noise
-        self._kv = p.speed_per_V_mm_s
-        self._tau = p.tau_s
-        self._stall_inv = 0.0 if math.isinf(p.stall_force_mN_per_V) else 1.0 / p.stall_force_mN_per_V
-        self._k = p.contact_stiffness_mN_per_mm
-        self._fc = p.crush_force_mN
-        self._hard = p.crush_hardening_mN_per_mm
-        self._gap_max = p.gap_max_mm
         self._umin, self._umax = p.voltage_min_V, p.voltage_max_V
-        self.spec = gripper_spec(p, n)
+        self.spec = gripper_spec(p, config.noise)
+        self._sensor_model(_k.pack_parameters(config))
         self._opened = False
         self._seed = seed
         self._rng = np.random.default_rng(seed)
         self._injector = FaultInjector(self.spec, np.random.default_rng(seed))
         self.reset(seed)
+
+    @property
+    def _can(self) -> int:
+        """Where the can is: HELD, GRIPPED or AWAY."""
+        return int(self._st.item(_k.S_CAN))
+
+    @_can.setter
+    def _can(self, value: int) -> None:
+        self._st[_k.S_CAN] = value
+
+    @property
+    def _ramp(self) -> tuple[float, float, float, bool]:
+        """The extra mass ramp: from g, to g, start s, active."""
+        st = self._st
+        return (
+            st.item(_k.S_RAMP_FROM),
+            st.item(_k.S_RAMP_TO),
+            st.item(_k.S_RAMP_T0),
+            bool(st.item(_k.S_RAMPING)),
+        )
+
+    @_ramp.setter
+    def _ramp(self, value: tuple[float, float, float, bool]) -> None:
+        self._st[_k.S_RAMP_FROM : _k.S_RAMPING + 1] = value
 
     # -- contract ------------------------------------------------------------------------------
     def open(self) -> None:
@@ -253,8 +276,9 @@ class GripperSim(GripperSensorModel, SimulatedBackend):
     def read(self) -> Reading:
         if not self._opened:
             raise BackendError("gripper sim: read() before open()")
-        self._sync()
-        return self._sample()
+        values = np.empty(6)
+        self._step(self._clock.now() - self._st.item(_k.S_T), values)
+        return self._injector.reading(self._st.item(_k.S_T), values)
 
     def write(self, command: Command) -> None:
         if not self._opened:
@@ -263,7 +287,7 @@ class GripperSim(GripperSensorModel, SimulatedBackend):
         u = float(command.values[0]) if command.enable else 0.0
         if not math.isfinite(u):
             raise BackendError(f"gripper sim: non-finite motor voltage {u!r}")
-        self._u = min(max(u, self._umin), self._umax)  # the amplifier saturates
+        self._st[_k.S_U] = min(max(u, self._umin), self._umax)  # the amplifier saturates
 
     def reset(self, seed: int | None = None) -> None:
         """Back to the initial state with a fresh can; the experimenter's script restarts at trial
@@ -276,24 +300,13 @@ class GripperSim(GripperSensorModel, SimulatedBackend):
         init = cfg.initial
         script_seed = cfg.disturbance.seed if cfg.disturbance.seed is not None else self._seed
         self.experimenter = Experimenter(cfg.disturbance, script_seed)
-        self._gap = min(max(init.gap_mm, 0.0), p.gap_max_mm)
-        self._v = 0.0
-        self._u = 0.0
-        self._deform = 0.0
-        self._width = p.can_diameter_mm
-        self._extra_g = init.extra_mass_g
-        self._ramp = (0.0, 0.0, 0.0, False)  # extra mass ramp: from g, to g, start s, active
-        self._can = HELD if init.can_present else AWAY
-        self._away_since = 0.0
-        self._z = 0.0
-        self._w = 0.0
-        self._roller = 0.0
-        self._force = 0.0
-        self._te = 0.0
-        self._t = self._clock.now()
-        self._sample_t = self._t
-        self._slip_reading = 0.0
-        self._deform_sampled = 0.0
+        st = self._st
+        st[:] = 0.0  # at rest, 0 V, nothing slid or deformed, no mass ramp, trial time 0
+        st[_k.S_GAP] = min(max(init.gap_mm, 0.0), p.gap_max_mm)
+        st[_k.S_WIDTH] = p.can_diameter_mm
+        st[_k.S_EXTRA] = init.extra_mass_g
+        st[_k.S_CAN] = HELD if init.can_present else AWAY
+        st[_k.S_T] = st[_k.S_SAMPLE_T] = self._clock.now()
         self._injector.rng = self._rng  # frame loss and noise bursts draw from the sim's generator
         self._injector.reset(self._t)
         self._refill()
@@ -319,7 +332,7 @@ class GripperSim(GripperSensorModel, SimulatedBackend):
             "penetration_mm": max(0.0, self._width - self._gap) if present else 0.0,
             "grip_force_mN": self._force,
             "crush_deformation_mm": self._deform,
-            "crushing": 1.0 if self._force > self._fc else 0.0,
+            "crushing": 1.0 if self._force > p.crush_force_mN else 0.0,
             "extra_mass_g": self._extra_g,
             "mass_g": mass,
             "disturbance_mN": pull,
@@ -331,286 +344,37 @@ class GripperSim(GripperSensorModel, SimulatedBackend):
             "dropped": 0.0 if present else 1.0,
         }
 
-    # -- physics -------------------------------------------------------------------------------
+    # -- physics (sim_backends.gripper_kernels) --------------------------------------------------
     def _sync(self) -> None:
-        dt = self._clock.now() - self._t
+        dt = self._clock.now() - self._st.item(_k.S_T)
         if dt > 0:
-            self.advance(dt)
+            self._step(dt, None)
 
     def _contact_update(self) -> None:
-        """Grip force (and yielding) for the current gap; the experimenter lets go once it carries."""
-        p = self.config.physics
+        """Grip force (and yielding) for the current gap; the experimenter lets go once it carries
+        (the kernel's contact, for a can put between fingers that already squeeze it)."""
+        st, prm = self._st, self._prm
         if self._can == AWAY:
-            self._force = 0.0
+            st[_k.S_FORCE] = 0.0
             return
-        squeeze = self._width - self._gap
-        force = self._k * squeeze if squeeze > 0.0 else 0.0
-        yield_mN = self._fc + self._hard * self._deform
-        if force > yield_mN:
-            dd = (force - yield_mN) / (self._k + self._hard)
-            self._deform += dd
-            self._width = p.can_diameter_mm - self._deform
-            force = yield_mN + self._hard * dd
-        self._force = force
-        if (
-            self._can == HELD
-            and force > 0.0
-            and 2.0 * p.mu_static * force >= (p.can_mass_g + self._extra_g) * p.g_m_s2
-        ):
+        force, deform, width = _k.contact(
+            st.item(_k.S_GAP),
+            st.item(_k.S_WIDTH),
+            st.item(_k.S_DEFORM),
+            prm.item(_k.P_K),
+            prm.item(_k.P_FC),
+            prm.item(_k.P_HARD),
+            prm.item(_k.P_DIAMETER),
+        )
+        st[_k.S_FORCE], st[_k.S_DEFORM], st[_k.S_WIDTH] = force, deform, width
+        weight = (prm.item(_k.P_CAN_G) + st.item(_k.S_EXTRA)) * prm.item(_k.P_G)
+        if self._can == HELD and _k.grips(force, prm.item(_k.P_MU_S2), weight):
             self._can = GRIPPED
 
     def advance(self, dt_s: float) -> None:
         """Integrate ``dt_s`` seconds with the held voltage, in equal sub-steps <= ``substep_s``."""
-        if dt_s <= 0:
-            return
-        cfg = self.config
-        p = cfg.physics
-        dist = cfg.disturbance
-        n = max(1, math.ceil(dt_s / cfg.substep_s - 1e-9))
-        h = dt_s / n
-        te0 = self._te
-        te1 = te0 + dt_s
-        script = self.experimenter
-        script.ensure(te1)
-        next_mass = script.next_mass_time()
-        pulsing = script.pulse_active(te0, te1)
-        ramp_s = dist.mass_ramp_s
-        ramp_from, ramp_to, ramp_t0, ramping = self._ramp
-
-        e = math.exp(-h / self._tau)
-        relax = self._tau * (1.0 - e)
-        kv, stall_inv, k, fc, hard = self._kv, self._stall_inv, self._k, self._fc, self._hard
-        locking = self.config.physics.self_locking
-        gap_max = self._gap_max
-        diameter = p.can_diameter_mm
-        mu_s2, mu_k2, mu_v2 = 2.0 * p.mu_static, 2.0 * p.mu_kinetic, 2.0 * p.mu_per_mm_s
-        mu_pk2 = 2.0 * p.mu_creep_peak
-        v_creep, v_weak = p.creep_speed_mm_s, p.weakening_speed_mm_s
-        creep_slope2 = (mu_pk2 - mu_s2) / v_creep  # 2 d(mu)/d|w| in the creep band, per mm/s
-        rubber = p.friction == "rubber"
-        g = p.g_m_s2
-        length = p.contact_length_mm
-        reach = p.roller_reach_mm
-        replace_after = dist.replace_after_s
-        clearance = dist.replace_clearance_mm
-        can_g = p.can_mass_g
-        u = self._u
-        v_open = kv * u  # opening (u < 0): the drive runs free, the grip only helps it
-        gap, v, force, deform, width = self._gap, self._v, self._force, self._deform, self._width
-        can, z, w, roller, extra = self._can, self._z, self._w, self._roller, self._extra_g
-        mass = can_g + extra
-        weight = mass * g  # g * m/s^2 = mN
-        acc = 1000.0 / mass  # mm/s^2 per mN
-
-        for i in range(n):
-            ts = te0 + i * h
-            if ts >= next_mass:
-                new = script.take_mass(ts)
-                if new is not None:
-                    if ramp_s > 0.0:  # the experimenter lowers the weight in (or lifts it out)
-                        ramp_from, ramp_to, ramp_t0, ramping = extra, new, ts, True
-                    else:
-                        extra = new
-                        mass = can_g + extra
-                        weight = mass * g
-                        acc = 1000.0 / mass
-                next_mass = script.next_mass_time()
-            if ramping:
-                frac = (ts + h - ramp_t0) / ramp_s
-                if frac >= 1.0:
-                    frac, ramping = 1.0, False
-                extra = ramp_from + (ramp_to - ramp_from) * frac
-                mass = can_g + extra
-                weight = mass * g
-                acc = 1000.0 / mass
-            # Drive: exact over the sub-step for the target speed set by the force at its start.
-            if u >= 0.0:
-                vs = kv * (u - force * stall_inv)
-                if vs < 0.0 and locking:
-                    vs = 0.0  # self-locking: the load stalls the drive but cannot back-drive it
-            elif locking:
-                vs = v_open
-            else:
-                vs = kv * (u - force * stall_inv)  # back-drivable: the squeeze helps it open
-            v1 = vs + (v - vs) * e
-            gap -= vs * h + (v - vs) * relax
-            if gap <= 0.0:
-                gap = 0.0
-                if v1 > 0.0:
-                    v1 = 0.0
-            elif gap >= gap_max:
-                gap = gap_max
-                if v1 < 0.0:
-                    v1 = 0.0
-            v = v1
-            if can == AWAY:
-                force = 0.0
-                if ts + h - self._away_since >= replace_after and gap >= width + clearance:
-                    can, z, w = HELD, 0.0, 0.0  # the experimenter puts the can back
-                continue
-            # Contact, with the can wall yielding beyond its (hardening) crush force.
-            squeeze = width - gap
-            if squeeze > 0.0:
-                force = k * squeeze
-                yield_mN = fc + hard * deform
-                if force > yield_mN:
-                    dd = (force - yield_mN) / (k + hard)
-                    deform += dd
-                    width = diameter - deform
-                    force = yield_mN + hard * dd
-            else:
-                force = 0.0
-            if can == HELD:
-                if force > 0.0 and mu_s2 * force >= weight:
-                    can = GRIPPED  # the grip carries the can: the experimenter lets go
-                continue
-            load = (weight + script.pulse_mN(ts + 0.5 * h)) if pulsing else weight
-            if w == 0.0 and -mu_s2 * force <= load <= mu_s2 * force:
-                continue  # static friction holds
-            sign = 1.0 if w > 0.0 or (w == 0.0 and load > 0.0) else -1.0
-            aw = w * sign
-            if not rubber:
-                # Coulomb part explicit, rate-strengthening part implicit (stiff when gripped hard).
-                w1 = (w + h * acc * (load - sign * mu_k2 * force)) / (1.0 + h * acc * mu_v2 * force)
-            elif aw < v_creep:
-                # Creep band: mu rises from mu_static to mu_creep_peak, implicit (stiff at a hard
-                # grip: time constant ~3 ms at 1 N on a 70 g can).
-                w1 = (w + h * acc * (load - sign * mu_s2 * force)) / (
-                    1.0 + h * acc * (creep_slope2 + mu_v2) * force
-                )
-                if w1 * sign > v_creep:  # left the band within the sub-step: continue explicitly
-                    w1 = w + h * acc * (load - sign * (mu_pk2 + mu_v2 * aw) * force)
-            else:
-                # Past the peak the rubber's friction weakens towards mu_kinetic (explicit: the
-                # weakening is destabilising, never stiff).
-                mu2 = mu_k2 + (mu_pk2 - mu_k2) * math.exp(-(aw - v_creep) / v_weak) + mu_v2 * aw
-                w1 = w + h * acc * (load - sign * mu2 * force)
-            if w1 * sign < 0.0:
-                w1 = 0.0  # friction stopped the can within the sub-step
-            dz = 0.5 * (w + w1) * h
-            z += dz
-            w = w1
-            if gap <= width + reach:
-                roller += dz
-            if z >= length or z <= -length:
-                can, force, w = AWAY, 0.0, 0.0  # off the pads: dropped
-                self._away_since = ts + h
-
-        self._gap, self._v, self._force, self._deform, self._width = gap, v, force, deform, width
-        self._can, self._z, self._w, self._roller, self._extra_g = can, z, w, roller, extra
-        self._ramp = (ramp_from, ramp_to, ramp_t0, ramping)
-        self._te = te1
-        self._t += dt_s
-
-    # -- sensors (sim_backends.gripper_sensors) -------------------------------------------------
-    def _true_gap_mm(self) -> float:
-        return self._gap
-
-    def _gap_limit_mm(self) -> float:
-        return self._gap_max
-
-    def _crush_force_mN(self) -> float:
-        return self._fc
-
-    def _can_dropped(self) -> bool:
-        return self._can == AWAY
-
-    def _force_offset_mN(self) -> float:
-        cfg = self.config
-        return cfg.force_offset_mN if self._te >= cfg.force_offset_from_s else 0.0
-
-
-def _slot(i: int, doc: str) -> property:
-    """An attribute of GripperSim kept as element ``i`` of FastGripperSim's state array."""
-
-    def get(self: FastGripperSim) -> float:
-        return self._st.item(i)  # a Python float (indexing gives a numpy scalar, slow to compute with)
-
-    def set_(self: FastGripperSim, value: float) -> None:
-        self._st[i] = value
-
-    return property(get, set_, doc=doc)
-
-
-class FastGripperSim(GripperSim):
-    """:class:`GripperSim` on the fast core: a read's sub-steps and its sample in one compiled call.
-
-    The same model and results (bit for bit; :mod:`sim_backends.gripper_kernels`): the state that
-    :meth:`GripperSim.advance` and the sensors carry lives in one float64 array, which the kernel
-    updates in place; the attributes of the reference (``_gap``, ``_force``, ...) are views of it,
-    so everything else (truth, reset, the contact update, safe, write) is GripperSim's own code.
-    Built by :func:`sim_backends.create_analytic` when :func:`hil.core.numerics.fast` is True.
-    """
-
-    _gap = _slot(_k.S_GAP, "finger gap, mm")
-    _v = _slot(_k.S_V, "closing speed, mm/s")
-    _force = _slot(_k.S_FORCE, "true grip force, mN")
-    _deform = _slot(_k.S_DEFORM, "permanent deformation of the can, mm")
-    _width = _slot(_k.S_WIDTH, "can width, mm")
-    _z = _slot(_k.S_Z, "distance slid, mm")
-    _w = _slot(_k.S_W, "slip velocity, mm/s")
-    _roller = _slot(_k.S_ROLLER, "roller travel since the last sample, mm")
-    _extra_g = _slot(_k.S_EXTRA, "extra mass, g")
-    _away_since = _slot(_k.S_AWAY_SINCE, "trial time the can left the pads, s")
-    _te = _slot(_k.S_TE, "trial time, s")
-    _t = _slot(_k.S_T, "backend time, s")
-    _u = _slot(_k.S_U, "held motor voltage, V")
-    _sample_t = _slot(_k.S_SAMPLE_T, "backend time of the last sample, s")
-    _slip_reading = _slot(_k.S_SLIP_READING, "last slip reading, mm/s")
-    _deform_sampled = _slot(_k.S_DEFORM_SAMPLED, "deformation at the last sample, mm")
-
-    def __init__(self, config: GripperSimConfig, *, clock: Clock, seed: int = 0) -> None:
-        self._st = np.zeros(_k.S_SIZE)
-        self._normal_block = np.zeros((BLOCK, 3))
-        self._script_of: Experimenter | None = None  # whose events _pulses and _masses hold
-        self._pulses = np.zeros((0, 4))
-        self._masses = np.zeros((0, 2))
-        self._kernel = compiled(_k.gripper_step)
-        super().__init__(config, clock=clock, seed=seed)
-        self._prm = _k.pack_parameters(config, kv=self._kv, stall_inv=self._stall_inv)
-        # Compile (or load from numba's cache) now, on a copy of the state that asks for nothing:
-        # the first call costs ~0.5 s, which would otherwise land in the loop's first tick.
-        idle = self._st.copy()
-        idle[_k.S_DT] = idle[_k.S_SAMPLE] = 0.0
-        self._kernel(idle, self._prm, self._pulses, self._masses, self._normal_block, np.empty(6))
-
-    @property
-    def _can(self) -> int:
-        """Where the can is: HELD, GRIPPED or AWAY."""
-        return int(self._st.item(_k.S_CAN))
-
-    @_can.setter
-    def _can(self, value: int) -> None:
-        self._st[_k.S_CAN] = value
-
-    @property
-    def _ramp(self) -> tuple[float, float, float, bool]:
-        """The extra mass ramp: from g, to g, start s, active."""
-        st = self._st
-        return (
-            float(st[_k.S_RAMP_FROM]),
-            float(st[_k.S_RAMP_TO]),
-            float(st[_k.S_RAMP_T0]),
-            bool(st[_k.S_RAMPING]),
-        )
-
-    @_ramp.setter
-    def _ramp(self, value: tuple[float, float, float, bool]) -> None:
-        self._st[_k.S_RAMP_FROM : _k.S_RAMPING + 1] = value
-
-    @property
-    def _draw(self) -> int:
-        """Draws of the normal block used so far."""
-        return int(self._st.item(_k.S_DRAW))
-
-    @_draw.setter
-    def _draw(self, value: int) -> None:
-        self._st[_k.S_DRAW] = value
-
-    def _refill(self) -> None:
-        # The same draws as GripperSensorModel._refill, kept as an array for the kernel.
-        self._normal_block = self._rng.standard_normal((BLOCK, 3))
-        self._draw = 0
+        if dt_s > 0:
+            self._step(dt_s, None)
 
     def _step(self, dt_s: float, values: np.ndarray | None) -> None:
         """Advance ``dt_s`` (if positive), then sample into ``values`` unless None: one kernel call.
@@ -623,15 +387,7 @@ class FastGripperSim(GripperSim):
         if dt_s > 0:
             te1 = st.item(_k.S_TE) + dt_s
             if te1 >= script.horizon_s:
-                script.ensure(te1)  # (Experimenter.pulse_active is the kernel's, on the arrays)
-            if (
-                script is not self._script_of
-                or len(script.pulses) != len(self._pulses)
-                or len(script.masses) != len(self._masses)
-            ):
-                self._pulses = np.array(script.pulses, dtype=float).reshape(-1, 4)
-                self._masses = np.array(script.masses, dtype=float).reshape(-1, 2)
-                self._script_of = script
+                script.ensure(te1)
             st[_k.S_DT] = dt_s
             st[_k.S_PULSE_I] = script._pulse_i
             st[_k.S_MASS_I] = script._mass_i
@@ -644,42 +400,10 @@ class FastGripperSim(GripperSim):
             st[_k.S_SAMPLE] = 1.0
             if st.item(_k.S_DRAW) >= BLOCK:
                 self._refill()
-        self._kernel(st, self._prm, self._pulses, self._masses, self._normal_block, values)
+        self._kernel(st, self._prm, script.pulse_table, script.mass_table, self._normal_block, values)
         if dt_s > 0:
             script._pulse_i = int(st.item(_k.S_PULSE_I))
             script._mass_i = int(st.item(_k.S_MASS_I))
 
-    def advance(self, dt_s: float) -> None:
-        """Integrate ``dt_s`` seconds with the held voltage (GripperSim.advance, compiled)."""
-        if dt_s <= 0:
-            return
-        self._step(dt_s, None)
 
-    def write(self, command: Command) -> None:
-        # GripperSim.write with the state array read and written directly (its properties cost
-        # ~0.1 us an access, a third of a write).
-        if not self._opened:
-            raise BackendError("gripper sim: write() before open()")
-        st = self._st
-        dt_s = self._clock.now() - st.item(_k.S_T)
-        if dt_s > 0:
-            self._step(dt_s, None)  # the previous command acted until this very moment
-        u = float(command.values[0]) if command.enable else 0.0
-        if not math.isfinite(u):
-            raise BackendError(f"gripper sim: non-finite motor voltage {u!r}")
-        st[_k.S_U] = min(max(u, self._umin), self._umax)  # the amplifier saturates
-
-    def read(self) -> Reading:
-        if not self._opened:
-            raise BackendError("gripper sim: read() before open()")
-        values = np.empty(6)
-        self._step(self._clock.now() - self._st.item(_k.S_T), values)
-        return self._injector.reading(self._st.item(_k.S_T), values)
-
-    def _sample(self) -> Reading:
-        values = np.empty(6)
-        self._step(0.0, values)
-        return self._injector.reading(self._st.item(_k.S_T), values)
-
-
-__all__ = ["SENSOR_NAMES", "Experimenter", "FastGripperSim", "GripperSim"]
+__all__ = ["SENSOR_NAMES", "Experimenter", "GripperSim"]

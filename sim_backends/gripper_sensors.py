@@ -6,7 +6,8 @@ quantised, clipped to the sensor's range, plus the paper's force offset where th
 the finger gap (noise, quantised, clipped), the contact flag, the operator's crush button (pressed
 while the force exceeds the crush force or the wall yielded since the previous sample) and the
 dropped flag. Random numbers are drawn in blocks of ``BLOCK`` in a fixed order, so a seed gives the
-same readings.
+same readings. The model itself is the sample of :func:`sim_backends.gripper_kernels.gripper_step`
+(one implementation for both backends and both cores).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+import sim_backends.gripper_kernels as _k
 from hil.core.backend import BackendSpec, ChannelSpec, Reading
 
 BLOCK = 4096
@@ -35,90 +37,75 @@ def gripper_spec(physics: Any, noise: Any) -> BackendSpec:
     )
 
 
-class GripperSensorModel:
-    """Mixin for a gripper backend; it provides ``_refill`` and ``_sample``.
+def slot(i: int, doc: str) -> property:
+    """An attribute kept as element ``i`` of the backend's state array ``_st`` (the kernel's
+    ``S_*`` layout), read as a Python float (indexing gives a numpy scalar, slow to compute with)."""
 
-    The backend supplies ``_rng``, ``config.noise``, ``_injector``, the state ``_t``, ``_sample_t``,
-    ``_roller`` (mm since the last sample), ``_slip_reading``, ``_force`` (mN), ``_deform`` and
-    ``_deform_sampled`` (mm), and the four methods below.
+    def get(self: Any) -> float:
+        return self._st.item(i)
+
+    def set_(self: Any, value: float) -> None:
+        self._st[i] = value
+
+    return property(get, set_, doc=doc)
+
+
+class GripperSensorModel:
+    """Mixin for a gripper backend; it provides ``_sensor_model``, ``_refill`` and ``_sample``.
+
+    The state the sample reads and writes lives in ``_st`` (:mod:`sim_backends.gripper_kernels`'
+    ``S_*`` layout): the sample's own (the previous sample's time, slip reading and deformation,
+    the draws used) as the properties below; the backend keeps the rest there too, or writes it
+    before :meth:`_sample` (the pybullet gripper: time, gap, force, deformation, roller, dropped).
     """
 
     _rng: np.random.Generator
     config: Any
     _injector: Any
-    _t: float
-    _sample_t: float
-    _roller: float
-    _slip_reading: float
-    _force: float
-    _deform: float
-    _deform_sampled: float
+    _st: np.ndarray
+    _prm: np.ndarray
+    _kernel: Any
+    _normal_block: np.ndarray
+    _pulses: np.ndarray
+    _masses: np.ndarray
 
-    def _true_gap_mm(self) -> float:
-        """The finger gap now, mm."""
-        raise NotImplementedError
+    _sample_t = slot(_k.S_SAMPLE_T, "backend time of the last sample, s")
+    _slip_reading = slot(_k.S_SLIP_READING, "last slip reading, mm/s")
+    _deform_sampled = slot(_k.S_DEFORM_SAMPLED, "deformation at the last sample, mm")
 
-    def _gap_limit_mm(self) -> float:
-        """The widest gap the sensor reports, mm."""
-        raise NotImplementedError
+    def _sensor_model(self, prm: np.ndarray) -> None:
+        """Set up the state array, the constants ``prm`` (``P_*``) and the kernel for the core
+        selected now (:func:`hil.core.numerics.fast`; compiled, or loaded from numba's cache, now)."""
+        from hil.core import numerics
+        from learners import jit
 
-    def _crush_force_mN(self) -> float:
-        """The force beyond which the can's wall yields (the crush button's threshold), mN."""
-        raise NotImplementedError
+        self._st = np.zeros(_k.S_SIZE)
+        self._prm = prm
+        self._normal_block = np.zeros((BLOCK, 3))
+        self._pulses = np.zeros((0, 4))  # the experimenter's script, for a backend that advances
+        self._masses = np.zeros((0, 2))  # by the kernel (a sample alone reads neither)
+        self._kernel = jit.select(_k.gripper_step, numerics.fast())
 
-    def _can_dropped(self) -> bool:
-        """True once the can has fallen out of the grip."""
-        raise NotImplementedError
+    @property
+    def _draw(self) -> int:
+        """Draws of the normal block used so far."""
+        return int(self._st.item(_k.S_DRAW))
 
-    def _force_offset_mN(self) -> float:
-        """A sensor offset added to the force reading now (the paper's failure), mN; none by default."""
-        return 0.0
+    @_draw.setter
+    def _draw(self, value: int) -> None:
+        self._st[_k.S_DRAW] = value
 
     def _refill(self) -> None:
-        self._normals = self._rng.standard_normal((BLOCK, 3)).tolist()
-        self._draw = 0
+        self._normal_block = self._rng.standard_normal((BLOCK, 3))
+        self._st[_k.S_DRAW] = 0.0
 
     def _sample(self) -> Reading:
-        noise = self.config.noise
-        if self._draw >= BLOCK:
+        """The sensors now (the kernel advancing 0 s), through the fault injector."""
+        st = self._st
+        st[_k.S_DT] = 0.0
+        st[_k.S_SAMPLE] = 1.0
+        if st.item(_k.S_DRAW) >= BLOCK:
             self._refill()
-        n_slip, n_force, n_gap = self._normals[self._draw]
-        self._draw += 1
-        interval = self._t - self._sample_t
-        if interval > 0.0:
-            # The encoder counts the roller's travel since the previous sample.
-            slip = abs(self._roller) / interval
-            if self._roller != 0.0:
-                slip = abs(slip + noise.slip_sigma_mm_s * n_slip)
-            q = noise.slip_quantum_mm_s
-            if q > 0:
-                slip = round(slip / q) * q
-            slip = min(slip, noise.slip_max_mm_s)
-            self._slip_reading = slip
-            self._roller = 0.0
-            self._sample_t = self._t
-        else:
-            slip = self._slip_reading
-        force = self._force + noise.force_sigma_mN * n_force + self._force_offset_mN()
-        q = noise.force_quantum_mN
-        if q > 0:
-            force = round(force / q) * q
-        force = min(max(force, 0.0), noise.force_max_mN)
-        gap = self._true_gap_mm() + noise.gap_sigma_mm * n_gap
-        q = noise.gap_quantum_mm
-        if q > 0:
-            gap = round(gap / q) * q
-        gap = min(max(gap, 0.0), self._gap_limit_mm())
-        crushing = self._force > self._crush_force_mN() or self._deform > self._deform_sampled
-        self._deform_sampled = self._deform
-        values = np.array(
-            (
-                slip,
-                force,
-                gap,
-                1.0 if self._force > 0.0 else 0.0,
-                1.0 if crushing else 0.0,
-                1.0 if self._can_dropped() else 0.0,
-            )
-        )
-        return self._injector.reading(self._t, values)
+        values = np.empty(6)
+        self._kernel(st, self._prm, self._pulses, self._masses, self._normal_block, values)
+        return self._injector.reading(st.item(_k.S_T), values)

@@ -514,8 +514,8 @@ class DifferencingFilter(Filter):
         self.rejected_total = int(state.get("rejected_total", 0))
 
 
-class GripperKalmanFilter(_GatedKalman):
-    """Kalman filter (filterpy) for the gripper's force and slip readings, with innovation gating.
+class GripperKalmanFilter(Filter):
+    """Kalman filter for the gripper's force and slip readings, with innovation gating.
 
     State [force mN, force rate mN/s, slip mm/s]; the force follows a constant-rate model driven by
     white noise in its second derivative (the drive and the can change the force at up to about
@@ -530,6 +530,10 @@ class GripperKalmanFilter(_GatedKalman):
     high). A filter cannot tell a constant offset from a real force and does not try: after a step
     it follows the reading, offset included.
 
+    Every tick, the initialising one included, is :func:`hil.core.gripper_kalman_kernel.gripper_kalman_step`,
+    compiled or interpreted as the core selected when the filter is built asks
+    (:func:`hil.core.numerics.fast`); the state lives in its array.
+
     Args:
         config: the assumed sensor noise, process noise and gating.
         period_s: the loop period, s.
@@ -541,135 +545,103 @@ class GripperKalmanFilter(_GatedKalman):
     dim = 3
 
     def __init__(self, config: GripperKalmanConfig, period_s: float) -> None:
+        from hil.core import gripper_kalman_kernel as gk
+        from learners import jit
+
         self.config = config
         self.period_s = period_s
-        from hil.core.kalman_lean import LeanKalmanFilter, Q_discrete_white_noise
-
-        kf = LeanKalmanFilter(dim_x=3, dim_z=2)
-        dt = period_s
-        kf.F = np.array([[1.0, dt, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-        kf.H = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])  # z = [slip, force]
-        r_slip = config.slip_sigma_mm_s**2 + config.slip_quantum_mm_s**2 / 12.0
-        r_force = config.force_sigma_mN**2 + config.force_quantum_mN**2 / 12.0
-        kf.R = np.diag([r_slip, r_force])
-        q = np.zeros((3, 3))
-        q[0:2, 0:2] = Q_discrete_white_noise(2, dt=dt, var=config.force_accel_sigma_mN_s2**2)
-        q[2, 2] = config.slip_step_sigma_mm_s**2
-        kf.Q = q
-        kf.inv = _inverse_2x2
-        self.kf = kf
-        self._r = (r_slip, r_force)
-        self._z = np.zeros((2, 1))
-        self._gate2 = config.gate_sigma**2
-        # The fast core (numerics.fast() when built): the whole tick after initialisation in one
-        # compiled kernel, the same equations written out over the three states.
-        self._fast = numerics.fast()
-        if self._fast:
-            from hil.core import gripper_kalman_kernel as kernel
-
-            self._kernel = compiled(kernel.gripper_kalman_step)
-            self._prm = kernel.pack_parameters(
-                kf.F,
-                kf.Q,
-                r_slip=r_slip,
-                r_force=r_force,
-                gate2=self._gate2,
-                max_rejects=config.gate_max_rejects,
-                force_max=config.force_max_mN,
-                p_rate=(config.force_accel_sigma_mN_s2 * period_s) ** 2,
-            )
-            self._io = np.zeros(kernel.IO_SIZE)
-            # Compile (or load from numba's cache) now, on scratch arrays: the first call costs
-            # ~0.5 s, which would otherwise land in the loop's first tick.
-            self._kernel(np.zeros((3, 1)), np.eye(3), self._prm, np.zeros(kernel.IO_SIZE))
+        self._prm = gk.pack_parameters(
+            dt=period_s,
+            r_slip=config.slip_sigma_mm_s**2 + config.slip_quantum_mm_s**2 / 12.0,
+            r_force=config.force_sigma_mN**2 + config.force_quantum_mN**2 / 12.0,
+            force_accel_var=config.force_accel_sigma_mN_s2**2,
+            slip_step_var=config.slip_step_sigma_mm_s**2,
+            gate2=config.gate_sigma**2,
+            max_rejects=config.gate_max_rejects,
+            force_max=config.force_max_mN,
+            p_rate=(config.force_accel_sigma_mN_s2 * period_s) ** 2,
+        )
+        self._st = np.zeros(gk.S_SIZE)
+        self._io = np.zeros(gk.IO_SIZE)
+        self._kernel = jit.select(gk.gripper_kalman_step, numerics.fast())
         self.reset()
 
-    def _centre(self, slip: float | None, force: float | None) -> None:
-        """Put the estimate on the given readings (None keeps that part), velocities unknown."""
-        kf = self.kf
-        c = self.config
-        if force is not None:
-            kf.x[0, 0], kf.x[1, 0] = force, 0.0
-            kf.P[0:2, :] = 0.0
-            kf.P[:, 0:2] = 0.0
-            kf.P[0, 0] = self._r[1]
-            kf.P[1, 1] = (c.force_accel_sigma_mN_s2 * self.period_s) ** 2
-        if slip is not None:
-            kf.x[2, 0] = slip
-            kf.P[2, :] = 0.0
-            kf.P[:, 2] = 0.0
-            kf.P[2, 2] = self._r[0]
+    def reset(self) -> None:
+        self._st[:] = 0.0  # not initialised: the next reading centres the estimate
+        self.rejected_total = 0
+
+    def consecutive_rejects(self) -> list[int]:
+        """How many ticks in a row the gate has rejected each measured component (0 after a take)."""
+        from hil.core import gripper_kalman_kernel as gk
+
+        return [int(self._st.item(gk.S_C0)), int(self._st.item(gk.S_C1))]
 
     def update(self, reading: Reading, command_V: float) -> State:
-        kf = self.kf
-        values = reading.values.tolist()
-        slip, force = float(values[0]), float(values[1])
-        if self._fast and self._initialised:
-            return self._update_fast(reading, slip, force)
-        if not self._initialised:
-            self.kf.x = np.zeros((3, 1))
-            self.kf.P = np.eye(3)
-            self._centre(slip if math.isfinite(slip) else 0.0, force if math.isfinite(force) else 0.0)
-            self._initialised = True
-            rejected = (not math.isfinite(slip)) + (not math.isfinite(force))
-            innovation: tuple[Innovation, ...] = ()  # nothing was predicted
-        else:
-            kf.predict()
-            x_force, _, x_slip = kf.x[:, 0].tolist()
-            p_force, _, p_slip = kf.P.diagonal().tolist()
-            nu_slip, s_slip = slip - x_slip, p_slip + self._r[0]
-            nu_force, s_force = force - x_force, p_force + self._r[1]
-            gate_slip = self._gate(0, slip, nu_slip, s_slip)
-            gate_force = self._gate(1, force, nu_force, s_force)
-            innovation = (
-                _innovation(nu_slip, s_slip, gate_slip, False),
-                # A force predicted below zero is a contact lost (a drop), which no rate model holds.
-                _innovation(nu_force, s_force, gate_force, not 0.0 <= x_force <= self.config.force_max_mN),
-            )
-            ok_slip, resync_slip = gate_slip == GATE_USE, gate_slip == GATE_RESYNC
-            ok_force, resync_force = gate_force == GATE_USE, gate_force == GATE_RESYNC
-            if ok_slip and ok_force:
-                z = self._z
-                z[0, 0] = slip
-                z[1, 0] = force
-                kf.update(z, H=kf.H)
-            elif ok_slip:
-                kf.update_sequential(0, slip)
-            elif ok_force:
-                kf.update_sequential(1, force)
-            if resync_slip or resync_force:
-                self._centre(slip if resync_slip else None, force if resync_force else None)
-            rejected = (not ok_slip and not resync_slip) + (not ok_force and not resync_force)
-        x = kf.x
-        if x[0, 0] < 0.0 or x[0, 0] > self.config.force_max_mN:
-            x[0, 0] = min(max(x[0, 0], 0.0), self.config.force_max_mN)
-        if x[2, 0] < 0.0:
-            x[2, 0] = 0.0
-        self.rejected_total += rejected
-        estimate = np.array((x[2, 0], x[0, 0]))
-        variance = np.array((kf.P[2, 2], kf.P[0, 0]))
-        return State(reading.t, estimate, variance, reading, rejected, innovation)
+        """Estimate [slip, force] at ``reading.t`` (``command_V`` is not used: the model has no input).
 
-    def _update_fast(self, reading: Reading, slip: float, force: float) -> State:
-        """:meth:`update` after initialisation through :mod:`hil.core.gripper_kalman_kernel`."""
+        Raises:
+            numpy.linalg.LinAlgError: if the innovation covariance is singular (the state is kept).
+        """
+        values = reading.values
         io = self._io
-        consecutive = self._consecutive
-        io[0:4] = (slip, force, consecutive[0], consecutive[1])
-        kf = self.kf
-        self._kernel(kf.x, kf.P, self._prm, io)
-        (_, _, c0, c1, gate_slip, gate_force, nu_slip, s_slip, nu_force, s_force, x_force, rejected,
-         est_slip, est_force, var_slip, var_force) = io.tolist()  # fmt: skip
-        consecutive[0] = int(c0)
-        consecutive[1] = int(c1)
-        innovation = (
-            _innovation(nu_slip, s_slip, int(gate_slip), False),
-            _innovation(nu_force, s_force, int(gate_force), not 0.0 <= x_force <= self.config.force_max_mN),
-        )
+        io[0] = values[0]  # gripper_kalman_kernel.IO_SLIP, IO_FORCE
+        io[1] = values[1]
+        self._kernel(self._st, self._prm, io)
+        (_, _, predicted, gate_slip, gate_force, nu_slip, s_slip, nu_force, s_force, x_force, rejected,
+         est_slip, est_force, var_slip, var_force, singular) = io.tolist()  # fmt: skip
+        if singular:
+            raise np.linalg.LinAlgError("singular innovation covariance")
+        innovation: tuple[Innovation, ...] = ()  # the initialising tick predicted nothing
+        if predicted:
+            innovation = (
+                _innovation(nu_slip, s_slip, int(gate_slip), False),
+                # A force predicted outside its range is a contact lost (a drop), which no rate
+                # model holds.
+                _innovation(
+                    nu_force, s_force, int(gate_force), not 0.0 <= x_force <= self.config.force_max_mN
+                ),
+            )
         n_rejected = int(rejected)
         self.rejected_total += n_rejected
         estimate = np.array((est_slip, est_force))
         variance = np.array((var_slip, var_force))
         return State(reading.t, estimate, variance, reading, n_rejected, innovation)
+
+    def state_dict(self) -> dict[str, Any]:
+        from hil.core import gripper_kalman_kernel as gk
+
+        st = self._st
+        return {
+            "kind": self.kind,
+            "initialised": bool(st[gk.S_INIT]),
+            "x": st[gk.S_X : gk.S_X + 3].reshape(3, 1).copy(),
+            "P": st[gk.S_P : gk.S_P + 9].reshape(3, 3).copy(),
+            "rejected_total": self.rejected_total,
+            "consecutive_rejects": np.array(self.consecutive_rejects(), dtype=np.int64),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore ``state_dict``.
+
+        Raises:
+            ValueError: for another filter's state, wrong shapes or non-finite values (a
+                checkpoint file is input like any other).
+        """
+        from hil.core import gripper_kalman_kernel as gk
+
+        if state.get("kind") != self.kind:
+            raise ValueError(f"filter state is for {state.get('kind')!r}, not {self.kind!r}")
+        x = np.array(state["x"], dtype=float).reshape(3)
+        p = np.array(state["P"], dtype=float).reshape(9)
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(p))):
+            raise ValueError(f"{self.kind} filter state holds non-finite values")
+        c0, c1 = (int(v) for v in np.asarray(state.get("consecutive_rejects", (0, 0))).reshape(2).tolist())
+        st = self._st
+        st[gk.S_X : gk.S_X + 3] = x
+        st[gk.S_P : gk.S_P + 9] = p
+        st[gk.S_C0], st[gk.S_C1] = c0, c1
+        st[gk.S_INIT] = 1.0 if bool(state["initialised"]) else 0.0
+        self.rejected_total = int(state.get("rejected_total", 0))
 
 
 def _innovation(value: float, variance: float, gate: int, outside: bool) -> Innovation:
@@ -686,9 +658,6 @@ class RawFilter(Filter):
 
     def __init__(self, n: int = 2) -> None:
         self.n = n
-        # The fast core (numerics.fast() when built): the same values with fewer numpy calls (a
-        # reading with every value finite needs no mask; the NaN variance is a copy, not a fill).
-        self._fast = numerics.fast()
         self._unknown = np.full(n, math.nan)
         self.reset()
 
@@ -701,20 +670,17 @@ class RawFilter(Filter):
         self.rejected_total = 0
 
     def update(self, reading: Reading, command_V: float) -> State:
-        if self._fast:
-            values = reading.values[: self.n].tolist()
-            if all(map(math.isfinite, values)):
-                x = np.array(values, dtype=float)
-                self._last = x
-                return State(reading.t, x, self._unknown.copy(), reading, 0)
-        x = np.array(reading.values[: self.n], dtype=float)
-        bad = ~np.isfinite(x)
-        rejected = int(bad.sum())
-        if rejected:
-            x[bad] = self._last[bad]
-            self.rejected_total += rejected
+        values = reading.values[: self.n].tolist()
+        rejected = 0
+        for i, value in enumerate(values):
+            if not math.isfinite(value):
+                values[i] = float(self._last[i])
+                rejected += 1
+        x = np.array(values, dtype=float)
         self._last = x
-        return State(reading.t, x, np.full(self.n, math.nan), reading, rejected)
+        self.rejected_total += rejected
+        # The NaN variance (nothing is estimated) is a copy, not a fill: cheaper, every tick.
+        return State(reading.t, x, self._unknown.copy(), reading, rejected)
 
     def state_dict(self) -> dict[str, Any]:
         return {"kind": "raw", "last": self._last.copy(), "rejected_total": self.rejected_total}

@@ -44,7 +44,8 @@ engine:
   force instead (at full voltage both end at 2500 mN with d = 2.5 mm with the defaults). The
   deformation persists through drops (the same can is put back) until ``reset``.
 
-Sensors as the analytic gripper's (same spec, noise, quantisation and clipping): force is the sum
+Sensors as the analytic gripper's (the same code: the sample of
+:func:`sim_backends.gripper_kernels.gripper_step` on this world's state): force is the sum
 of the normal forces between one finger and the can; slip is the mean speed of the can along
 gravity relative to the fingers over the sample interval while the roller reaches it; the gap comes
 from the joint positions; ``contact`` is force > 0; ``crush_button`` is the analytic rule: 1 while
@@ -61,8 +62,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pybullet as p
 
+import sim_backends.gripper_kernels as _k
 from hil.common.errors import BackendError
-from hil.core.backend import Command, Fault
+from hil.core.backend import Command, Fault, Reading
 from sim_backends.bullet.client import BulletClientBackend
 from sim_backends.faults import FaultInjector
 from sim_backends.gripper import Experimenter
@@ -111,6 +113,7 @@ class BulletGripper(GripperSensorModel, BulletClientBackend):
         self._stall_inv = 0.0 if math.isinf(ph.stall_force_mN_per_V) else 1.0 / ph.stall_force_mN_per_V
         self._umin, self._umax = ph.voltage_min_V, ph.voltage_max_V
         self.spec = gripper_spec(ph, n)
+        self._sensor_model(_k.pack_sensor_parameters(ph, n))  # the analytic gripper's sensors
         self._opened = False
         self._cid = -1
         self._seed = seed
@@ -423,17 +426,18 @@ class BulletGripper(GripperSensorModel, BulletClientBackend):
         return z + half < BASE_HEIGHT_M - self._pad_half_len or z - half > BASE_HEIGHT_M + self._pad_half_len
 
     # -- sensors (sim_backends.gripper_sensors, the analytic gripper's model) --------------------
-    def _true_gap_mm(self) -> float:
-        return self._gap_mm()
-
-    def _gap_limit_mm(self) -> float:
-        return self.config.physics.gap_max_mm
-
-    def _crush_force_mN(self) -> float:
-        return self.config.physics.crush_force_mN
-
-    def _can_dropped(self) -> bool:
-        return self._dropped()
+    def _sample(self) -> Reading:
+        """The analytic gripper's sensor model (its kernel's sample) on this world's state."""
+        st = self._st
+        st[_k.S_T] = self._t
+        st[_k.S_GAP] = self._gap_mm()
+        st[_k.S_FORCE] = self._force
+        st[_k.S_DEFORM] = self._deform
+        st[_k.S_ROLLER] = self._roller
+        st[_k.S_CAN] = _k.AWAY if self._dropped() else _k.GRIPPED  # (the sample asks: dropped?)
+        reading = super()._sample()
+        self._roller = st.item(_k.S_ROLLER)  # the encoder counts from the sample on
+        return reading
 
 
 __all__ = ["SENSOR_NAMES", "BulletGripper"]

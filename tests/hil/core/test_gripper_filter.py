@@ -135,10 +135,10 @@ def test_innovations_of_slip_and_force() -> None:
     assert GripperKalmanFilter.MEASURED_CHANNELS == (("slip_mm_s", "mm/s"), ("force_mN", "mN"))
     statuses = set()
     for r in readings[1:]:
-        prior = kf.kf.F @ kf.kf.x  # [force, force rate, slip]
+        force_0, rate_0, slip_0 = kf.state_dict()["x"][:, 0]  # the prior: constant rate, slip held
         slip, force = kf.update(r, 0.0).innovation
-        assert slip.value == pytest.approx(r.values[0] - prior[2, 0])
-        assert force.value == pytest.approx(r.values[1] - prior[0, 0])
+        assert slip.value == pytest.approx(r.values[0] - slip_0)
+        assert force.value == pytest.approx(r.values[1] - (force_0 + PERIOD * rate_0))
         assert slip.variance > 0.0 and force.variance > 0.0
         statuses |= {slip.status, force.status}
     assert GATE_USE in statuses and statuses <= {GATE_USE, GATE_REJECT, GATE_RESYNC, GATE_OUTSIDE}
