@@ -156,8 +156,9 @@ class Experimenter:
         self._tables()
 
     def _tables(self) -> None:
-        """The script as the kernels read it (sim_backends.gripper_kernels): a new array each time
-        the script grows, so a holder of the old one can tell by identity."""
+        """The script as the kernels read it (sim_backends.gripper_kernels), rebuilt as it grows:
+        one row (start s, end s, amplitude mN, pi / duration 1/s) per pulse, (time s, extra g)
+        per mass change, in time order."""
         self.pulse_table = np.array(self.pulses, dtype=float).reshape(-1, 4)
         self.mass_table = np.array(self.masses, dtype=float).reshape(-1, 2)
 

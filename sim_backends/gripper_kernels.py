@@ -200,12 +200,21 @@ def pulse_sum(pulses: np.ndarray, i: int, t: float) -> float:
     half-sine pulses from cursor ``i`` on (as moved by :func:`pulses_from` to ``t``) acting at ``t``."""
     n = pulses.shape[0]
     total = 0.0
-    while i < n and float(pulses[i, 0]) <= t:
+    while i < n:
         start = float(pulses[i, 0])
+        if start > t:
+            break
         if t < float(pulses[i, 1]):
-            total += float(pulses[i, 2]) * math.sin(float(pulses[i, 3]) * (t - start))
+            total += half_sine(float(pulses[i, 2]), float(pulses[i, 3]), start, t)
         i += 1
     return total
+
+
+@helper
+def half_sine(amplitude: float, w: float, start: float, t: float) -> float:
+    """A pulse's force at trial time ``t`` (s) within it: amplitude sin(w (t - start)), mN (w = pi /
+    duration, 1/s)."""
+    return amplitude * math.sin(w * (t - start))
 
 
 @helper
@@ -263,6 +272,16 @@ def _advance(st: np.ndarray, prm: np.ndarray, pulses: np.ndarray, masses: np.nda
     u = float(st[S_U])
     pulse_i = pulses_from(pulses, int(st[S_PULSE_I]), te0)
     pulsing = pulse_active(pulses, pulse_i, te0, te1)
+    # Usually the pulse at the cursor is the only one that can act during the advance: it is read
+    # once (interpreted, an array read costs more than the arithmetic) instead of per sub-step.
+    single = False
+    p_start = p_end = p_amp = p_w = 0.0
+    if pulsing:
+        single = pulse_i + 1 >= pulses.shape[0] or float(pulses[pulse_i + 1, 0]) >= te1
+        p_start = float(pulses[pulse_i, 0])
+        p_end = float(pulses[pulse_i, 1])
+        p_amp = float(pulses[pulse_i, 2])
+        p_w = float(pulses[pulse_i, 3])
     mass_i = int(st[S_MASS_I])
     next_mass = next_mass_time(masses, mass_i)
     ramp_s = float(prm[P_RAMP_S])
@@ -367,8 +386,14 @@ def _advance(st: np.ndarray, prm: np.ndarray, pulses: np.ndarray, masses: np.nda
             continue
         if pulsing:  # the experimenter's pull at the sub-step's midpoint
             t = ts + 0.5 * h
-            pulse_i = pulses_from(pulses, pulse_i, t)
-            load = weight + pulse_sum(pulses, pulse_i, t)
+            if not single:  # pulses overlap: the cursor moves on, the acting ones are summed
+                pulse_i = pulses_from(pulses, pulse_i, t)
+                load = weight + pulse_sum(pulses, pulse_i, t)
+            elif t < p_end:  # (pulse_sum's terms, for the one pulse)
+                load = weight + (half_sine(p_amp, p_w, p_start, t) if p_start <= t else 0.0)
+            else:  # it ended: the cursor moves past it as pulses_from would (the next one starts later)
+                pulse_i = pulses_from(pulses, pulse_i, t)
+                load = weight
         else:
             load = weight
         if w == 0.0 and -mu_s2 * force <= load <= mu_s2 * force:

@@ -1,5 +1,5 @@
-"""Oracles for the gripper's kernels: the formulations the project ran before its kernels were the
-one implementation (issue 27), kept here to check the kernels against (importable as
+"""Oracles for the gripper's kernels: the formulations the project ran before each kernel became
+the one implementation, kept here to check the kernels against (importable as
 ``gripper_oracles``: pytest puts ``tests/`` on the path).
 
 * :class:`LoopGripperSim`: the analytic gripper with ``GripperSim.advance``'s interpreted sub-step
