@@ -30,7 +30,6 @@ import numpy as np
 from hil.core import kalman_kernel as kk
 from hil.core import numerics
 from learners import jit
-from learners.jit import compiled
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
