@@ -51,10 +51,11 @@ class SRVBoxesActorCritic(Learner):
         sigma_max: cap on sigma, in action units.
         mean_limit: |mu| is kept within this (the command saturates there anyway); inf = no limit.
         trace_floor: 0 (the default) updates every weight and decays every trace each tick with
-            dense numpy operations (the papers' bookkeeping, O(boxes) a tick). > 0: only the boxes
-            whose trace is at or above this (absolute, trace units) are touched
-            (:class:`learners.traces.SparseTraces`), O(active boxes) instead of O(boxes), with the dense arithmetic per box; traces below
-            the floor are dropped where the dense path flushes underflow (every 128 updates).
+            dense numpy operations (the papers' bookkeeping, O(boxes) a tick). > 0: only the
+            boxes whose trace is at or above this (absolute, trace units) are touched
+            (:class:`learners.traces.SparseTraces`), O(active boxes) instead of O(boxes), with
+            the dense arithmetic per box; traces below the floor are dropped where the dense
+            path flushes underflow (every 128 updates).
             ``learners.base.UNDERFLOW`` (1e-150) gives bit-identical results; a larger floor
             drops boxes sooner but changes the runs (docs/BENCHMARKS.md).
         fast: the sparse step compiled (numba) instead of interpreted: the same results

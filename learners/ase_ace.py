@@ -39,10 +39,11 @@ class ASEACE(Learner):
         noise_sigma: standard deviation of the ASE's noise (action units before f).
         action_magnitude: the action is +-this.
         trace_floor: 0 (the default) updates every weight and decays every trace each tick with
-            dense numpy operations (the papers' bookkeeping, O(boxes) a tick). > 0: only the boxes
-            whose trace is at or above this (absolute, trace units) are touched
-            (:class:`learners.traces.SparseTraces`), O(active boxes) instead of O(boxes), with the dense arithmetic per box; traces below
-            the floor are dropped where the dense path flushes underflow (every 128 steps).
+            dense numpy operations (the papers' bookkeeping, O(boxes) a tick). > 0: only the
+            boxes whose trace is at or above this (absolute, trace units) are touched
+            (:class:`learners.traces.SparseTraces`), O(active boxes) instead of O(boxes), with
+            the dense arithmetic per box; traces below the floor are dropped where the dense
+            path flushes underflow (every 128 steps).
             ``learners.base.UNDERFLOW`` (1e-150) gives bit-identical results; a larger floor
             drops boxes sooner, losing each dropped trace's tail (< floor / (1 - delta) * alpha
             * |r_hat| per weight).
