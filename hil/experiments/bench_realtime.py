@@ -8,8 +8,8 @@ Two measurements (docs/BENCHMARKS.md, "Real time vs lockstep"):
    (``sleep``, the loop without a real-time policy); once per period after sleeping to
    ``spin_us`` before the deadline and spinning on ``time.monotonic`` to it (``sleep_spin``, the
    hil loop's wait). The works: ``arith``, a fixed ~0.5 us of Python float arithmetic, and
-   ``kalman``, the beam filter's predict + update (filterpy's equations in
-   :class:`hil.core.kalman_lean.LeanKalmanFilter`, 4 states, 2 measurements). The two works
+   ``kalman``, the beam filter's predict + update (:func:`hil.core.kalman_kernel.beam_kalman_tick`
+   interpreted, the reference core's tick: 4 states, 2 measurements). The two works
    alternate from one period to the next, so each wakes from the same sleep.
 2. **Stages**: from the real-time loop runs and the lockstep runs of the same rig config in the
    same ``hil bench`` run, real-time p50 / lockstep p50 per stage of ``loop.stages_us`` (and of
@@ -45,26 +45,22 @@ def _arith_work() -> Callable[[], float]:
 
 
 def _kalman_work() -> Callable[[], float]:
-    """One predict + update of a 4-state, 2-measurement Kalman filter (the beam filter's shapes)."""
-    from hil.core.kalman_lean import LeanKalmanFilter, Q_discrete_white_noise
+    """One predict + update of the beam's Kalman filter, its kernel interpreted (the reference
+    core's tick), from the same state every time."""
+    from hil.config import KalmanConfig
+    from hil.core import kalman_kernel as kk
+    from hil.core.filters import BeamKalmanFilter
 
-    dt = 0.05
-    kf = LeanKalmanFilter(dim_x=4, dim_z=2)
-    kf.F = np.array([[1.0, dt, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, dt], [0.0, 0.0, 0.0, 1.0]])
-    kf.H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
-    kf.R = np.eye(2) * 1e-4
-    q = Q_discrete_white_noise(2, dt, 1e-3)
-    kf.Q = np.block([[q, np.zeros((2, 2))], [np.zeros((2, 2)), q]])
-    kf.P = np.eye(4) * 1e-2
-    x0, p0 = kf.x.copy(), kf.P.copy()
-    z = np.array([0.01, 0.002])
+    filt = BeamKalmanFilter(KalmanConfig(), 0.05)
+    b0, ib0 = filt._b.copy(), filt._ib.copy()
+    b0[kk.B_P : kk.B_P + 16] = (np.eye(4) * 1e-2).ravel()
+    b, ib, out = b0.copy(), ib0.copy(), np.zeros(kk.O_SIZE)
 
     def work() -> float:
-        kf.x[...] = x0  # the same numbers every time: a fixed piece of work
-        kf.P[...] = p0
-        kf.predict()
-        kf.update(z)
-        return float(kf.x[0, 0])
+        b[:] = b0  # the same numbers every time: a fixed piece of work
+        ib[:] = ib0
+        kk.beam_kalman_tick(b, ib, out, 0.5, 0.01, 0.002, 0, True)
+        return float(out[kk.O_X])
 
     return work
 

@@ -443,41 +443,6 @@ def test_kalman_config_variants_change_the_filter() -> None:
     assert s.rejected == 0  # gate_max_rejects = 0 accepts everything at once
 
 
-def test_lean_kalman_filter_equals_filterpy_step_for_step() -> None:
-    """LeanKalmanFilter skips filterpy's bookkeeping, not its arithmetic: same x and P throughout."""
-    from filterpy.kalman import KalmanFilter
-
-    from hil.config import KalmanConfig
-    from hil.core.filters import _inverse_2x2, beam_model
-    from hil.core.kalman_lean import LeanKalmanFilter
-
-    rng = np.random.default_rng(3)
-    filters = [LeanKalmanFilter(dim_x=4, dim_z=2, dim_u=1), KalmanFilter(dim_x=4, dim_z=2, dim_u=1)]
-    cfg = KalmanConfig()
-    F, B = beam_model(cfg.model_motor_gain_rad_s_per_V, cfg.model_tau_s, cfg.model_g_m_s2, 0.05)
-    q = np.diag(rng.uniform(1e-6, 1e-4, 4))
-    for kf in filters:
-        kf.F, kf.B = F, B
-        kf.H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
-        kf.R = np.diag([cfg.position_sigma_m**2, cfg.angle_sigma_rad**2])
-        kf.Q = q
-        kf.inv = _inverse_2x2
-        kf.x = np.array([[0.05], [0.0], [0.02], [0.0]])
-        kf.P = np.diag([1e-4, 0.25, 1e-4, 1.0])
-    for step in range(300):
-        u = np.array([[rng.uniform(-10, 10)]])
-        z = rng.normal(0.0, 0.05, (2, 1))
-        for kf in filters:
-            kf.predict(u=u)
-            if step % 7 == 3:
-                kf.update_sequential(0, float(z[0, 0]))  # a gated step: filterpy's own method on both
-            else:
-                kf.update(z, H=kf.H)
-        lean, ref = filters
-        np.testing.assert_allclose(lean.x, ref.x, rtol=1e-12, atol=1e-15)
-        np.testing.assert_allclose(lean.P, ref.P, rtol=1e-12, atol=1e-18)
-
-
 # ---------------------------------------------------------------------- innovations (the drift watch)
 
 
