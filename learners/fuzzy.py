@@ -28,11 +28,15 @@ max-combined), so the output is
 with A_j the area and c_j the centroid of output set j. The output sets are symmetric triangles of
 equal width, so A_j cancels and y is the weighted mean of the output centres with weights
 g_j = sum_i mu_i w_ij. If no rule fires into any output set (denominator 0) y is ``default_output``.
+
+The activations, the centre of sums, its gradient and the delta rule are computed by the kernels
+of :mod:`learners.garic_kernels` (which GARIC's act and learn share), interpreted, or compiled for
+a network built with ``fast=True`` (the rig's fast core): the same numbers either way, on any CPU
+(every sum in plain index order over the 2^N rules that fire; see that module).
 """
 
 from __future__ import annotations
 
-import bisect
 import itertools
 import math
 from collections.abc import Callable, Sequence
@@ -41,6 +45,8 @@ from typing import Any
 
 import numpy as np
 
+import learners.garic_kernels as _kernels
+from learners import jit
 from learners.base import Learner
 
 SLIP_TERMS = ("Z", "VS", "S", "M", "L")
@@ -76,28 +82,17 @@ def _names(names: Sequence[str] | None, default: tuple[str, ...], n: int, prefix
     return out
 
 
-def _interval(x: float, centres: tuple[float, ...]) -> tuple[int, float]:
-    """(k, t): memberships are 1 - t for term k, t for term k + 1, 0 for all others."""
-    if x != x:  # NaN: no membership is defined
-        raise ValueError("input is NaN")
-    k = bisect.bisect_right(centres, x) - 1
-    if k < 0:
-        return 0, 0.0  # left shoulder: term 0 is 1 below its centre
-    last = len(centres) - 1
-    if k >= last:
-        return last - 1, 1.0  # right shoulder: the last term is 1 beyond its centre
-    lo = centres[k]
-    return k, (x - lo) / (centres[k + 1] - lo)
-
-
 def memberships(x: float, centres: Sequence[float]) -> np.ndarray:
     """Triangular memberships of ``x`` in the terms centred at ``centres`` (sorted, strictly increasing).
 
     Term k peaks (1) at centres[k] and falls linearly to 0 at centres[k - 1] and centres[k + 1];
     the first and last terms are shoulders, 1 beyond their centre. The memberships sum to 1.
+
+    Raises:
+        ValueError: if ``x`` is NaN or the centres are not strictly increasing.
     """
     c = _centres(centres, "centres")
-    k, t = _interval(float(x), c)
+    k, t = _kernels.interval(float(x), np.array(c), 0, len(c))
     mu = np.zeros(len(c))
     mu[k] = 1.0 - t
     mu[k + 1] += t
@@ -124,34 +119,79 @@ def _initial_weights(
     return np.clip(w, 0.0, 1.0)
 
 
+def _observation(x: Sequence[float] | np.ndarray) -> np.ndarray:
+    """``x`` as the kernels take it: a float64 array of its own (C order, writable)."""
+    v = np.asarray(x, dtype=float)
+    if v.ndim != 1 or not (v.flags.c_contiguous and v.flags.writeable):
+        v = np.array(v, dtype=float, ndmin=1).ravel()
+    return v
+
+
 class _CentreOfSums:
-    """Centre-of-sums defuzzification and its gradient, shared by :class:`NeurofuzzyNetwork` and
-    :class:`FuzzyGrid` (from their rule confidences, output sets and default output)."""
+    """What :class:`NeurofuzzyNetwork` and :class:`FuzzyGrid` share: the grid of rules over the
+    inputs' triangular terms, its centre-of-sums output and the gradient, all computed by the
+    kernels of :mod:`learners.garic_kernels` (interpreted, or compiled if ``fast``)."""
 
     w: np.ndarray
     areas: np.ndarray
     centres: np.ndarray
     _area_centres: np.ndarray
     default_output: float
+    n_rules: int
+    n_outputs: int
+    fast: bool
 
-    def centre_of_sums(self, mu: np.ndarray) -> tuple[float, float]:
-        """(output y, denominator) of CoS for rule activations ``mu`` (``default_output`` and 0
-        when no rule fires into any output set)."""
-        g = mu @ self.w  # total scaling of each output set
-        den = float(g @ self.areas)
-        if den <= 0.0:
-            return self.default_output, 0.0
-        return float(g @ self._area_centres) / den, den
+    def _build_kernels(self, input_centres: Sequence[Sequence[float]], fast: bool) -> None:
+        """Pack the constants the kernels read and select (compile, or load from numba's cache)
+        the kernels: the network is ready for the loop once built."""
+        self.fast = bool(fast)
+        self.kernel_constants = _kernels.pack_network(
+            input_centres, self.areas, self.centres, self._area_centres, self.default_output
+        )
+        self._ws = _kernels.new_workspace(self.kernel_constants)
+        self._evaluate = jit.select(_kernels.network_evaluate, self.fast)
+        self._gradient = jit.select(_kernels.network_gradient, self.fast)
+        self._delta_rule = jit.select(_kernels.network_delta_rule, self.fast)
+        self._delta_rule_epoch = jit.select(_kernels.network_delta_rule_epoch, self.fast)
 
-    def gradient_at(self, mu: np.ndarray, y: float, den: float) -> np.ndarray:
-        """dy/dw from :meth:`evaluate`'s results: mu_i A_j (c_j - y) / den, shape (n_rules, n_outputs).
+    def _activations(self) -> np.ndarray:
+        """The full rule activations mu (n_rules,) from the firing rules the last kernel left."""
+        nf = int(self.kernel_constants[_kernels.A_N_FIRING])
+        mu = np.zeros(self.n_rules)
+        mu[self._ws[:nf].astype(np.int64)] = self._ws[nf : 2 * nf]
+        return mu
+
+    def evaluate_vector(self, x: Sequence[float] | np.ndarray) -> tuple[np.ndarray, float, float]:
+        """(rule activations mu, output y, CoS denominator) for observation ``x`` (its first
+        entries are the inputs).
+
+        Raises:
+            ValueError: if an input is NaN or ``x`` is too short.
+        """
+        y, den = self._evaluate(_observation(x), self.kernel_constants, self._ws, self.w)
+        return self._activations(), y, den
+
+    def output(self, x: Sequence[float] | np.ndarray) -> float:
+        """The centre-of-sums output for observation ``x`` (``default_output`` where no rule fires
+        into any output set).
+
+        Raises:
+            ValueError: if an input is NaN or ``x`` is too short.
+        """
+        return self._evaluate(_observation(x), self.kernel_constants, self._ws, self.w)[0]
+
+    def gradient_vector(self, x: Sequence[float] | np.ndarray) -> np.ndarray:
+        """dy/dw at observation ``x``, shape (n_rules, n_outputs): mu_i A_j (c_j - y) / den.
 
         Where the denominator is 0 the output is the constant default and jumps to c_j as soon as
         any w_ij of a firing rule becomes positive: there is no derivative, and zeros are returned.
+
+        Raises:
+            ValueError: if an input is NaN or ``x`` is too short.
         """
-        if den <= 0.0:
-            return np.zeros_like(self.w)
-        return np.outer(mu, self.areas * (self.centres - y) / den)
+        grad = np.empty_like(self.w)
+        self._gradient(_observation(x), self.kernel_constants, self._ws, self.w, grad)
+        return grad
 
 
 class NeurofuzzyNetwork(_CentreOfSums):
@@ -168,6 +208,8 @@ class NeurofuzzyNetwork(_CentreOfSums):
             section 8: "different initial, random weight settings").
         initial_weight: otherwise every confidence starts at this value.
         slip_terms, force_terms, output_terms: term names (default: the paper's).
+        fast: run the network's kernels compiled (the fast core; :mod:`hil.core.numerics` decides
+            for the rig), else interpreted: the same results either way.
     """
 
     def __init__(
@@ -184,6 +226,7 @@ class NeurofuzzyNetwork(_CentreOfSums):
         slip_terms: Sequence[str] | None = None,
         force_terms: Sequence[str] | None = None,
         output_terms: Sequence[str] | None = None,
+        fast: bool = False,
     ) -> None:
         self.slip_centres = _centres(slip_centres, "slip_centres")
         self.force_centres = _centres(force_centres, "force_centres")
@@ -208,6 +251,7 @@ class NeurofuzzyNetwork(_CentreOfSums):
         self.areas = np.full(self.n_outputs, 0.5 * self.output_width)
         self._area_centres = self.areas * self.centres
         self.w = _initial_weights((self.n_rules, self.n_outputs), weights, rng, initial_weight)
+        self._build_kernels((self.slip_centres, self.force_centres), fast)
 
     # --- weights --------------------------------------------------------------------------------
 
@@ -235,6 +279,7 @@ class NeurofuzzyNetwork(_CentreOfSums):
             slip_terms=self.slip_terms,
             force_terms=self.force_terms,
             output_terms=self.output_terms,
+            fast=self.fast,
         )
 
     # --- evaluation -----------------------------------------------------------------------------
@@ -246,30 +291,25 @@ class NeurofuzzyNetwork(_CentreOfSums):
         return memberships(force, self.force_centres)
 
     def rule_activations(self, slip: float, force: float) -> np.ndarray:
-        """Firing strength of each rule, shape (n_rules,): product of its slip and force memberships."""
-        ks, ts = _interval(float(slip), self.slip_centres)
-        kf, tf = _interval(float(force), self.force_centres)
-        mu = np.zeros(self.n_rules)
-        i = self.n_force * ks + kf  # at most four rules fire: (ks | ks+1) x (kf | kf+1)
-        nf = self.n_force
-        mu[i] = (1.0 - ts) * (1.0 - tf)
-        mu[i + 1] = (1.0 - ts) * tf
-        mu[i + nf] = ts * (1.0 - tf)
-        mu[i + nf + 1] = ts * tf
-        return mu
+        """Firing strength of each rule, shape (n_rules,): the product of its slip and force
+        memberships; at most four rules fire, (ks | ks+1) x (kf | kf+1)."""
+        return self.evaluate(slip, force)[0]
 
     def evaluate(self, slip: float, force: float) -> tuple[np.ndarray, float, float]:
-        """(rule activations mu, output y, CoS denominator); the last two feed :meth:`gradient_at`."""
-        mu = self.rule_activations(slip, force)
-        return (mu, *self.centre_of_sums(mu))
+        """(rule activations mu, output y, CoS denominator) for ``slip`` (mm/s) and ``force`` (mN).
+
+        Raises:
+            ValueError: if slip or force is NaN.
+        """
+        return self.evaluate_vector(np.array((float(slip), float(force))))
 
     def forward(self, slip: float, force: float) -> float:
-        """The motor voltage (V) for ``slip`` (mm/s) and ``force`` (mN): centre of sums."""
-        return self.evaluate(slip, force)[1]
+        """The motor voltage (V) for ``slip`` (mm/s) and ``force`` (mN): centre of sums.
 
-    def evaluate_vector(self, x: np.ndarray) -> tuple[np.ndarray, float, float]:
-        """:meth:`evaluate` on an observation vector [slip, force, ...]."""
-        return self.evaluate(float(x[0]), float(x[1]))
+        Raises:
+            ValueError: if slip or force is NaN.
+        """
+        return self.output(np.array((float(slip), float(force))))
 
     def describe(self) -> dict[str, Any]:
         """The structure that gives the weights their meaning (for state_dicts)."""
@@ -282,8 +322,8 @@ class NeurofuzzyNetwork(_CentreOfSums):
         }
 
     def gradient(self, slip: float, force: float) -> np.ndarray:
-        """dy/dw, shape (n_rules, n_outputs) (analytic; see :meth:`gradient_at`)."""
-        return self.gradient_at(*self.evaluate(slip, force))
+        """dy/dw, shape (n_rules, n_outputs) (analytic; see :meth:`gradient_vector`)."""
+        return self.gradient_vector(np.array((float(slip), float(force))))
 
     def rule_label(self, i: int) -> str:
         s, f = divmod(i, self.n_force)
@@ -323,15 +363,22 @@ def delta_rule_step(
     the local gradient delta_j = (d - y) dy/dg_j = (d - y) A_j (c_j - y) / den, so
     delta_j x_i = (d - y) dy/dw_ij: gradient descent on (d - y)^2 / 2. ``dw`` (the previous
     increment) is updated in place; the weights are clipped to [0, 1] afterwards, while dw keeps
-    the computed increment.
+    the computed increment. (The kernel :func:`learners.garic_kernels.delta_rule_step`, compiled
+    if the network is ``fast``.)
+
+    Raises:
+        ValueError: if slip or force is NaN.
     """
-    mu, y, den = net.evaluate(slip, force)
-    err = target - y
-    dw *= momentum
-    dw += (lr * err) * net.gradient_at(mu, y, den)
-    net.w += dw
-    np.clip(net.w, 0.0, 1.0, out=net.w)
-    return err
+    return net._delta_rule(
+        np.array((float(slip), float(force))),
+        float(target),
+        net.kernel_constants,
+        net._ws,
+        net.w,
+        dw,
+        float(lr),
+        float(momentum),
+    )
 
 
 def train_supervised(
@@ -365,6 +412,13 @@ def train_supervised(
         rng: source of the shuffling (a fresh unseeded Generator if None and ``shuffle``).
         should_stop: checked before every epoch; training returns (``stopped=True``) when it
             answers True, so a background thread can be told to finish.
+
+    An epoch is one call of the kernel :func:`learners.garic_kernels.network_delta_rule_epoch`
+    (compiled if the network is ``fast``).
+
+    Raises:
+        ValueError: for inputs or targets of the wrong shape, a non-positive ``output_span``, or
+            a NaN input.
     """
     x = np.asarray(inputs, dtype=float)
     d = np.asarray(targets, dtype=float)
@@ -380,20 +434,19 @@ def train_supervised(
         return result
     if shuffle and rng is None:
         rng = np.random.default_rng()
-    slips = x[:, 0].tolist()
-    forces = x[:, 1].tolist()
-    wanted = d.tolist()
+    x = np.ascontiguousarray(x)
+    d = np.ascontiguousarray(d)
     norm = 1.0 / (n * output_span * output_span)
     dw = np.zeros_like(net.w)
+    in_order = np.arange(n, dtype=np.int64)
     for _ in range(max_epochs):
         if should_stop is not None and should_stop():
             result.stopped = True
             break
-        order = rng.permutation(n).tolist() if shuffle and rng is not None else range(n)
-        sse = 0.0
-        for k in order:
-            err = delta_rule_step(net, slips[k], forces[k], wanted[k], dw, lr, momentum)
-            sse += err * err
+        order = rng.permutation(n).astype(np.int64) if shuffle and rng is not None else in_order
+        sse = net._delta_rule_epoch(
+            x, d, order, net.kernel_constants, net._ws, net.w, dw, float(lr), float(momentum)
+        )
         result.epochs += 1
         result.mse_history.append(sse * norm)
         if sse * norm < stop_mse:
@@ -459,6 +512,7 @@ class FuzzyGrid(_CentreOfSums):
         output_centres: centroids of the output terms, in action units.
         output_width: base width of every output triangle.
         weights, rng, initial_weight: initial rule confidences, as :class:`NeurofuzzyNetwork`.
+        fast: run the kernels compiled, as :class:`NeurofuzzyNetwork`.
     """
 
     def __init__(
@@ -471,6 +525,7 @@ class FuzzyGrid(_CentreOfSums):
         weights: np.ndarray | None = None,
         rng: np.random.Generator | None = None,
         initial_weight: float = 0.5,
+        fast: bool = False,
     ) -> None:
         self.input_centres = tuple(_centres(c, f"input_centres[{i}]") for i, c in enumerate(input_centres))
         if not self.input_centres:
@@ -484,22 +539,16 @@ class FuzzyGrid(_CentreOfSums):
         self._area_centres = self.areas * self.centres
         self.n_rules = int(np.prod([len(c) for c in self.input_centres]))
         self.w = _initial_weights((self.n_rules, self.n_outputs), weights, rng, initial_weight)
+        self._build_kernels(self.input_centres, fast)
 
     def rule_activations(self, x: Sequence[float] | np.ndarray) -> np.ndarray:
-        """Firing strengths, row-major over the inputs (first input slowest, like the boxes)."""
-        mu = np.ones(1)
-        for value, centres in zip(x, self.input_centres, strict=False):
-            k, t = _interval(float(value), centres)
-            m = np.zeros(len(centres))
-            m[k] = 1.0 - t
-            m[k + 1] += t
-            mu = np.outer(mu, m).ravel()
-        return mu
+        """Firing strengths, row-major over the inputs (first input slowest, like the boxes); at
+        most 2^N rules fire.
 
-    def evaluate_vector(self, x: np.ndarray) -> tuple[np.ndarray, float, float]:
-        """(rule activations, output, CoS denominator) for observation ``x``."""
-        mu = self.rule_activations(x)
-        return (mu, *self.centre_of_sums(mu))
+        Raises:
+            ValueError: if an input is NaN or ``x`` is too short.
+        """
+        return self.evaluate_vector(x)[0]
 
     def describe(self) -> dict[str, Any]:
         return {

@@ -50,6 +50,12 @@ ASN update, eq. (1): w_ij(n) = w_ij(n-1) + eta sum_{k=0..n} m^(n-k) r_hat(k) s(k
     df/dw is the ASN's analytic CoS gradient at the step's state. The momentum dw is cleared by
     ``end_episode``.
 Hybrid (section 7): :func:`overwrite_within` copies SLN weights that lie within 5 % of the ASN's.
+
+The arithmetic of act and learn is two kernels, :func:`learners.garic_kernels.garic_act` and
+:func:`~learners.garic_kernels.garic_learn`, for every configuration (a NeurofuzzyNetwork or a
+FuzzyGrid ASN over any number of inputs, with or without the AEN's bias input): run interpreted by
+the reference core and compiled (``fast=True``) by the fast core, with the same results bit for
+bit on any CPU. The class keeps the episode's bookkeeping (start state, counters, the noise).
 """
 
 from __future__ import annotations
@@ -60,15 +66,15 @@ from typing import Any, Literal
 import numpy as np
 
 import learners.garic_kernels as _kernels
+from learners import jit
 from learners.base import GaussianStream, Learner
 from learners.base import flush_underflow as _flush_underflow
-from learners.fuzzy import VOLTAGE_MAX, VOLTAGE_MIN, NeurofuzzyNetwork
-from learners.jit import compiled
+from learners.fuzzy import VOLTAGE_MAX, VOLTAGE_MIN, FuzzyGrid, NeurofuzzyNetwork, _observation
 
 _FLUSH_EVERY = 128
 ASN_UPDATES = ("aen-gradient", "reinforce")
 AsnUpdate = Literal["aen-gradient", "reinforce"]
-_EXP_CAP = 700.0  # math.exp overflows above ~709.78
+_CODE_ORDINARY, _CODE_FAILURE, _CODE_START = 0, 1, 2  # garic_learn's transition codes
 
 
 def overwrite_within(asn_weights: np.ndarray, sln_weights: np.ndarray, tolerance: float = 0.05) -> int:
@@ -90,19 +96,15 @@ def overwrite_within(asn_weights: np.ndarray, sln_weights: np.ndarray, tolerance
     return int(np.count_nonzero(mask))
 
 
-def _sgn(z: np.ndarray) -> np.ndarray:
-    """The paper's signum: 1 where z > 0, else 0 (seed 001 section 6.3)."""
-    return (z > 0.0).astype(float)
-
-
 class GARIC(Learner):
     """Seed 001's GARIC: neurofuzzy ASN, sigmoid-hidden-layer AEN, Gaussian SAM.
 
-    Observations are 1-d arrays whose first two entries are slip (mm/s) and force (mN); the action
-    is ``np.array([voltage])``.
+    Observations are 1-d float arrays whose first entries are the ASN's inputs (the gripper's:
+    slip (mm/s) and force (mN)); the action is ``np.array([action])`` (the gripper's voltage).
 
     Args:
-        asn: the Action Selection Network; its ``w`` is learned in place.
+        asn: the Action Selection Network (a :class:`~learners.fuzzy.NeurofuzzyNetwork`, or a
+            :class:`~learners.fuzzy.FuzzyGrid` over more inputs); its ``w`` is learned in place.
         rng: source of the SAM's Gaussian noise and of the AEN's initial weights.
         eta, momentum: eq. (1)'s learning and momentum constants (0.75, 0.75).
         beta1, beta2: the AEN's learning rates (0.68, 0.45).
@@ -111,16 +113,16 @@ class GARIC(Learner):
             exploration stays inside the actuator range; hard limits stay with the rig's supervisor.
         sigma_min, sigma_max: bounds on the SAM's sigma (0 and inf are the paper).
         slip_scale, force_scale: the AEN divides slip and force by these (the sensor ranges).
+        input_scales: the AEN's state inputs are the observation's first entries over these
+            (default: slip_scale, force_scale).
         n_hidden: AEN hidden units (5).
         aen_bias: add a constant input x_0 = 1 to the AEN (the paper has none).
         aen_init: the AEN's weights start uniform in [-aen_init, aen_init].
         initial_voltage: the voltage input of the AEN before any action (and after end_episode).
         asn_update: eq. (1)'s dv/dw: ``"aen-gradient"`` (the chain rule through the AEN, as
             printed) or ``"reinforce"`` (df/dw, the sign from r_hat s); see the module docstring.
-        fast: run act and learn through the compiled kernels of :mod:`learners.garic_kernels`
-            (the same equations and results, ~20x less time per tick) where they apply: a
-            :class:`~learners.fuzzy.NeurofuzzyNetwork` ASN and an AEN without bias (the gripper's
-            GARIC); otherwise, or if False, the numpy code below (the reference).
+        fast: run act and learn compiled (the fast core; :mod:`hil.core.numerics` decides for
+            the rig), else the same kernels interpreted: the same results either way.
 
     Raises:
         ValueError: for a parameter outside its range or an unknown ``asn_update``.
@@ -132,7 +134,7 @@ class GARIC(Learner):
 
     def __init__(
         self,
-        asn: NeurofuzzyNetwork,
+        asn: NeurofuzzyNetwork | FuzzyGrid,
         rng: np.random.Generator,
         *,
         eta: float = 0.75,
@@ -209,34 +211,13 @@ class GARIC(Learner):
         self._r_hat_shown = 0.0  # the latest r_hat, for stats()
         self._start = True  # the next transition is from the start state
         self._pending = False
-        self._z = np.zeros(n_in)  # AEN input x(t-1)
-        self._y = np.zeros(self.n_hidden)  # AEN hidden y(t-1)
-        self._v = 0.0  # v(t-1)
-        self._mu = np.zeros(asn.n_rules)  # ASN state at t-1, for df/dw
-        self._f = 0.0
-        self._den = 0.0
-        self._s = 0.0
-        self._sigma = 1.0
-        self._action = self.initial_voltage
-        self._fast = (
-            fast and isinstance(asn, NeurofuzzyNetwork) and not self.aen_bias and len(self.input_scales) == 2
-        )
-        if self._fast:
-            self._fast_setup()
-
-    def _fast_setup(self) -> None:
-        """Move the AEN weights into one buffer (``a``, ``b``, ``c`` become views of it: the kernels
-        take one array, and state_dict loads write through) and pack the kernels' constants."""
-        nh = self.n_hidden
-        asn = self.asn
-        self._aen = np.concatenate((self.a.ravel(), self.b, self.c))
-        self.a = self._aen[: 3 * nh].reshape(3, nh)
-        self.b = self._aen[3 * nh : 3 * nh + 3]
-        self.c = self._aen[3 * nh + 3 :]
-        scale0, scale1 = self.input_scales
-        self._prm = _kernels.pack_parameters(
-            input_scales=(scale0, scale1),
-            n_hidden=nh,
+        # The kernels' constants and step memory (learners.garic_kernels: layouts there).
+        self._asn = asn.kernel_constants
+        self._prm = _kernels.pack_garic(
+            input_scales=self.input_scales,
+            aen_bias=self.aen_bias,
+            n_asn_inputs=int(self._asn[_kernels.A_N_INPUTS]),
+            n_hidden=self.n_hidden,
             voltage_offset=self.voltage_offset,
             voltage_scale=self.voltage_scale,
             action_limits=self.action_limits,
@@ -247,23 +228,13 @@ class GARIC(Learner):
             beta2=self.beta2,
             gamma=self.gamma,
             aen_gradient=self.asn_update == "aen-gradient",
-            default_output=asn.default_output,
-            slip_centres=asn.slip_centres,
-            force_centres=asn.force_centres,
-            areas=asn.areas,
-            centres=asn.centres,
-            area_centres=asn._area_centres,
         )
-        self._st = np.zeros(_kernels.state_size(nh, asn.n_rules))
-        self._act_kernel = compiled(_kernels.garic_act)
-        self._learn_kernel = compiled(_kernels.garic_learn)
-        # Compile (or load from numba's cache) now, on scratch copies of the arrays: the first
-        # call costs ~0.5 s, which would otherwise land in the loop's first tick.
-        x, st, aen, w = np.zeros(2), self._st.copy(), self._aen.copy(), asn.w.copy()
-        self._act_kernel(x, st, self._prm, aen, w, 0.0, 0.0, 0.0)
-        self._learn_kernel(x, st, self._prm, aen, w, self.dw.copy(), 0.0, 0.0, 0)
+        self._st = _kernels.new_garic_state(self._prm, self._asn, self.initial_voltage)
+        self._fast = bool(fast)
+        self._act = jit.select(_kernels.garic_act, self._fast)
+        self._learn = jit.select(_kernels.garic_learn, self._fast)
 
-    # --- pieces -----------------------------------------------------------------------------------
+    # --- pieces (the kernels' helpers, interpreted: for inspection and tests) -----------------------
 
     def aen_inputs(self, slip: float, force: float, voltage: float) -> np.ndarray:
         """The AEN's normalised inputs x_1..x_3 (after x_0 = 1 if ``aen_bias``)."""
@@ -273,19 +244,19 @@ class GARIC(Learner):
         """The AEN's inputs for an observation: each state variable over its scale, then the
         last applied action normalised to [0, 1] over the action range (and x_0 = 1 first if
         ``aen_bias``). For the gripper: slip / 80, force / 2500, (v + 1.5) / 6.5 (Fig. 7)."""
-        z = [float(v) / s for v, s in zip(x, self.input_scales, strict=False)]
-        z.append((voltage + self.voltage_offset) / self.voltage_scale)
-        return np.array([1.0, *z] if self.aen_bias else z)
+        z = np.empty(self.b.shape[0])
+        _kernels.aen_inputs(_observation(x), float(voltage), self._prm, z, 0)
+        return z
 
     def aen(self, z: np.ndarray) -> tuple[np.ndarray, float]:
         """(hidden outputs y, prediction v) of the AEN for inputs z (Fig. 7)."""
-        y = 1.0 / (1.0 + np.exp(-(z @ self.a)))
-        return y, float(self.b @ z + self.c @ y)
+        y = np.empty(self.n_hidden)
+        v = _kernels.aen_forward(_observation(z), 0, self.a, self.b, self.c, y, 0)
+        return y, v
 
     def sigma_for(self, r_hat: float) -> float:
         """The SAM's standard deviation exp(-r_hat), within [sigma_min, sigma_max]."""
-        sigma = math.exp(min(-r_hat, _EXP_CAP))
-        return min(max(sigma, self.sigma_min), self.sigma_max)
+        return _kernels.sam_sigma(float(r_hat), self.sigma_min, self.sigma_max)
 
     def dv_dvoltage(self, z: np.ndarray) -> float:
         """dv/df: the AEN prediction's derivative in its voltage input at inputs ``z``, per volt.
@@ -293,73 +264,50 @@ class GARIC(Learner):
         v = b . z + c . y with y_j = sigmoid(sum_i a_ij z_i), and the voltage enters as the last
         input z_3 = (f + 1.5) / 6.5: dv/df = (b_3 + sum_j c_j y_j (1 - y_j) a_3j) / 6.5.
         """
-        return self._dv_dvoltage_at(1.0 / (1.0 + np.exp(-(z @ self.a))))
-
-    def _dv_dvoltage_at(self, y: np.ndarray) -> float:
-        """dv/df from the AEN's hidden outputs ``y`` at the inputs of interest."""
-        return float(self.b[-1] + (self.c * y * (1.0 - y)) @ self.a[-1]) / self.voltage_scale
+        y = self.aen(z)[0]
+        return _kernels.aen_dv_dvoltage(y, 0, self.a, self.b, self.c, self.voltage_scale)
 
     def internal_reinforcement(self, r: float, v_prev: float, v_next: float, failure: bool) -> float:
         """Eq. (2) for a transition that is not from the start state."""
-        if failure:
-            return r - v_prev
-        return r + self.gamma * v_next - v_prev
+        return _kernels.internal_reinforcement(float(r), float(v_prev), float(v_next), failure, self.gamma)
 
     # --- Learner ------------------------------------------------------------------------------------
 
     def act(self, x: np.ndarray) -> np.ndarray:
-        if self._fast:
-            return self._act_fast(x)
-        z = self.aen_inputs_vector(x, self._last_voltage)
-        self._y, self._v = self.aen(z)
-        self._z = z
-        mu, f, den = self.asn.evaluate_vector(x)
-        sigma = self.sigma_for(self._r_hat)
-        lo, hi = self.action_limits
-        applied = min(max(f + sigma * self._gauss(), lo), hi)
-        self._s = (applied - f) / sigma if sigma > 0.0 else 0.0
-        self._mu, self._f, self._den, self._sigma = mu, f, den, sigma
-        self._action = applied
+        """The applied action f'(t) for observation ``x`` (kernel ``garic_act``).
+
+        Raises:
+            ValueError: if an ASN input is NaN or ``x`` is too short (the learner is unchanged,
+                but the noise draw is spent).
+        """
+        args = (self._prm, self._asn, self._st, self.a, self.b, self.c, self.asn.w)
+        noise = self._gauss()
+        try:
+            applied = self._act(x, *args, self._last_voltage, self._r_hat, noise)
+        except (TypeError, AttributeError):  # not a writable float64 array: the kernels' type
+            applied = self._act(_observation(x), *args, self._last_voltage, self._r_hat, noise)
         self._last_voltage = applied
         self._pending = True
         return np.array([applied])
 
     def learn(self, reinforcement: float, x_next: np.ndarray, failure: bool) -> None:
+        """Learn from the transition that followed the last act (kernel ``garic_learn``); nothing
+        if no act is pending.
+
+        Raises:
+            ValueError: if ``x_next`` is too short.
+        """
         if not self._pending:
             return
-        if self._fast:
-            self._learn_fast(reinforcement, x_next, failure)
-            return
         self._pending = False
+        code = _CODE_START if self._start else _CODE_FAILURE if failure else _CODE_ORDINARY
+        self._start = False
         # The state that follows the action, as the AEN sees it: its voltage input is the action.
-        z_next = self.aen_inputs_vector(x_next, self._last_voltage)
-        y_next: np.ndarray | None = None  # the AEN's hidden outputs at z_next, computed once
-        if self._start:
-            r_hat = 0.0  # eq. (2), start state
-            self._start = False
-        elif failure:
-            r_hat = self.internal_reinforcement(float(reinforcement), self._v, 0.0, failure)
-        else:
-            y_next, v_next = self.aen(z_next)
-            r_hat = self.internal_reinforcement(float(reinforcement), self._v, v_next, failure)
-        step = self.eta * r_hat * self._s
-        if step != 0.0 and self.asn_update == "aen-gradient":
-            # eq. (1): dv/dw = (dv/df)(df/dw), with the weights before the update
-            step *= self.dv_dvoltage(z_next) if y_next is None else self._dv_dvoltage_at(y_next)
-        if r_hat != 0.0:
-            y = self._y
-            z = self._z
-            # AEN, section 6.3; all increments from the t-1 values (c before its own update).
-            self.a += (self.beta2 * r_hat) * np.outer(z, y * (1.0 - y) * _sgn(self.c))
-            self.b += (self.beta1 * r_hat) * z
-            self.c += (self.beta1 * r_hat) * y
-        # ASN, eq. (1) in momentum form: dw(n) = eta r_hat s dv/dw + m dw(n-1).
-        self.dw *= self.momentum
-        if step != 0.0:
-            self.dw += step * self.asn.gradient_at(self._mu, self._f, self._den)
-        w = self.asn.w
-        w += self.dw
-        np.clip(w, 0.0, 1.0, out=w)
+        args = (self._prm, self._asn, self._st, self.a, self.b, self.c, self.asn.w, self.dw)
+        try:
+            r_hat = self._learn(x_next, *args, self._last_voltage, float(reinforcement), code)
+        except (TypeError, AttributeError):
+            r_hat = self._learn(_observation(x_next), *args, self._last_voltage, float(reinforcement), code)
         self.updates += 1
         if self.updates % _FLUSH_EVERY == 0:
             _flush_underflow(self.dw)
@@ -368,57 +316,6 @@ class GARIC(Learner):
             self.end_episode()  # the next episode starts from the start state: sigma = exp(0)
         else:
             self._r_hat = r_hat  # r_hat(t-1) for the next action's sigma
-
-    # --- the fast core (learners.garic_kernels: the same equations, compiled) -----------------------
-
-    def _act_fast(self, x: np.ndarray) -> np.ndarray:
-        applied = self._act_kernel(
-            x, self._st, self._prm, self._aen, self.asn.w, self._last_voltage, self._r_hat, self._gauss()
-        )
-        if applied != applied and self._st[_kernels.S_NAN_INPUT]:
-            raise ValueError("input is NaN")  # as learners.fuzzy._interval
-        self._action = applied
-        self._last_voltage = applied
-        self._pending = True
-        return np.array([applied])
-
-    def _learn_fast(self, reinforcement: float, x_next: np.ndarray, failure: bool) -> None:
-        self._pending = False
-        code = 2 if self._start else 1 if failure else 0
-        self._start = False
-        r_hat = self._learn_kernel(
-            x_next,
-            self._st,
-            self._prm,
-            self._aen,
-            self.asn.w,
-            self.dw,
-            self._last_voltage,
-            float(reinforcement),
-            code,
-        )
-        self.updates += 1
-        if self.updates % _FLUSH_EVERY == 0:
-            _flush_underflow(self.dw)
-        self._r_hat_shown = r_hat
-        if failure:
-            self.end_episode()
-        else:
-            self._r_hat = r_hat
-
-    def _fast_view(self) -> None:
-        """Copy the kernels' step memory into the reference's attributes (for stats and tests)."""
-        st = self._st
-        nh = self.n_hidden
-        o = _kernels.S_ARRAYS
-        self._v = float(st[_kernels.S_V])
-        self._f = float(st[_kernels.S_F])
-        self._den = float(st[_kernels.S_DEN])
-        self._s = float(st[_kernels.S_S])
-        self._sigma = float(st[_kernels.S_SIGMA])
-        self._z = st[o : o + 3].copy()
-        self._y = st[o + 3 : o + 3 + nh].copy()
-        self._mu = st[o + 3 + nh :].copy()
 
     def end_episode(self) -> None:
         self.dw[:] = 0.0
@@ -455,14 +352,13 @@ class GARIC(Learner):
         }
 
     def stats(self) -> dict[str, float]:
-        if self._fast:
-            self._fast_view()
+        st = self._st
         return {
-            "sigma": self._sigma,
+            "sigma": float(st[_kernels.S_SIGMA]),
             "r_hat": self._r_hat_shown,
-            "v": self._v,
-            "f": self._f,
-            "action": self._action,
+            "v": float(st[_kernels.S_V]),
+            "f": float(st[_kernels.S_F]),
+            "action": float(st[_kernels.S_ACTION]),
             "updates": float(self.updates),
         }
 
@@ -471,3 +367,5 @@ class GARIC(Learner):
 
     def _load_extra_state(self, extra: dict[str, Any]) -> None:
         self.updates = int(extra.get("updates", 0))
+        # The loaded confidences may be anything: the next learn visits every rule.
+        _kernels.wake_rules(self._asn, self._st, int(self._prm[_kernels.P_O_WS]))

@@ -38,8 +38,11 @@ def retrain(
     momentum: float,
     max_epochs: int,
     seed: int,
+    fast: bool = False,
 ) -> tuple[np.ndarray, int, float]:
-    """Train an SLN copy from ``weights`` on (inputs, targets); runs in the worker process.
+    """Train an SLN copy from ``weights`` on (inputs, targets); runs in the worker process, with
+    the network's kernels compiled if ``fast`` (the core of the learner that sent the job: the
+    same numbers either way).
 
     Returns:
         (new weights, epochs run, final criterion value).
@@ -50,6 +53,7 @@ def retrain(
         structure["output_centres"],
         output_width=structure["output_width"],
         weights=weights,
+        fast=fast,
     )
     result = train_supervised(
         net, inputs, targets, lr=lr, momentum=momentum, max_epochs=max_epochs, rng=np.random.default_rng(seed)
@@ -154,6 +158,12 @@ class Hybrid(GARIC):
         self.deterministic = bool(deterministic)
         self.apply_after_steps = int(apply_after_steps)
         self.sln_w = asn.w.copy()
+        self._structure = {  # the SLN's: the ASN's terms (the worker builds its network from it)
+            "slip_centres": asn.slip_centres,
+            "force_centres": asn.force_centres,
+            "output_centres": asn.output_centres,
+            "output_width": asn.output_width,
+        }
         self._ok_samples: list[tuple[float, float, float]] = []
         self._ok_time = 0.0
         self._kept_this_spell = False
@@ -204,24 +214,18 @@ class Hybrid(GARIC):
             self._worker = _Worker()  # only after a close(): the constructor starts one
         inputs = np.concatenate(self._inputs)
         targets = np.concatenate(self._targets)
-        net = self.asn
-        structure = {
-            "slip_centres": net.slip_centres,
-            "force_centres": net.force_centres,
-            "output_centres": net.output_centres,
-            "output_width": net.output_width,
-        }
         seed = int(self.rng.integers(2**31))
         self._worker.submit(
             (
                 self.sln_w.copy(),
-                structure,
+                self._structure,
                 inputs,
                 targets,
                 self.lr,
                 self.retrain_momentum,
                 self.max_epochs,
                 seed,
+                self._fast,
             )
         )
         self._job = True

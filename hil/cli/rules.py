@@ -84,6 +84,7 @@ def cmd_rules(args: argparse.Namespace) -> int:
     net = NeurofuzzyNetwork(
         hyper["slip_centres"], hyper["force_centres"], hyper["output_centres"],
         output_width=float(hyper["output_width"]), weights=arrays["w"],
+        fast=False,  # only printed, never evaluated: nothing to compile
     )  # fmt: skip
     return _print_rules(net, path, str(learner.get("kind")), args.threshold)
 
@@ -111,6 +112,7 @@ def _teach_rules(path: Path, config: Path | None) -> Any:
             f.output_centres_V,
             output_width=f.output_width_V,
             weights=w,
+            fast=False,  # only printed, never evaluated: nothing to compile
         )
     except (OSError, KeyError, ValueError) as exc:
         raise ConfigError(

@@ -101,6 +101,8 @@ def _ase_ace(cfg: ASEACEConfig, rng: np.random.Generator) -> Learner:
 
 
 def _network(cfg: GARICConfig, rng: np.random.Generator) -> Any:
+    """GARIC's ASN: a fuzzy grid over ``cfg.inputs``, else the gripper's slip x force network; its
+    kernels compiled under the fast core."""
     from learners.fuzzy import FuzzyGrid, NeurofuzzyNetwork
 
     if cfg.inputs:
@@ -109,6 +111,7 @@ def _network(cfg: GARICConfig, rng: np.random.Generator) -> Any:
             cfg.outputs or cfg.fuzzy.output_centres_V,
             output_width=cfg.fuzzy.output_width_V,
             rng=rng,
+            fast=numerics.fast(),
         )
         if cfg.initial_rules:
             load_rules(grid, Path(cfg.initial_rules))
@@ -120,6 +123,7 @@ def _network(cfg: GARICConfig, rng: np.random.Generator) -> Any:
         output_centres=f.output_centres_V,
         output_width=f.output_width_V,
         rng=rng,  # random confidences unless initial_rules seeds them
+        fast=numerics.fast(),
     )
     if cfg.initial_rules:
         load_rules(net, Path(cfg.initial_rules))

@@ -12,8 +12,8 @@ work moves single sweeps). Learners are built directly, not through a rig:
   over the beam's state ranges, a failure (reinforcement -1, episode ends) when the position
   leaves its range.
 * ``garic reference`` and ``garic fast`` (seed 001, :mod:`learners.garic` over
-  :class:`learners.fuzzy.NeurofuzzyNetwork`; numpy passes, the reference core's, and the compiled
-  kernels of :mod:`learners.garic_kernels`, the fast core's): 20 -> 500 rules, slip and force
+  :class:`learners.fuzzy.NeurofuzzyNetwork`; the kernels of :mod:`learners.garic_kernels`
+  interpreted, the reference core's, and compiled, the fast core's): 20 -> 500 rules, slip and force
   centres grown together; inputs a wander over 0-80 mm/s and
   0-2500 mN, a failure every ~300 ticks.
 * ``peg`` (seed 000's peg-in-hole network, :class:`learners.srv_backprop.SRVBackpropNetwork`):
@@ -120,6 +120,7 @@ def _garic(centres: tuple[int, int], seed: int, n: int, fast: bool) -> Built:
         slip_centres=np.linspace(0.0, 80.0, n_slip).tolist(),
         force_centres=np.linspace(0.0, 2500.0, n_force).tolist(),
         rng=np.random.default_rng(seed),
+        fast=fast,
     )
     learner = GARIC(net, np.random.default_rng(seed + 1), fast=fast)
     rng = np.random.default_rng(seed + 2)
@@ -207,8 +208,8 @@ def _builders(n_sizes: int, floor: float, seed: int, n: int) -> dict[str, list[C
             out[f"{name} {variant}"] = [
                 functools.partial(_boxes, name, s, fl, seed, n) for s in _pick(BOX_SEGMENTS, n_sizes)
             ]
-    # GARIC's numpy passes (the reference core's) and its compiled kernels (the fast core's, what the
-    # rig builds by default; the numpy passes again where numba cannot compile).
+    # GARIC's kernels interpreted (the reference core's) and compiled (the fast core's, what the rig
+    # builds by default; interpreted again where numba cannot compile).
     for variant, fast in (("reference", False), ("fast", jit.available())):
         out[f"garic {variant}"] = [
             functools.partial(_garic, c, seed, n, fast) for c in _pick(GARIC_CENTRES, n_sizes)

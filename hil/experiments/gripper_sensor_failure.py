@@ -63,6 +63,7 @@ def supervised_rules(
     Raises:
         RuntimeError: if the teacher does not keep ``trials`` good trials out of 60.
     """
+    from hil.core import numerics
     from hil.experiments.teacher import TeacherPolicy, record_dataset
     from learners.fuzzy import NeurofuzzyNetwork, train_supervised
 
@@ -74,6 +75,7 @@ def supervised_rules(
         f.output_centres_V,
         output_width=f.output_width_V,
         rng=np.random.default_rng(seed),
+        fast=numerics.fast(),  # the training's kernels (and the supervised controller's, its copies)
     )
     result = train_supervised(
         net, dataset.inputs, dataset.targets, rng=np.random.default_rng(seed + 1), max_epochs=max_epochs
@@ -137,6 +139,7 @@ def run_interaction(
 def _learner(config: HilConfig, kind: str, rules: dict[str, Any], seed: int) -> Learner:
     """The supervised rules as a fixed controller, or GARIC / the hybrid seeded with them (the
     paper seeds both on-line learners with the rules of its condition (i))."""
+    from hil.core import numerics
     from learners.fuzzy import NeurofuzzyController
     from learners.garic import GARIC
     from learners.hybrid import Hybrid
@@ -156,9 +159,10 @@ def _learner(config: HilConfig, kind: str, rules: dict[str, Any], seed: int) -> 
             dataset=(ds.inputs, ds.targets),
             max_epochs=10,
             deterministic=True,
+            fast=numerics.fast(),
             **rates,
         )
-    return GARIC(rules["net"].copy(), rng, **rates)
+    return GARIC(rules["net"].copy(), rng, fast=numerics.fast(), **rates)
 
 
 def run_test(
@@ -209,6 +213,7 @@ _RESULT_MODULES = (
     "hil.experiments.teacher",
     "hil.core.tasks.gripper",
     "learners.fuzzy",
+    "learners.garic_kernels",
     "learners.garic",
     "learners.hybrid",
     "hil.experiments.gripper_sensor_failure",

@@ -13,9 +13,10 @@ import time
 import numpy as np
 import pytest
 
+import learners.garic_kernels as kernels
 from learners.base import LearnerStateError
 from learners.fuzzy import OUTPUT_CENTRES, NeurofuzzyNetwork
-from learners.garic import GARIC, _sgn, overwrite_within
+from learners.garic import GARIC, overwrite_within
 
 TIGHT = {"rel": 1e-12, "abs": 1e-12}
 SEED = 123
@@ -45,7 +46,12 @@ def _quiet_learner() -> GARIC:
 
 
 def test_sgn_is_the_papers() -> None:
-    assert _sgn(np.array([2.0, 1e-300, 0.0, -0.0, -3.0])).tolist() == [1.0, 1.0, 0.0, 0.0, 0.0]
+    """sgn(c_j) = 1 if c_j > 0 else 0 (section 6.3): a hidden unit's a_ij move only where c_j > 0."""
+    c = np.array([2.0, 1e-300, 0.0, -0.0, -3.0])
+    a = np.zeros((1, 5))
+    y = np.full(5, 0.5)
+    kernels.aen_update(np.ones(1), 0, y, 0, a, np.zeros(1), c.copy(), 0.0, 4.0)
+    assert a[0].tolist() == [1.0, 1.0, 0.0, 0.0, 0.0]  # 4 * 0.5 * (1 - 0.5) * sgn(c_j)
 
 
 def test_aen_forward_by_hand() -> None:
@@ -167,7 +173,8 @@ def test_sam_clips_to_action_limits_and_s_uses_the_applied_action() -> None:
     f = g.asn.forward(*x)
     a = g.act(x)[0]
     assert a == (5.0 if eps[2] > 0 else -1.5)
-    assert g._s == pytest.approx((a - f) / math.exp(30.0), rel=1e-12)
+    assert g.stats()["sigma"] == math.exp(30.0) and g.stats()["f"] == f
+    assert g._st[kernels.S_S] == pytest.approx((a - f) / math.exp(30.0), rel=1e-12)  # s(t)
     g.learn(-1000.0, x, False)  # exp(1000) would overflow: capped, still finite
     assert math.isfinite(g.act(x)[0])
 

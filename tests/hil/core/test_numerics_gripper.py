@@ -21,7 +21,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-import learners.garic_kernels as garic_kernels
 import sim_backends.gripper_kernels as gripper_kernels
 from hil.config import HilConfig, config_from_dict
 from hil.config.filter import GripperKalmanConfig
@@ -31,8 +30,6 @@ from hil.core.backend import Command, Reading
 from hil.core.clock import VirtualClock
 from hil.core.filters import GripperKalmanFilter
 from hil.experiments.lockstep import run_lockstep
-from learners.fuzzy import NeurofuzzyNetwork
-from learners.garic import GARIC
 from sim_backends.gripper import FastGripperSim, GripperSim
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -253,69 +250,6 @@ def test_fast_kalman_follows_filterpy(interpreted: bool) -> None:
     fast.load_state_dict(ref.state_dict())
     reading = Reading(1e3, np.array([1.0, 700.0, 20.0, 1.0, 0.0, 0.0]))
     np.testing.assert_allclose(fast.update(reading, 0.0).x, ref.update(reading, 0.0).x, rtol=1e-12)
-
-
-# --- GARIC ---------------------------------------------------------------------------------------
-
-
-def _garic(fast: bool, seed: int, **kwargs: Any) -> GARIC:
-    rng = np.random.default_rng(seed)
-    return GARIC(NeurofuzzyNetwork(rng=rng), rng, fast=fast, **kwargs)
-
-
-@pytest.mark.parametrize("interpreted", [False, True], ids=["compiled", "interpreted"])
-@pytest.mark.parametrize("asn_update", ["aen-gradient", "reinforce"])
-def test_garic_kernels_act_and_learn_as_the_reference(asn_update: str, interpreted: bool) -> None:
-    kwargs: dict[str, Any] = {"asn_update": asn_update, "sigma_min": 0.05, "sigma_max": 2.0}
-    ref = _garic(False, 11, **kwargs)
-    fast = _garic(True, 11, **kwargs)
-    assert fast._fast and not ref._fast
-    if interpreted:
-        fast._act_kernel = garic_kernels.garic_act
-        fast._learn_kernel = garic_kernels.garic_learn
-    rng = np.random.default_rng(3)
-    n = 400 if interpreted else 1500
-    for k in range(n):
-        # Slip and force over and beyond the terms' range (the shoulders), at the centres too.
-        x = np.array(
-            [rng.choice((rng.uniform(-5.0, 95.0), 15.0)), rng.choice((rng.uniform(-100, 2700), 500.0))]
-        )
-        np.testing.assert_array_equal(fast.act(x), ref.act(x))
-        failure = k % 97 == 96
-        r = -1.0 if failure else float(rng.uniform(-0.2, 0.1))
-        x_next = np.array([rng.uniform(0.0, 80.0), rng.uniform(0.0, 2500.0)])
-        ref.learn(r, x_next, failure)
-        fast.learn(r, x_next, failure)
-        if k % 500 == 0:
-            assert fast.stats() == ref.stats()
-    _same_state(ref.state_dict(), fast.state_dict(), 1e-9)
-    assert fast.stats() == ref.stats()
-
-
-def test_garic_fast_path_refuses_a_nan_input_as_the_reference() -> None:
-    fast = _garic(True, 1)
-    with pytest.raises(ValueError, match="NaN"):
-        fast.act(np.array([float("nan"), 10.0]))
-
-
-def test_garic_fast_core_is_used_only_where_it_applies() -> None:
-    assert not _garic(True, 1, aen_bias=True)._fast  # a 4-input AEN: numpy sums it otherwise
-
-
-def test_garic_fast_state_dict_loads_write_through_to_the_kernels() -> None:
-    ref = _garic(False, 2)
-    fast = _garic(True, 2)
-    trained = _garic(False, 9)
-    for _ in range(50):
-        trained.act(np.array([10.0, 600.0]))
-        trained.learn(-0.1, np.array([12.0, 650.0]), False)
-    ref.load_state_dict(trained.state_dict())
-    fast.load_state_dict(trained.state_dict())
-    x = np.array([20.0, 900.0])
-    np.testing.assert_array_equal(fast.act(x), ref.act(x))
-    ref.learn(0.05, x, False)
-    fast.learn(0.05, x, False)
-    _same_state(ref.state_dict(), fast.state_dict(), 0.0)
 
 
 # --- the raw filter ------------------------------------------------------------------------------
