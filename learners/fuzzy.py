@@ -443,7 +443,7 @@ def train_supervised(
         if should_stop is not None and should_stop():
             result.stopped = True
             break
-        order = rng.permutation(n).astype(np.int64) if shuffle and rng is not None else in_order
+        order = rng.permutation(n).astype(np.int64, copy=False) if shuffle and rng is not None else in_order
         sse = net._delta_rule_epoch(
             x, d, order, net.kernel_constants, net._ws, net.w, dw, float(lr), float(momentum)
         )

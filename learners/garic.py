@@ -1,7 +1,8 @@
 """GARIC (Berenji & Khedkar) as used in seed 001, section 6: the gripper's reinforcement learner.
 
-ASN (actor, 6.1): the neurofuzzy network of Fig. 3 (:class:`learners.fuzzy.NeurofuzzyNetwork`);
-    its rule confidences w are the trainable weights; f(t) is its output voltage.
+ASN (actor, 6.1): the neurofuzzy network of Fig. 3 (:class:`learners.fuzzy.NeurofuzzyNetwork`;
+    another rig's, a :class:`~learners.fuzzy.FuzzyGrid` over its own state variables); its rule
+    confidences w are the trainable weights; f(t) is its output voltage.
 SAM (6.2): the applied action f'(t) ~ N(f(t), sigma(t)), sigma(t) = exp(-r_hat(t-1)) (the OCR:
     "a Gaussian random variable of mean f(t) and standard deviation e^-r(t-1)"), clipped to
     ``action_limits``. Its output s(t), "used as a learning factor for the ASN", is read as
@@ -11,7 +12,8 @@ SAM (6.2): the applied action f'(t) ~ N(f(t), sigma(t)), sigma(t) = exp(-r_hat(t
 AEN (critic, 6.3, Fig. 7): inputs x_1..x_3 = slip / 80 mm/s, force / 2500 mN, (voltage + 1.5) / 6.5
     (the paper: "normalised measurements of the slip rate, the applied force ... and the motor
     voltage"; the voltage is the action applied before the state was observed, which the learner
-    remembers). The paper indexes i = 1, 2, 3 and j = 1..5, so there is no bias input by default.
+    remembers). The paper indexes i = 1, 2, 3 and j = 1..5, so there is no bias input by default
+    (``aen_bias`` adds x_0 = 1; a FuzzyGrid's rig scales its own state variables, ``input_scales``).
         y_j(t) = sigmoid(sum_i a_ij x_i(t)),   v(t) = sum_i b_i x_i(t) + sum_j c_j y_j(t)
     Updates (seed 001 section 6.3), every quantity at t-1 evaluated with the weights before the
     update:
@@ -55,7 +57,8 @@ The arithmetic of act and learn is two kernels, :func:`learners.garic_kernels.ga
 :func:`~learners.garic_kernels.garic_learn`, for every configuration (a NeurofuzzyNetwork or a
 FuzzyGrid ASN over any number of inputs, with or without the AEN's bias input): run interpreted by
 the reference core and compiled (``fast=True``) by the fast core, with the same results bit for
-bit on any CPU. The class keeps the episode's bookkeeping (start state, counters, the noise).
+bit on any CPU (one AEN pass gives learn's v(t) for eq. (2) and y(t) for dv/df). The class keeps
+the episode's bookkeeping (start state, counters, the noise, the underflow flush of dw).
 """
 
 from __future__ import annotations
@@ -200,9 +203,15 @@ class GARIC(Learner):
         # The structure that gives the weights their meaning, as the network describes itself.
         self.structure = tuple(k for k in asn.describe() if k.endswith("_centres"))
         k = self.aen_init
-        self.a = rng.uniform(-k, k, size=(n_in, self.n_hidden))  # input -> hidden
-        self.b = rng.uniform(-k, k, size=n_in)  # input -> output
-        self.c = rng.uniform(-k, k, size=self.n_hidden)  # hidden -> output
+        a = rng.uniform(-k, k, size=(n_in, self.n_hidden))  # input -> hidden
+        b = rng.uniform(-k, k, size=n_in)  # input -> output
+        c = rng.uniform(-k, k, size=self.n_hidden)  # hidden -> output
+        # One buffer for the kernels; a, b and c are views of it (writes, state_dict loads
+        # included, go through).
+        self._aen = np.concatenate((a.ravel(), b, c))
+        self.a = self._aen[: a.size].reshape(a.shape)
+        self.b = self._aen[a.size : a.size + n_in]
+        self.c = self._aen[a.size + n_in :]
         self.dw = np.zeros_like(asn.w)  # eq. (1)'s momentum term dw(n-1)
         self.updates = 0
         self._gauss = GaussianStream(rng)  # the search noise, drawn in blocks
@@ -251,7 +260,7 @@ class GARIC(Learner):
     def aen(self, z: np.ndarray) -> tuple[np.ndarray, float]:
         """(hidden outputs y, prediction v) of the AEN for inputs z (Fig. 7)."""
         y = np.empty(self.n_hidden)
-        v = _kernels.aen_forward(_observation(z), 0, self.a, self.b, self.c, y, 0)
+        v = _kernels.aen_forward(_observation(z), 0, self._aen, self.b.size, self.n_hidden, y, 0)
         return y, v
 
     def sigma_for(self, r_hat: float) -> float:
@@ -265,7 +274,7 @@ class GARIC(Learner):
         input z_3 = (f + 1.5) / 6.5: dv/df = (b_3 + sum_j c_j y_j (1 - y_j) a_3j) / 6.5.
         """
         y = self.aen(z)[0]
-        return _kernels.aen_dv_dvoltage(y, 0, self.a, self.b, self.c, self.voltage_scale)
+        return _kernels.aen_dv_dvoltage(y, 0, self._aen, self.b.size, self.n_hidden, self.voltage_scale)
 
     def internal_reinforcement(self, r: float, v_prev: float, v_next: float, failure: bool) -> float:
         """Eq. (2) for a transition that is not from the start state."""
@@ -280,12 +289,12 @@ class GARIC(Learner):
             ValueError: if an ASN input is NaN or ``x`` is too short (the learner is unchanged,
                 but the noise draw is spent).
         """
-        args = (self._prm, self._asn, self._st, self.a, self.b, self.c, self.asn.w)
         noise = self._gauss()
+        prm, asn, st, aen, w = self._prm, self._asn, self._st, self._aen, self.asn.w
         try:
-            applied = self._act(x, *args, self._last_voltage, self._r_hat, noise)
+            applied = self._act(x, prm, asn, st, aen, w, self._last_voltage, self._r_hat, noise)
         except (TypeError, AttributeError):  # not a writable float64 array: the kernels' type
-            applied = self._act(_observation(x), *args, self._last_voltage, self._r_hat, noise)
+            applied = self._act(_observation(x), prm, asn, st, aen, w, self._last_voltage, self._r_hat, noise)
         self._last_voltage = applied
         self._pending = True
         return np.array([applied])
@@ -303,11 +312,12 @@ class GARIC(Learner):
         code = _CODE_START if self._start else _CODE_FAILURE if failure else _CODE_ORDINARY
         self._start = False
         # The state that follows the action, as the AEN sees it: its voltage input is the action.
-        args = (self._prm, self._asn, self._st, self.a, self.b, self.c, self.asn.w, self.dw)
+        prm, asn, st, aen, w, dw = self._prm, self._asn, self._st, self._aen, self.asn.w, self.dw
+        r = float(reinforcement)
         try:
-            r_hat = self._learn(x_next, *args, self._last_voltage, float(reinforcement), code)
+            r_hat = self._learn(x_next, prm, asn, st, aen, w, dw, self._last_voltage, r, code)
         except (TypeError, AttributeError):
-            r_hat = self._learn(_observation(x_next), *args, self._last_voltage, float(reinforcement), code)
+            r_hat = self._learn(_observation(x_next), prm, asn, st, aen, w, dw, self._last_voltage, r, code)
         self.updates += 1
         if self.updates % _FLUSH_EVERY == 0:
             _flush_underflow(self.dw)

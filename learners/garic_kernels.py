@@ -33,8 +33,9 @@ Layouts (all float64; the offsets are constants below or header entries):
 * ``st`` (GARIC's step memory, :func:`garic_state_size`): the ``S_*`` scalars, then the AEN's
   inputs x(t-1) and x(t), hidden outputs y(t-1) and y(t), then the ASN's workspace for x(t-1)
   (its firing rules are mu(t-1), used by the next learn).
-* AEN weights ``a`` (n_in x n_h), ``b`` (n_in), ``c`` (n_h): GARIC's arrays themselves; rule
-  confidences ``w`` and their momentum ``dw`` (n_rules x n_outputs): the network's.
+* ``aen``: the AEN's weights a (n_in x n_h, row-major), b (n_in) and c (n_h) in one buffer, of
+  which :class:`~learners.garic.GARIC` keeps ``a``, ``b`` and ``c`` as views; rule confidences
+  ``w`` and their momentum ``dw`` (n_rules x n_outputs): the network's (GARIC's momentum).
 
 Interpreted and compiled differ where a value is hostile (``math.exp`` raises OverflowError
 interpreted, gives inf compiled), so the kernels guard such cases themselves: see :func:`sigmoid`.
@@ -62,12 +63,12 @@ A_N_INPUTS, A_N_OUTPUTS, A_N_RULES, A_N_FIRING, A_DEFAULT, A_AREAS, A_CENTRES, A
 A_INPUTS = 8
 
 # prm header: the AEN's state inputs, whether x_0 = 1 leads, the observation length needed, the
-# action's normalisation and limits, the SAM's sigma limits, the learning constants, and the
-# offsets into st
+# action's normalisation and limits, the SAM's sigma limits, the learning constants, the offsets
+# into st, and the AEN's sizes
 P_N_STATE, P_BIAS, P_N_OBSERVED, P_V_OFFSET, P_V_SCALE, P_LO, P_HI = range(7)
 P_SIGMA_MIN, P_SIGMA_MAX, P_ETA, P_MOMENTUM, P_BETA1, P_BETA2, P_GAMMA, P_AEN_GRADIENT = range(7, 15)
-P_O_Z_NEXT, P_O_Y, P_O_Y_NEXT, P_O_WS = range(15, 19)
-P_SCALES = 19
+P_O_Z_NEXT, P_O_Y, P_O_Y_NEXT, P_O_WS, P_N_IN, P_N_H = range(15, 21)
+P_SCALES = 21
 
 # st scalars: v(t-1), f(t-1), the CoS denominator at t-1, s(t-1), sigma(t-1), the applied action
 S_V, S_F, S_DEN, S_S, S_SIGMA, S_ACTION = range(6)
@@ -172,6 +173,8 @@ def pack_garic(
     header[P_O_Y] = S_Z + 2 * n_in
     header[P_O_Y_NEXT] = S_Z + 2 * n_in + n_hidden
     header[P_O_WS] = S_Z + 2 * n_in + 2 * n_hidden
+    header[P_N_IN] = n_in
+    header[P_N_H] = n_hidden
     return np.concatenate((header, np.asarray(input_scales, dtype=float)))
 
 
@@ -513,70 +516,60 @@ def aen_inputs(x: np.ndarray, voltage: float, prm: np.ndarray, z: np.ndarray, oz
 
 @helper
 def aen_forward(
-    z: np.ndarray, oz: int, a: np.ndarray, b: np.ndarray, c: np.ndarray, y: np.ndarray, oy: int
+    z: np.ndarray, oz: int, aen: np.ndarray, n_in: int, n_h: int, y: np.ndarray, oy: int
 ) -> float:
     """The AEN at inputs z[oz:oz+n_in] (section 6.3, Fig. 7): the hidden outputs
-    y_j = sigmoid(sum_i a_ij x_i) into y[oy:oy+n_h]; returns v = sum_i b_i x_i + sum_j c_j y_j."""
-    n_in = a.shape[0]
-    n_h = a.shape[1]
-    a_flat = a.reshape(a.size)
+    y_j = sigmoid(sum_i a_ij x_i) into y[oy:oy+n_h]; returns v = sum_i b_i x_i + sum_j c_j y_j.
+    ``aen`` holds a (n_in x n_h, row-major), b (n_in) and c (n_h)."""
+    ob = n_in * n_h
+    oc = ob + n_in
     for j in range(n_h):
         s = 0.0
         for i in range(n_in):
-            s += float(z[oz + i]) * float(a_flat[i * n_h + j])
+            s += float(z[oz + i]) * float(aen[i * n_h + j])
         y[oy + j] = sigmoid(s)
     bz = 0.0
     for i in range(n_in):
-        bz += float(b[i]) * float(z[oz + i])
+        bz += float(aen[ob + i]) * float(z[oz + i])
     cy = 0.0
     for j in range(n_h):
-        cy += float(c[j]) * float(y[oy + j])
+        cy += float(aen[oc + j]) * float(y[oy + j])
     return bz + cy
 
 
 @helper
-def aen_dv_dvoltage(
-    y: np.ndarray, oy: int, a: np.ndarray, b: np.ndarray, c: np.ndarray, v_scale: float
-) -> float:
+def aen_dv_dvoltage(y: np.ndarray, oy: int, aen: np.ndarray, n_in: int, n_h: int, v_scale: float) -> float:
     """dv/df at the inputs whose hidden outputs are y[oy:oy+n_h]: the voltage is the AEN's last
     input x_v = (f - lo) / v_scale, so dv/df = (b_v + sum_j c_j y_j (1 - y_j) a_vj) / v_scale."""
-    last = a.shape[0] - 1
+    ov = (n_in - 1) * n_h  # a_vj, the voltage input's row
+    oc = n_in * n_h + n_in
     d = 0.0
-    for j in range(a.shape[1]):
+    for j in range(n_h):
         yj = float(y[oy + j])
-        d += float(c[j]) * yj * (1.0 - yj) * float(a[last, j])
-    return (float(b[last]) + d) / v_scale
+        d += float(aen[oc + j]) * yj * (1.0 - yj) * float(aen[ov + j])
+    return (float(aen[n_in * n_h + n_in - 1]) + d) / v_scale
 
 
 @helper
 def aen_update(
-    z: np.ndarray,
-    oz: int,
-    y: np.ndarray,
-    oy: int,
-    a: np.ndarray,
-    b: np.ndarray,
-    c: np.ndarray,
-    k1: float,
-    k2: float,
+    z: np.ndarray, oz: int, y: np.ndarray, oy: int, aen: np.ndarray, n_in: int, n_h: int, k1: float, k2: float
 ) -> None:
     """Section 6.3's updates from the inputs z and hidden outputs y at t-1, every increment with
     the weights before the update (c before its own): a_ij += k2 y_j (1 - y_j) sgn(c_j) x_i,
     b_i += k1 x_i, c_j += k1 y_j, with k1 = beta1 r_hat, k2 = beta2 r_hat and the paper's
     sgn(z) = 1 if z > 0 else 0."""
-    n_in = a.shape[0]
-    n_h = a.shape[1]
-    a_flat = a.reshape(a.size)
+    ob = n_in * n_h
+    oc = ob + n_in
     for j in range(n_h):
         yj = float(y[oy + j])
-        g = yj * (1.0 - yj) * (1.0 if c[j] > 0.0 else 0.0)
+        g = yj * (1.0 - yj) * (1.0 if aen[oc + j] > 0.0 else 0.0)
         for i in range(n_in):
             q = i * n_h + j
-            a_flat[q] = float(a_flat[q]) + k2 * (float(z[oz + i]) * g)
+            aen[q] = float(aen[q]) + k2 * (float(z[oz + i]) * g)
     for i in range(n_in):
-        b[i] = float(b[i]) + k1 * float(z[oz + i])
+        aen[ob + i] = float(aen[ob + i]) + k1 * float(z[oz + i])
     for j in range(n_h):
-        c[j] = float(c[j]) + k1 * float(y[oy + j])
+        aen[oc + j] = float(aen[oc + j]) + k1 * float(y[oy + j])
 
 
 @helper
@@ -607,17 +600,15 @@ def internal_reinforcement(r: float, v_prev: float, v_next: float, failure: bool
 
 
 @kernel(
-    "float64(float64[::1], float64[::1], float64[::1], float64[::1], float64[:, ::1], float64[::1],"
-    " float64[::1], float64[:, ::1], float64, float64, float64)"
+    "float64(float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], float64[:, ::1],"
+    " float64, float64, float64)"
 )
 def garic_act(
     x: np.ndarray,
     prm: np.ndarray,
     asn: np.ndarray,
     st: np.ndarray,
-    a: np.ndarray,
-    b: np.ndarray,
-    c: np.ndarray,
+    aen: np.ndarray,
     w: np.ndarray,
     voltage: float,
     r_hat: float,
@@ -640,7 +631,7 @@ def garic_act(
     f, den = centre_of_sums(asn, st, o_ws, w.reshape(w.size))
     # AEN (Fig. 7): its inputs x(t) (the voltage applied before x), hidden outputs and v(t)
     aen_inputs(x, voltage, prm, st, S_Z)
-    st[S_V] = aen_forward(st, S_Z, a, b, c, st, int(prm[P_O_Y]))
+    st[S_V] = aen_forward(st, S_Z, aen, int(prm[P_N_IN]), int(prm[P_N_H]), st, int(prm[P_O_Y]))
     # SAM (section 6.2): f' ~ N(f, sigma), sigma = exp(-r_hat(t-1)), clipped to the action range;
     # s = (f' - f) / sigma with the clipped f', the action the rig receives
     sigma = sam_sigma(r_hat, float(prm[P_SIGMA_MIN]), float(prm[P_SIGMA_MAX]))
@@ -660,17 +651,15 @@ def garic_act(
 
 
 @kernel(
-    "float64(float64[::1], float64[::1], float64[::1], float64[::1], float64[:, ::1], float64[::1],"
-    " float64[::1], float64[:, ::1], float64[:, ::1], float64, float64, int64)"
+    "float64(float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], float64[:, ::1],"
+    " float64[:, ::1], float64, float64, int64)"
 )
 def garic_learn(
     x: np.ndarray,
     prm: np.ndarray,
     asn: np.ndarray,
     st: np.ndarray,
-    a: np.ndarray,
-    b: np.ndarray,
-    c: np.ndarray,
+    aen: np.ndarray,
     w: np.ndarray,
     dw: np.ndarray,
     voltage: float,
@@ -681,7 +670,7 @@ def garic_learn(
 
     ``voltage`` is that action (the AEN's voltage input at ``x``); ``code`` is 0 for an ordinary
     transition, 1 for one into a failure state, 2 for the first from the start state. Updates the
-    AEN's ``a``, ``b``, ``c``, the momentum ``dw`` and the rule confidences ``w`` in place (the
+    AEN's weights ``aen``, the momentum ``dw`` and the rule confidences ``w`` in place (the
     caller keeps the episode's bookkeeping: the start flag, counters, the underflow flush).
 
     Raises:
@@ -691,6 +680,8 @@ def garic_learn(
         raise ValueError("the observation has fewer entries than GARIC's inputs")
     o_z_next = int(prm[P_O_Z_NEXT])
     o_y_next = int(prm[P_O_Y_NEXT])
+    n_in = int(prm[P_N_IN])
+    n_h = int(prm[P_N_H])
     aen_inputs(x, voltage, prm, st, o_z_next)
     v_prev = float(st[S_V])
     gamma = float(prm[P_GAMMA])
@@ -702,7 +693,7 @@ def garic_learn(
     elif code == 1:
         r_hat = internal_reinforcement(reinforcement, v_prev, 0.0, True, gamma)
     else:
-        v_next = aen_forward(st, o_z_next, a, b, c, st, o_y_next)
+        v_next = aen_forward(st, o_z_next, aen, n_in, n_h, st, o_y_next)
         have_next = True
         r_hat = internal_reinforcement(reinforcement, v_prev, v_next, False, gamma)
     step = float(prm[P_ETA]) * r_hat * float(st[S_S])
@@ -710,13 +701,13 @@ def garic_learn(
         # Eq. (1) as printed: dv/dw = (dv/df)(df/dw), dv/df at x(t), whose voltage input is the
         # action, with the AEN weights before this step's update
         if not have_next:
-            aen_forward(st, o_z_next, a, b, c, st, o_y_next)
-        step *= aen_dv_dvoltage(st, o_y_next, a, b, c, float(prm[P_V_SCALE]))
+            aen_forward(st, o_z_next, aen, n_in, n_h, st, o_y_next)
+        step *= aen_dv_dvoltage(st, o_y_next, aen, n_in, n_h, float(prm[P_V_SCALE]))
     if r_hat != 0.0:
         # AEN (section 6.3) from the t-1 inputs and hidden outputs
         k1 = float(prm[P_BETA1]) * r_hat
         k2 = float(prm[P_BETA2]) * r_hat
-        aen_update(st, S_Z, st, int(prm[P_O_Y]), a, b, c, k1, k2)
+        aen_update(st, S_Z, st, int(prm[P_O_Y]), aen, n_in, n_h, k1, k2)
     # ASN, eq. (1) in momentum form: dw = eta r_hat s dv/dw + m dw, along the CoS gradient at t-1
     o_ws = int(prm[P_O_WS])
     w_flat = w.reshape(w.size)

@@ -47,11 +47,10 @@ def _quiet_learner() -> GARIC:
 
 def test_sgn_is_the_papers() -> None:
     """sgn(c_j) = 1 if c_j > 0 else 0 (section 6.3): a hidden unit's a_ij move only where c_j > 0."""
-    c = np.array([2.0, 1e-300, 0.0, -0.0, -3.0])
-    a = np.zeros((1, 5))
-    y = np.full(5, 0.5)
-    kernels.aen_update(np.ones(1), 0, y, 0, a, np.zeros(1), c.copy(), 0.0, 4.0)
-    assert a[0].tolist() == [1.0, 1.0, 0.0, 0.0, 0.0]  # 4 * 0.5 * (1 - 0.5) * sgn(c_j)
+    aen = np.zeros(11)  # one input: a (1 x 5), b (1), c (5)
+    aen[6:] = [2.0, 1e-300, 0.0, -0.0, -3.0]
+    kernels.aen_update(np.ones(1), 0, np.full(5, 0.5), 0, aen, 1, 5, 0.0, 4.0)
+    assert aen[:5].tolist() == [1.0, 1.0, 0.0, 0.0, 0.0]  # 4 * 0.5 * (1 - 0.5) * sgn(c_j)
 
 
 def test_aen_forward_by_hand() -> None:

@@ -215,9 +215,7 @@ def feed(g: GARIC, noise: float) -> None:
 
 def full_state(g: GARIC) -> dict[str, Any]:
     return {
-        "a": g.a.copy(),
-        "b": g.b.copy(),
-        "c": g.c.copy(),
+        "aen": g._aen.copy(),
         "w": g.asn.w.copy(),
         "dw": g.dw.copy(),
         "st": g._st.copy(),
@@ -373,7 +371,7 @@ def test_kernels_have_explicit_signatures_and_refuse_other_types() -> None:
         assert jit.signature_of(fn)
     g = make_garic("gripper", fast=True)
     with pytest.raises(TypeError, match="compiled for"):
-        g._act(np.array([1, 2]), g._prm, g._asn, g._st, g.a, g.b, g.c, g.asn.w, 0.0, 0.0, 0.0)
+        g._act(np.array([1, 2]), g._prm, g._asn, g._st, g._aen, g.asn.w, 0.0, 0.0, 0.0)
     # GARIC itself takes any 1-d observation: it converts what the kernel does not take.
     np.testing.assert_array_equal(
         g.act([10, 500]), make_garic("gripper", fast=False).act(np.array([10.0, 500.0]))
