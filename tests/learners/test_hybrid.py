@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 
 import numpy as np
+import pytest
 
 from learners.fuzzy import NeurofuzzyNetwork
 from learners.hybrid import Hybrid, retrain
@@ -82,3 +83,31 @@ def test_retrain_runs_in_another_process() -> None:
         ).result(timeout=60)
     assert pid != os.getpid()
     assert 1 <= epochs <= 2 and np.isfinite(criterion) and w.shape == net.w.shape
+
+
+def test_the_hybrid_and_its_background_sln_run_the_same_under_both_cores() -> None:
+    from learners import jit
+
+    if not jit.available():
+        pytest.skip("numba cannot compile here")
+    states = []
+    for fast in (False, True):
+        rng = np.random.default_rng(0)
+        net = NeurofuzzyNetwork(rng=np.random.default_rng(1), fast=fast)
+        inputs = np.column_stack([np.linspace(0, 60, 300), np.linspace(0, 2000, 300)])
+        h = Hybrid(
+            net, rng, dataset=(inputs, np.linspace(3.0, 0.0, 300)), keep_ok_s=0.1, max_epochs=3,
+            deterministic=True, apply_after_steps=5, fast=fast,
+        )  # fmt: skip
+        try:
+            x = np.array([5.0, 1000.0])
+            for k in range(40):
+                h.act(x)
+                h.learn(0.5 if k % 9 else -1.0, x + k, k % 9 == 0)
+                h.observe("ok", (k % 9 + 1) * 0.017)
+            assert h.retrainings >= 1
+            states.append(h.state_dict())
+        finally:
+            h.close()
+    for name, value in states[0]["arrays"].items():
+        assert np.array_equal(states[1]["arrays"][name], value), name
