@@ -1,15 +1,14 @@
 """The gripper's numerical paths: one implementation each, the same under both cores (hil.core.numerics).
 
 Whole rigs: for seeds 0-9, the gripper rig built under ``numerics.selected("reference")`` and
-under ``"fast"`` runs the same failures and longest run and ends with the same filter state (bit
-for bit) and learner state, with the raw filter and with the gripper's Kalman filter; with a
-learner whose kernels are bit for bit as well (srv-boxes), every state is identical. Components:
+under ``"fast"`` runs the same failures and longest run and ends with the same filter and learner
+state bit for bit, with the raw filter and with the gripper's Kalman filter. Components:
 the simulator's kernel, interpreted and compiled, reads and writes as the original interpreted
 GripperSim did (tests/gripper_oracles.py), step by step, bit for bit, truth included, through
 saturation, the end stops, drops and re-grips, mass ramps, pulses and the force offset; the
 pybullet gripper's sample is the same model; the Kalman kernel, interpreted and compiled, gives
 the same results bit for bit and follows filterpy to 1e-12 relative on sequences with outliers,
-resyncs and missing readings; GARIC's kernels give the reference's actions and learned state.
+resyncs and missing readings. (GARIC's kernels: tests/learners/test_garic_kernels.py.)
 """
 
 from __future__ import annotations
@@ -53,8 +52,6 @@ from hil.core.clock import VirtualClock
 from hil.core.filters import GripperKalmanFilter, RawFilter
 from hil.experiments.lockstep import run_lockstep
 from learners import jit
-from learners.fuzzy import NeurofuzzyNetwork
-from learners.garic import GARIC
 from sim_backends.gripper import Experimenter, GripperSim
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -118,29 +115,13 @@ def test_gripper_rig_fast_core_runs_as_the_reference(seed: int) -> None:
     fast_summary, fast_filter, fast_learner = _run(config, "fast", seed, RIG_TICKS)
     assert fast_summary["failures"] == ref_summary["failures"]
     assert fast_summary["longest_run_ticks"] == ref_summary["longest_run_ticks"]
-    _identical(ref_filter, fast_filter)  # the raw filter: the readings themselves
-    _same_state(ref_learner, fast_learner, 1e-9)
+    _identical(ref_filter, fast_filter, "filter")  # the raw filter: the readings themselves
+    _identical(ref_learner, fast_learner, "learner")
 
 
 @pytest.mark.parametrize("seed", range(10))
 def test_gripper_rig_with_the_kalman_filter_runs_as_the_reference(seed: int) -> None:
     config = _config("gripper-kalman")
-    ref_summary, ref_filter, ref_learner = _run(config, "reference", seed, RIG_TICKS)
-    fast_summary, fast_filter, fast_learner = _run(config, "fast", seed, RIG_TICKS)
-    assert fast_summary["failures"] == ref_summary["failures"]
-    assert fast_summary["longest_run_ticks"] == ref_summary["longest_run_ticks"]
-    _identical(ref_filter, fast_filter)
-    _same_state(ref_learner, fast_learner, 1e-9)
-
-
-@pytest.mark.parametrize("filter_kind", ["raw", "gripper-kalman"])
-@pytest.mark.parametrize("seed", range(10))
-def test_gripper_rig_with_a_bit_exact_learner_is_identical_under_both_cores(
-    seed: int, filter_kind: str
-) -> None:
-    """The simulator and the filters in isolation: with srv-boxes (its kernels bit for bit)
-    instead of GARIC, everything the run leaves is the same bit for bit."""
-    config = _config(filter_kind, learner="srv-boxes")
     ref_summary, ref_filter, ref_learner = _run(config, "reference", seed, RIG_TICKS)
     fast_summary, fast_filter, fast_learner = _run(config, "fast", seed, RIG_TICKS)
     assert fast_summary["failures"] == ref_summary["failures"]
@@ -158,7 +139,7 @@ def test_the_cores_build_their_own_components() -> None:
         fast = core == "fast"
         assert rig.backend._kernel is jit.select(gk.gripper_step, fast)  # type: ignore[attr-defined]
         assert rig.filter._kernel is jit.select(gkk.gripper_kalman_step, fast)  # type: ignore[attr-defined]
-        assert rig.learner._fast is fast  # type: ignore[attr-defined]
+        assert rig.learner._act is jit.select(garic_kernels.garic_act, fast)  # type: ignore[attr-defined]
 
 
 def test_importing_the_gripper_does_not_import_numba() -> None:
@@ -638,69 +619,6 @@ def test_the_kalman_kernel_is_bit_exact_compiled_on_hostile_states() -> None:
         step(b, prm, ib)
         assert np.array_equal(a, b, equal_nan=True)
         assert np.array_equal(ia, ib, equal_nan=True)
-
-
-# --- GARIC ---------------------------------------------------------------------------------------
-
-
-def _garic(fast: bool, seed: int, **kwargs: Any) -> GARIC:
-    rng = np.random.default_rng(seed)
-    return GARIC(NeurofuzzyNetwork(rng=rng), rng, fast=fast, **kwargs)
-
-
-@pytest.mark.parametrize("interpreted", [False, True], ids=["compiled", "interpreted"])
-@pytest.mark.parametrize("asn_update", ["aen-gradient", "reinforce"])
-def test_garic_kernels_act_and_learn_as_the_reference(asn_update: str, interpreted: bool) -> None:
-    kwargs: dict[str, Any] = {"asn_update": asn_update, "sigma_min": 0.05, "sigma_max": 2.0}
-    ref = _garic(False, 11, **kwargs)
-    fast = _garic(True, 11, **kwargs)
-    assert fast._fast and not ref._fast
-    if interpreted:
-        fast._act_kernel = garic_kernels.garic_act
-        fast._learn_kernel = garic_kernels.garic_learn
-    rng = np.random.default_rng(3)
-    n = 400 if interpreted else 1500
-    for k in range(n):
-        # Slip and force over and beyond the terms' range (the shoulders), at the centres too.
-        x = np.array(
-            [rng.choice((rng.uniform(-5.0, 95.0), 15.0)), rng.choice((rng.uniform(-100, 2700), 500.0))]
-        )
-        np.testing.assert_array_equal(fast.act(x), ref.act(x))
-        failure = k % 97 == 96
-        r = -1.0 if failure else float(rng.uniform(-0.2, 0.1))
-        x_next = np.array([rng.uniform(0.0, 80.0), rng.uniform(0.0, 2500.0)])
-        ref.learn(r, x_next, failure)
-        fast.learn(r, x_next, failure)
-        if k % 500 == 0:
-            assert fast.stats() == ref.stats()
-    _same_state(ref.state_dict(), fast.state_dict(), 1e-9)
-    assert fast.stats() == ref.stats()
-
-
-def test_garic_fast_path_refuses_a_nan_input_as_the_reference() -> None:
-    fast = _garic(True, 1)
-    with pytest.raises(ValueError, match="NaN"):
-        fast.act(np.array([float("nan"), 10.0]))
-
-
-def test_garic_fast_core_is_used_only_where_it_applies() -> None:
-    assert not _garic(True, 1, aen_bias=True)._fast  # a 4-input AEN: numpy sums it otherwise
-
-
-def test_garic_fast_state_dict_loads_write_through_to_the_kernels() -> None:
-    ref = _garic(False, 2)
-    fast = _garic(True, 2)
-    trained = _garic(False, 9)
-    for _ in range(50):
-        trained.act(np.array([10.0, 600.0]))
-        trained.learn(-0.1, np.array([12.0, 650.0]), False)
-    ref.load_state_dict(trained.state_dict())
-    fast.load_state_dict(trained.state_dict())
-    x = np.array([20.0, 900.0])
-    np.testing.assert_array_equal(fast.act(x), ref.act(x))
-    ref.learn(0.05, x, False)
-    fast.learn(0.05, x, False)
-    _same_state(ref.state_dict(), fast.state_dict(), 0.0)
 
 
 # --- the raw filter ------------------------------------------------------------------------------
