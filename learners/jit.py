@@ -164,18 +164,16 @@ def compiled(fn: F) -> F:
     """
     done = _compiled.get(fn)
     if done is None:
-        signature = getattr(fn, SIGNATURE_ATTRIBUTE, None)  # TRANSITION: unmarked kernels compile lazily
+        signature = signature_of(fn)
         numba = _load()
         if numba is None:
             raise RuntimeError(f"cannot compile {fn.__qualname__}: {_unavailable}")
         options: dict[str, Any] = {"nogil": True, "fastmath": False, "error_model": "numpy"}
-        sigs = () if signature is None else (signature,)
         try:
-            done = numba.njit(*sigs, cache=True, **options)(fn)
+            done = numba.njit(signature, cache=True, **options)(fn)
         except RuntimeError:  # no writable cache directory: compile in every process instead
-            done = numba.njit(*sigs, cache=False, **options)(fn)
-        if signature is not None:
-            _explain_type_errors(done, fn, signature)
+            done = numba.njit(signature, cache=False, **options)(fn)
+        _explain_type_errors(done, fn, signature)
         _compiled[fn] = done
     return done  # type: ignore[return-value]
 
