@@ -150,8 +150,18 @@ class OracleGARIC:
         return r_hat
 
 
-def close(actual: Any, expected: Any, what: str) -> None:
-    np.testing.assert_allclose(actual, expected, rtol=RTOL, atol=1e-14, err_msg=what)
+def close(actual: Any, expected: Any, what: str, before: Any = None) -> None:
+    """Within RTOL of the expected value; for an update from ``before``, within RTOL of the sizes
+    of the old value and of the increment (an increment that cancels most of a weight leaves a
+    small result whose last bits come from the increment's rounding: numpy's exp and sums differ
+    from libm's and the kernels' by an ulp, and differently under each CPU setting)."""
+    if before is None:
+        np.testing.assert_allclose(actual, expected, rtol=RTOL, atol=1e-14, err_msg=what)
+        return
+    a, e, b = (np.asarray(v, dtype=float) for v in (actual, expected, before))
+    scale = np.abs(b) + np.abs(e - b)
+    bad = ~(np.abs(a - e) <= RTOL * scale + 1e-14) & ~(np.isnan(a) & np.isnan(e))
+    assert not bad.any(), f"{what}: {a[bad][:3]} against {e[bad][:3]} (scale {scale[bad][:3]})"
 
 
 # --- hostile streams ----------------------------------------------------------------------------------
@@ -250,10 +260,11 @@ def test_garic_kernels_follow_the_numpy_oracle_step_by_step(kind: str, asn_updat
         seen["saturated"] += applied in g.action_limits
         seen["capped"] += -g._r_hat > 700.0
         seen["overflow"] += bool(np.any(np.abs(oracle._z @ oracle.a) > 710.0))
+        before = {name: getattr(oracle, name).copy() for name in ("a", "b", "c", "w", "dw")}
         g.learn(r, x_next, failure)
         close(g._r_hat_shown, oracle.learn(r, x_next, failure), "r_hat")
         for name in ("a", "b", "c", "w", "dw"):
-            close(getattr(g, name) if name != "w" else g.asn.w, getattr(oracle, name), name)
+            close(getattr(g, name) if name != "w" else g.asn.w, getattr(oracle, name), name, before[name])
     assert all(count > 0 for count in seen.values()), seen  # the stream reached every hostile case
 
 
