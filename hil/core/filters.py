@@ -14,8 +14,12 @@ The beam's ball position (pressure strip, sigma 2 mm, 1 % outliers up to +-30 mm
 
 The gripper's slip (roller encoder, 0.5 mm/s counts) and force (strain gauge, 2 mN, 5 mN noise)
 go to its controller as [slip mm/s, force mN], either as read (:class:`RawFilter`, seed 001's own
-controller) or through :class:`GripperKalmanFilter`, a filterpy ``KalmanFilter`` on force, force
-rate and slip with innovation gating.
+controller) or through :class:`GripperKalmanFilter`, a Kalman filter (filterpy's equations, in one
+kernel) on force, force rate and slip with innovation gating.
+
+Both Kalman filters' ticks are kernels (:mod:`hil.core.kalman_kernel`,
+:mod:`hil.core.gripper_kalman_kernel`): interpreted by the reference core, compiled by the fast
+one; filterpy's own ``KalmanFilter`` is the tests' oracle.
 """
 
 from __future__ import annotations
@@ -34,8 +38,6 @@ from learners import jit
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-    from filterpy.kalman import KalmanFilter
-
     from hil.config import GripperKalmanConfig, KalmanConfig
     from hil.core.backend import ChannelSpec, Reading
 
@@ -50,7 +52,7 @@ BEAM_STATE_CHANNELS: tuple[tuple[str, str], ...] = (
 GRIPPER_STATE_CHANNELS: tuple[tuple[str, str], ...] = (("slip_mm_s", "mm/s"), ("force_mN", "mN"))
 """(name, unit) of the gripper's estimate handed to its controller, in ``State.x`` order."""
 
-# What the innovation gate says of one measured component (:meth:`_GatedKalman._gate`): taken into
+# What the innovation gate says of one measured component (the Kalman filters' kernels): taken into
 # the update, rejected as an outlier, or taken after ``gate_max_rejects`` rejections in a row (a
 # re-synchronisation). :class:`Innovation` reports that, or that there was no value to compare, or
 # that the prediction left the region where the linear model holds (beyond an end stop or a
@@ -223,56 +225,39 @@ def beam_model(
 
 
 class _GatedKalman(Filter):
-    """What the gated Kalman filters share: the innovation gate, reset, the checkpoint.
+    """What the gated Kalman filters share: the checkpoint of their estimate and gate counters.
 
-    Subclasses set ``kind`` and ``dim``, keep ``kf`` (a filterpy ``KalmanFilter``) and
-    ``config`` (with ``gate_max_rejects``), set ``_gate2`` (the gate in standard deviations,
-    squared) and measure two components.
+    The gate itself (GATE_USE within ``gate_sigma``; GATE_REJECT beyond it and for a missing
+    value; GATE_RESYNC after ``gate_max_rejects`` rejections in a row: a real step, or a filter that
+    lost track, which the filter takes instead of coasting forever) is in each filter's kernel.
+    Subclasses set ``kind`` and ``dim`` and keep the estimate, the covariance, whether the filter
+    is initialised and the two components' reject counters where their kernel reads them.
     """
 
     kind = ""
     dim = 0
-    kf: KalmanFilter
-    config: Any
-    _gate2: float
-    _initialised: bool
-    _consecutive: list[int]
 
-    def reset(self) -> None:
-        self._initialised = False
-        self._consecutive = [0, 0]
-        self.rejected_total = 0
+    @abc.abstractmethod
+    def _estimate(self) -> tuple[np.ndarray, np.ndarray, bool, list[int]]:
+        """(x as a column, P, initialised, the consecutive rejects of the two components): copies."""
 
-    def _gate(self, i: int, z: float, innovation: float, s: float) -> int:
-        """Gate measured component ``i`` on its normalised innovation (``s`` its variance).
-
-        GATE_USE within ``gate_sigma``; GATE_REJECT beyond it (and for a missing value); after
-        ``gate_max_rejects`` consecutive rejections GATE_RESYNC: a real step (or a filter that lost
-        track), which the filter takes instead of coasting forever.
-        """
-        if not math.isfinite(z):
-            return GATE_REJECT
-        if innovation * innovation <= self._gate2 * s:
-            self._consecutive[i] = 0
-            return GATE_USE
-        self._consecutive[i] += 1
-        if self._consecutive[i] > self.config.gate_max_rejects:
-            self._consecutive[i] = 0
-            return GATE_RESYNC
-        return GATE_REJECT
+    @abc.abstractmethod
+    def _restore(self, x: np.ndarray, p: np.ndarray, initialised: bool, consecutive: list[int]) -> None:
+        """Put a checked estimate back where the kernel reads it."""
 
     def consecutive_rejects(self) -> list[int]:
         """How many ticks in a row the gate has rejected each measured component (0 after a take)."""
-        return list(self._consecutive)
+        return self._estimate()[3]
 
     def state_dict(self) -> dict[str, Any]:
+        x, p, initialised, consecutive = self._estimate()
         return {
             "kind": self.kind,
-            "initialised": self._initialised,
-            "x": self.kf.x.copy(),
-            "P": self.kf.P.copy(),
+            "initialised": initialised,
+            "x": x,
+            "P": p,
             "rejected_total": self.rejected_total,
-            "consecutive_rejects": np.array(self._consecutive, dtype=np.int64),
+            "consecutive_rejects": np.array(consecutive, dtype=np.int64),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -289,10 +274,11 @@ class _GatedKalman(Filter):
         p = np.array(state["P"], dtype=float).reshape(n, n)
         if not (np.all(np.isfinite(x)) and np.all(np.isfinite(p))):
             raise ValueError(f"{self.kind} filter state holds non-finite values")
-        self.kf.x, self.kf.P = x, p
-        self._initialised = bool(state["initialised"])
+        consecutive = [
+            int(v) for v in np.asarray(state.get("consecutive_rejects", (0, 0))).reshape(2).tolist()
+        ]
+        self._restore(x, p, bool(state["initialised"]), consecutive)
         self.rejected_total = int(state.get("rejected_total", 0))
-        self._consecutive = [int(v) for v in np.asarray(state.get("consecutive_rejects", (0, 0))).tolist()]
 
 
 class _Matrices:
@@ -336,7 +322,8 @@ class BeamKalmanFilter(_GatedKalman):
     STATE_CHANNELS = BEAM_STATE_CHANNELS
     MEASURED_CHANNELS = (("ball_position_m", "m"), ("beam_angle_rad", "rad"))
     dim = 4
-    kf: Any  # _Matrices: the buffer's views under filterpy's names
+    kf: _Matrices  # the buffer's views under filterpy's names
+    _initialised: bool
 
     def __init__(self, config: KalmanConfig, period_s: float) -> None:
         self.config = config
@@ -361,31 +348,26 @@ class BeamKalmanFilter(_GatedKalman):
         self._kernel = jit.select(kk.beam_kalman_tick, numerics.fast())
         self.reset()
 
-    def _bind(self) -> None:
-        """Copy kf.x and kf.P into the kernel's buffer and make them views of it again (after a
-        checkpoint's load replaced them), and the reject counters with them."""
-        b, kf = self._b, self.kf
-        b[kk.B_X : kk.B_X + 4] = np.asarray(kf.x, dtype=float).ravel()
-        b[kk.B_P : kk.B_P + 16] = np.asarray(kf.P, dtype=float).ravel()
-        kf.x = b[kk.B_X : kk.B_X + 4].reshape(4, 1)
-        kf.P = b[kk.B_P : kk.B_P + 16].reshape(4, 4)
-        self._ib[kk.I_CONSEC0 : kk.I_CONSEC1 + 1] = self._consecutive
-
     def reset(self) -> None:
-        super().reset()
-        self._bind()
+        self._initialised = False
+        self._ib[kk.I_CONSEC0], self._ib[kk.I_CONSEC1] = 0, 0
+        self.rejected_total = 0
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        super().load_state_dict(state)
-        self._bind()
+    def _estimate(self) -> tuple[np.ndarray, np.ndarray, bool, list[int]]:
+        b = self._b
+        consecutive = self._ib[kk.I_CONSEC0 : kk.I_CONSEC1 + 1].tolist()
+        return (
+            b[kk.B_X : kk.B_X + 4].reshape(4, 1).copy(),
+            b[kk.B_P : kk.B_P + 16].reshape(4, 4).copy(),
+            self._initialised,
+            consecutive,
+        )
 
-    def consecutive_rejects(self) -> list[int]:
-        self._consecutive = self._ib[kk.I_CONSEC0 : kk.I_CONSEC1 + 1].tolist()  # the kernel's counters
-        return super().consecutive_rejects()
-
-    def state_dict(self) -> dict[str, Any]:
-        self.consecutive_rejects()  # brings the kernel's counters into _consecutive
-        return super().state_dict()
+    def _restore(self, x: np.ndarray, p: np.ndarray, initialised: bool, consecutive: list[int]) -> None:
+        self.kf.x[:, :] = x
+        self.kf.P[:, :] = p
+        self._initialised = initialised
+        self._ib[kk.I_CONSEC0], self._ib[kk.I_CONSEC1] = consecutive
 
     def _initialise(self, pos: float, ang: float) -> None:
         """The estimate from a first reading (offsets removed): positions as read (0 where
@@ -468,7 +450,7 @@ class DifferencingFilter(Filter):
         self.rejected_total = int(state.get("rejected_total", 0))
 
 
-class GripperKalmanFilter(Filter):
+class GripperKalmanFilter(_GatedKalman):
     """Kalman filter for the gripper's force and slip readings, with innovation gating.
 
     State [force mN, force rate mN/s, slip mm/s]; the force follows a constant-rate model driven by
@@ -524,12 +506,6 @@ class GripperKalmanFilter(Filter):
         self._st[:] = 0.0  # not initialised: the next reading centres the estimate
         self.rejected_total = 0
 
-    def consecutive_rejects(self) -> list[int]:
-        """How many ticks in a row the gate has rejected each measured component (0 after a take)."""
-        from hil.core import gripper_kalman_kernel as gk
-
-        return [int(self._st.item(gk.S_C0)), int(self._st.item(gk.S_C1))]
-
     def update(self, reading: Reading, command_V: float) -> State:
         """Estimate [slip, force] at ``reading.t`` (``command_V`` is not used: the model has no input).
 
@@ -561,41 +537,22 @@ class GripperKalmanFilter(Filter):
         variance = np.array((var_slip, var_force))
         return State(reading.t, estimate, variance, reading, n_rejected, innovation)
 
-    def state_dict(self) -> dict[str, Any]:
+    def _estimate(self) -> tuple[np.ndarray, np.ndarray, bool, list[int]]:
         from hil.core import gripper_kalman_kernel as gk
 
         st = self._st
-        return {
-            "kind": self.kind,
-            "initialised": bool(st[gk.S_INIT]),
-            "x": st[gk.S_X : gk.S_X + 3].reshape(3, 1).copy(),
-            "P": st[gk.S_P : gk.S_P + 9].reshape(3, 3).copy(),
-            "rejected_total": self.rejected_total,
-            "consecutive_rejects": np.array(self.consecutive_rejects(), dtype=np.int64),
-        }
+        x = st[gk.S_X : gk.S_X + 3].reshape(3, 1).copy()
+        p = st[gk.S_P : gk.S_P + 9].reshape(3, 3).copy()
+        return x, p, bool(st[gk.S_INIT]), [int(st.item(gk.S_C0)), int(st.item(gk.S_C1))]
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore ``state_dict``.
-
-        Raises:
-            ValueError: for another filter's state, wrong shapes or non-finite values (a
-                checkpoint file is input like any other).
-        """
+    def _restore(self, x: np.ndarray, p: np.ndarray, initialised: bool, consecutive: list[int]) -> None:
         from hil.core import gripper_kalman_kernel as gk
 
-        if state.get("kind") != self.kind:
-            raise ValueError(f"filter state is for {state.get('kind')!r}, not {self.kind!r}")
-        x = np.array(state["x"], dtype=float).reshape(3)
-        p = np.array(state["P"], dtype=float).reshape(9)
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(p))):
-            raise ValueError(f"{self.kind} filter state holds non-finite values")
-        c0, c1 = (int(v) for v in np.asarray(state.get("consecutive_rejects", (0, 0))).reshape(2).tolist())
         st = self._st
-        st[gk.S_X : gk.S_X + 3] = x
-        st[gk.S_P : gk.S_P + 9] = p
-        st[gk.S_C0], st[gk.S_C1] = c0, c1
-        st[gk.S_INIT] = 1.0 if bool(state["initialised"]) else 0.0
-        self.rejected_total = int(state.get("rejected_total", 0))
+        st[gk.S_X : gk.S_X + 3] = x.ravel()
+        st[gk.S_P : gk.S_P + 9] = p.ravel()
+        st[gk.S_C0], st[gk.S_C1] = consecutive
+        st[gk.S_INIT] = 1.0 if initialised else 0.0
 
 
 def _innovation(value: float, variance: float, gate: int, outside: bool) -> Innovation:

@@ -1,13 +1,15 @@
-"""Which numerical core runs the loop's hot path: ``fast`` (the default) or ``reference``.
+"""Which numerical core runs the loop's kernels: ``fast`` (the default) or ``reference``.
 
-``reference`` is the project's original code: filterpy's Kalman filters, numpy's dense trace
-updates, the simulators' interpreted sub-steps, GARIC's numpy passes. ``fast`` runs the same
-equations as kernels compiled by numba (:mod:`learners.jit`), repeating the reference's
-floating-point operations in its order, and eligibility traces that touch only the boxes whose
-trace is not yet flushed. The two give the same runs bit for bit: failures, runs and learned
-state (``hil experiment core-equivalence``; ``tests/hil/core/test_numerics.py`` and
-``test_numerics_gripper.py``); the reference stays selectable to check that, to measure the
-fast core against (docs/BENCHMARKS.md), and where numba cannot compile.
+Every numerical path of the hot loop is a kernel (:mod:`learners.jit`): a plain Python function
+that is the one implementation of what it computes (:data:`KERNEL_MODULES`). ``reference`` runs
+the kernels interpreted, ``fast`` runs them compiled by numba. Both perform the same scalar IEEE
+operations in the same order with libm's functions, and no kernel calls a numpy ufunc or BLAS, so
+on one machine the two give the same runs bit for bit (failures, runs and learned state:
+``hil experiment core-equivalence``, tests/hil/core/test_numerics.py and
+test_numerics_gripper.py), under every CPU-feature setting of numpy, OpenBLAS and numba
+(tests/hil/core/test_cpu_settings.py). The reference core is what runs where numba cannot compile
+(the systemd unit's ``MemoryDenyWriteExecute=yes``), and where a process should not pay numba's
+start-up.
 
 The choice is made per process: the ``HIL_CORE`` environment variable (inherited by the
 experiments' worker processes), or ``hil run --core``; components read it when they are built.
