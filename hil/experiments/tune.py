@@ -34,7 +34,9 @@ and Ray's driver log into ``<storage>/<name>/ray-driver.log``.
 
 Ray (the ``cluster`` extra) is imported here only; without it the command says so in one line,
 exit 2. ``--executor ray`` starts a local instance with ``--cpus`` CPUs; ``ray:ADDRESS`` connects to
-a running cluster, to which this checkout's packages are shipped (Ray's ``py_modules``).
+a running cluster, to which this checkout's packages are shipped (Ray's ``py_modules``). Called
+in a process where Ray is already initialised (a notebook's, the tests'), it uses that Ray as it
+is and leaves it running. Trials reuse their actors: a process per CPU, not per trial.
 """
 
 from __future__ import annotations
@@ -584,6 +586,10 @@ def _search_and_compare(
             # No metric here: the scheduler has its own (Tune refuses one in both places), and
             # the best trial is chosen below, on the metric, among those that ran every seed.
             num_samples=args.samples,
+            # The next trial runs in the actor the last one finished in (same resources): a trial
+            # is a pure function of its config and seeds, so only the ~2 s of starting a worker
+            # and importing the rig (loading the fast core's kernels) per trial is saved.
+            reuse_actors=True,
             search_alg=BasicVariantGenerator(max_concurrent=concurrency, random_state=args.search_seed),
             scheduler=ASHAScheduler(
                 metric=SCHEDULER_METRIC,

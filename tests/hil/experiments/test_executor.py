@@ -7,12 +7,10 @@ from __future__ import annotations
 
 import json
 import os
-import secrets
 import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -50,32 +48,6 @@ def per_seed(results: Path) -> dict[str, Any]:
     read = read_results(results)
     assert read.note is None
     return {k: untimed(r["result"]) for k, r in read.records.items()}
-
-
-@pytest.fixture(scope="module")
-def ray_token(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
-    """Ray's token authentication needs a token: one made for this module's own loopback Ray (never
-    the user's ~/.ray)."""
-    path = tmp_path_factory.mktemp("ray") / "auth_token"
-    path.write_text(secrets.token_hex(32))
-    path.chmod(0o600)
-    old = os.environ.get("RAY_AUTH_TOKEN_PATH")
-    os.environ["RAY_AUTH_TOKEN_PATH"] = str(path)
-    yield path
-    if old is None:
-        os.environ.pop("RAY_AUTH_TOKEN_PATH", None)
-    else:
-        os.environ["RAY_AUTH_TOKEN_PATH"] = old
-
-
-@pytest.fixture(scope="module")
-def local_ray(ray_token: Path) -> Iterator[None]:
-    """One real Ray for the module (2 CPUs, started in this process): ``--executor ray:`` uses it."""
-    import ray
-
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=100 * 2**20)
-    yield
-    ray.shutdown()
 
 
 @pytest.fixture(scope="module")

@@ -1,5 +1,10 @@
 """``hil tune``: the --param parser, refusals before any trial, and a real search on a local Ray
-(2 CPUs, in a subprocess as the command runs) with ASHA over the simulated beam in lockstep.
+(2 CPUs) with ASHA over the simulated beam in lockstep.
+
+The search runs the command in this process, on the Ray the experiment tests share
+(tests/hil/experiments/conftest.py): starting one costs ~5 s and stopping it ~2 s, more than the
+search's trials themselves. How the command starts and stops a Ray of its own is checked on its
+own, with a stand-in for Ray (test_the_command_stops_only_a_ray_it_started).
 
 The search is CI-sized: 4 trials of ``learner.alpha=loguniform:0.01:10`` on seeds 0-1, 1,000
 ticks balanced or 120 failures per seed, one trial at a time (``--concurrency 1``) so that ASHA's
@@ -11,7 +16,10 @@ failures), so ASHA, which has trial 0's result at its first rung, stops trials 1
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import logging
 import os
 import statistics
 import subprocess
@@ -24,6 +32,7 @@ import pytest
 from hil.cli import main
 from hil.config import load_config
 from hil.config.tomlconf import load_toml
+from hil.experiments import tune as tune_command
 from hil.experiments.tune import median_score, run_seed
 from hil.experiments.tune_space import ParamSpec, check_specs, parse_param, parse_params, with_values
 
@@ -119,15 +128,19 @@ def test_the_config_loader_checks_every_endpoint() -> None:
     ],
 )
 def test_cli_refuses_in_one_line_exit_2_before_any_trial(
-    param: str, says: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    param: str, says: str, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    # The command must refuse before it even looks for Ray (a Ray the tests share may be running
+    # in this process, so whether one is initialised says nothing).
+    looked: list[bool] = []
+    monkeypatch.setattr(tune_command, "_import_ray", lambda: looked.append(True))
     storage = tmp_path / "tune"
     code = main(["tune", str(BEAM), "--param", param, "--samples", "2", "--storage", str(storage)])
     err = capsys.readouterr().err
     assert code == 2
     assert says in err and err.count("\n") == 1, err
     assert not storage.exists()  # Tune never started: it makes its folder first
-    assert "ray" not in sys.modules or not sys.modules["ray"].is_initialized()
+    assert not looked
 
 
 def test_overlapping_held_out_seeds_are_refused(capsys: pytest.CaptureFixture[str]) -> None:
@@ -152,6 +165,54 @@ def test_missing_ray_is_one_line_exit_2(tmp_path: Path) -> None:
     )
 
 
+class _StandInRay:
+    """What :class:`hil.experiments.tune._Driver` calls of Ray, recorded."""
+
+    def __init__(self, initialised: bool) -> None:
+        self.initialised = initialised
+        self.calls: list[tuple[str, dict[str, Any]]] = []
+
+    def is_initialized(self) -> bool:
+        return self.initialised
+
+    def init(self, **kwargs: Any) -> None:
+        self.calls.append(("init", kwargs))
+        self.initialised = True
+
+    def shutdown(self) -> None:
+        self.calls.append(("shutdown", {}))
+        self.initialised = False
+
+
+def test_the_command_stops_only_a_ray_it_started(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(logging.getLogger("ray"), "propagate", logging.getLogger("ray").propagate)
+    handlers = list(logging.getLogger("ray").handlers)
+    # No Ray yet: a new local instance (never a `ray start` cluster's), with the CPUs asked for.
+    local = _StandInRay(initialised=False)
+    driver = tune_command._Driver(local, None, 3, tmp_path / "a.log")
+    ((what, kwargs),) = local.calls
+    assert what == "init" and kwargs["address"] == "local" and kwargs["num_cpus"] == 3
+    assert kwargs["include_dashboard"] is False and kwargs["log_to_driver"] is False
+    driver.close()
+    assert local.calls[-1][0] == "shutdown" and not local.initialised
+    # A cluster: this checkout's four packages shipped with the job; stopped (disconnected) at the end.
+    cluster = _StandInRay(initialised=False)
+    driver = tune_command._Driver(cluster, "10.0.0.1:6379", 3, tmp_path / "b.log")
+    kwargs = cluster.calls[0][1]
+    assert kwargs["address"] == "10.0.0.1:6379" and "num_cpus" not in kwargs
+    modules = [Path(m) for m in kwargs["runtime_env"]["py_modules"]]
+    assert [m.name for m in modules] == ["hil", "drivers", "learners", "sim_backends"]
+    assert all((m / "__init__.py").is_file() for m in modules)
+    driver.close()
+    assert [c[0] for c in cluster.calls] == ["init", "shutdown"]
+    # The caller's Ray: used as it is, left running.
+    theirs = _StandInRay(initialised=True)
+    tune_command._Driver(theirs, None, 3, tmp_path / "c.log").close()
+    assert theirs.calls == [] and theirs.initialised
+    assert logging.getLogger("ray").handlers == handlers  # the driver log's handler is gone again
+    assert (tmp_path / "c.log").exists()
+
+
 def test_a_seed_is_a_pure_function_of_config_and_seed() -> None:
     table = load_toml(BEAM)
     a = run_seed(table, str(BEAM), {"learner.alpha": 0.7}, 3, 1000, 15)
@@ -167,12 +228,11 @@ def test_a_seed_is_a_pure_function_of_config_and_seed() -> None:
 
 
 @pytest.fixture(scope="module")
-def search(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+def search(tmp_path_factory: pytest.TempPathFactory, local_ray: None) -> dict[str, Any]:
+    import ray
+
     out = tmp_path_factory.mktemp("tune")
-    cmd = [
-        sys.executable,
-        "-m",
-        "hil.cli",
+    args = [
         "tune",
         str(BEAM),
         "--param",
@@ -191,8 +251,6 @@ def search(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         "0",
         "--concurrency",
         "1",
-        "--cpus",
-        "2",
         "--storage",
         str(out / "storage"),
         "--name",
@@ -204,13 +262,24 @@ def search(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         "--plot",
         str(out / "tune.png"),
     ]
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=out, env=env)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    stdout, stderr = io.StringIO(), io.StringIO()
+    # The command sets two of Ray Tune's switches in the environment, for its process: put them back.
+    saved = {k: os.environ.get(k) for k in ("RAY_AIR_NEW_OUTPUT", "TUNE_DISABLE_SIGINT_HANDLER")}
+    try:
+        with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+            code = main(args)
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+    assert code == 0, stderr.getvalue()[-3000:]
+    assert ray.is_initialized()  # the caller's Ray: used, and left running
     return {
         "dir": out,
-        "stdout": proc.stdout,
-        "stderr": proc.stderr,
+        "stdout": stdout.getvalue(),
+        "stderr": stderr.getvalue(),
         "report": json.loads((out / "tune.json").read_text()),
     }
 
