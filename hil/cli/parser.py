@@ -403,6 +403,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="band",
         help="the scripted teacher: a fixed hold band, or the operator who seeks the minimum force",
     )
+    gs.add_argument(
+        "--teacher-trials", type=positive_int, default=15, help="good teacher trials to keep (default 15)"
+    )
+    gs.add_argument(
+        "--max-epochs", type=positive_int, default=60, help="back-propagation epochs at most (default 60)"
+    )
     gs.add_argument("--summary", type=Path, required=True, metavar="PATH", help="summary JSON")
     gs.add_argument("--plots", type=Path, metavar="DIR", help="write fig9..fig12 PNGs here")
     gs.add_argument("--quiet", action="store_true")

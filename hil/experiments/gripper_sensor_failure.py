@@ -1,8 +1,8 @@
 """``hil experiment gripper-sensor-failure``: seed 001 section 8.2 (Figs. 9-12) in simulation.
 
-1. The teacher (:mod:`hil.experiments.teacher`) records 15 good trials, ~8200 samples; back-propagation
-   trains the
-   neurofuzzy rules on them (section 4).
+1. The teacher (:mod:`hil.experiments.teacher`) records 15 good trials (``--teacher-trials``), ~8200
+   samples; back-propagation trains the neurofuzzy rules on them (section 4), for at most 60 epochs
+   (``--max-epochs``).
 2. Supervised: those rules as a fixed controller, in normal operation and with the force-sensor
    failure (+0.2 N) from 5.5 s (Fig. 9); also over the same interactions as RL, with
    (``supervised``) and without (``supervised_normal``) the failure.
@@ -263,14 +263,16 @@ def run_seed(
     keep_traces: bool,
     say: Callable[..., None] | None = None,
     teacher: str = "band",
+    teacher_trials: int = 15,
+    max_epochs: int = 60,
 ) -> dict[str, Any]:
-    """Everything of the experiment for one seed: teacher and rules, the supervised controller
-    alone, the four modes over ``tests`` tests, the offset sweep. Returns the seed's summary (with
-    the traces the figures need under ``"traces"`` if ``keep_traces``). ``say`` gets the seed's
-    progress lines (None: stderr)."""
+    """Everything of the experiment for one seed: teacher (``teacher_trials`` good trials) and
+    rules (at most ``max_epochs`` epochs), the supervised controller alone, the four modes over
+    ``tests`` tests, the offset sweep. Returns the seed's summary (with the traces the figures need
+    under ``"traces"`` if ``keep_traces``). ``say`` gets the seed's progress lines (None: stderr)."""
     say = say or _stderr
     say(f"gripper-sensor-failure: seed {seed}: teacher ({teacher}) and supervised training")
-    rules = supervised_rules(config, seed, teacher=teacher)
+    rules = supervised_rules(config, seed, max_epochs=max_epochs, trials=teacher_trials, teacher=teacher)
     train = rules["train"]
     say(
         f"  dataset {len(rules['dataset'].targets)} samples from {rules['dataset'].trials_kept} good trials; "
@@ -433,6 +435,8 @@ def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
         "interaction_s": args.interaction_s,
         "offsets": offsets,
         "teacher": args.teacher,
+        "teacher_trials": args.teacher_trials,
+        "max_epochs": args.max_epochs,
         "config_sha256": file_sha256(Path(args.config)),
         "code": source_digest(*_RESULT_MODULES),
     }
@@ -453,6 +457,8 @@ def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
                 keep_traces=True,  # every seed's: which one is first is the run's choice, not the seed's
                 say=detail,
                 teacher=args.teacher,
+                teacher_trials=args.teacher_trials,
+                max_epochs=args.max_epochs,
             ),
         )
         for seed in seeds
@@ -487,6 +493,8 @@ def cmd_gripper_sensor_failure(args: argparse.Namespace) -> int:
         "failure": {"offset_mN": FAILURE_OFFSET_MN, "from_s_of_first_interaction": FAILURE_AT_S},
         "offsets": offsets,
         "teacher": args.teacher,
+        "teacher_trials": args.teacher_trials,
+        "max_epochs": args.max_epochs,
         "per_seed": {str(s): {k: v for k, v in per_seed[s].items() if k != "traces"} for s in seeds},
         "median": medians(per_seed),
     }

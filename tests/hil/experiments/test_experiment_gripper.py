@@ -4,6 +4,7 @@ seeds with an offset sweep, and a rerun that reuses the finished seeds."""
 from __future__ import annotations
 
 import json
+import statistics
 from pathlib import Path
 
 import pytest
@@ -36,15 +37,20 @@ def test_seed_and_offset_lists() -> None:
 def test_small_run_writes_summary_and_figures(tmp_path: Path) -> None:
     summary = tmp_path / "gsf.json"
     plots = tmp_path / "plots"
+    # The paper's teacher (15 good trials, ~8200 samples) but 3 epochs of back-propagation, not 60:
+    # what is checked here is the run's shape (its summary, its figures), not how well the rules
+    # fit, and the 57 epochs more were three quarters of this test's time.
     rc = main([
         "experiment", "gripper-sensor-failure", "--config", str(ROOT / "deploy" / "gripper-sim.toml"),
-        "--tests", "1", "--interactions", "2", "--quiet", "--summary", str(summary), "--plots", str(plots),
+        "--tests", "1", "--interactions", "2", "--max-epochs", "3", "--quiet", "--summary", str(summary),
+        "--plots", str(plots),
     ])  # fmt: skip
     assert rc == 0
     s = json.loads(summary.read_text())
-    assert s["seeds"] == [0]
+    assert s["seeds"] == [0] and s["teacher_trials"] == 15 and s["max_epochs"] == 3
     one = s["per_seed"]["0"]
     assert one["teacher"]["trials_kept"] == 15 and 7000 < one["teacher"]["samples"] < 9500
+    assert one["teacher"]["epochs"] == 3
     for key in ("drops", "total_drops", "crushes"):
         assert set(one[key]) == {"supervised_normal", "supervised", "rl", "hybrid"}
     assert all(len(v) == 2 for v in one["drops"].values())
@@ -58,19 +64,30 @@ def test_several_seeds_with_a_sweep_report_medians_and_resume(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     summary = tmp_path / "gsf.json"
+    # Each seed's rules from 2 good teacher trials and 2 epochs (the paper's 15 and 60 are what the
+    # small run above checks): what is checked here is the seeds' plumbing (one result per seed,
+    # medians across them, the results file, resume), which is the same whatever the rules are,
+    # and the teacher and training were nine tenths of this test's time.
     args = [
         "experiment", "gripper-sensor-failure", "--config", str(ROOT / "deploy" / "gripper-sim.toml"),
         "--seeds", "3-4", "--tests", "1", "--interactions", "1", "--interaction-s", "3",
-        "--offsets", "0,400", "--summary", str(summary),
+        "--teacher-trials", "2", "--max-epochs", "2", "--offsets", "0,400", "--summary", str(summary),
     ]  # fmt: skip
     assert main(args) == 0
     s = json.loads(summary.read_text())
     assert s["seeds"] == [3, 4] and set(s["per_seed"]) == {"3", "4"}
     for seed in ("3", "4"):
         assert set(s["per_seed"][seed]["offset_sweep_supervised_drops"]) == {"0", "400"}
+        assert s["per_seed"][seed]["teacher"]["trials_kept"] == 2
+        assert s["per_seed"][seed]["teacher"]["epochs"] == 2
     med = s["median"]
     assert set(med["total_drops"]) == {"supervised_normal", "supervised", "rl", "hybrid"}
     assert set(med["offset_sweep_supervised_drops"]) == {"0", "400"}
+    rows = [s["per_seed"][seed] for seed in ("3", "4")]
+    for mode, value in med["total_drops"].items():
+        assert value == statistics.median(r["total_drops"][mode] for r in rows), mode
+    for offset, value in med["offset_sweep_supervised_drops"].items():
+        assert value == statistics.median(r["offset_sweep_supervised_drops"][offset] for r in rows)
     units = [json.loads(line).get("unit") for line in (tmp_path / "gsf.jsonl").read_text().splitlines()]
     assert sorted(units[1:]) == ["3", "4"]  # a header, then one line per seed
     capsys.readouterr()
