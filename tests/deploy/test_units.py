@@ -38,7 +38,7 @@ import time
 import tomllib
 import urllib.error
 import urllib.request
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, NoReturn
 
@@ -620,8 +620,9 @@ def test_daemon_speaks_the_notify_protocol_the_unit_expects(tmp_path: Path) -> N
     stderr = Output(daemon.stderr)
     messages: list[tuple[float, int, str]] = []
 
-    def receive(until: float) -> None:
-        while (left := until - time.monotonic()) > 0:
+    def receive(until: float, enough: Callable[[], bool] = lambda: False) -> None:
+        """Collect messages until ``until`` (monotonic s), or sooner once ``enough()`` holds."""
+        while (left := until - time.monotonic()) > 0 and not enough():
             sock.settimeout(left)
             try:
                 data, anc, _, _ = sock.recvmsg(4096, socket.CMSG_SPACE(12))
@@ -634,17 +635,20 @@ def test_daemon_speaks_the_notify_protocol_the_unit_expects(tmp_path: Path) -> N
             for line in data.decode().splitlines():
                 messages.append((time.monotonic(), pid, line))
 
+    def ready() -> bool:
+        return any(m == "READY=1" for _, _, m in messages)
+
     try:
-        receive(time.monotonic() + 8.0)
+        # Up to 8 s for a first message (the whole 8 s only if none comes), then up to 20 s more
+        # for READY=1.
+        receive(time.monotonic() + 8.0, lambda: bool(messages))
         if not messages:
             assert daemon.poll() is None, f"hil run exited ({daemon.returncode}): {stderr.rest()}"
             pytest.skip(
                 "hil run sent nothing on $NOTIFY_SOCKET in 8 s: the daemon does not speak sd_notify yet, "
                 "and hil@.service (Type=notify, WatchdogSec=5) needs READY=1 and WATCHDOG=1"
             )
-        deadline = time.monotonic() + 20.0
-        while not any(m == "READY=1" for _, _, m in messages) and time.monotonic() < deadline:
-            receive(time.monotonic() + 0.5)
+        receive(time.monotonic() + 20.0, ready)
         ready_at = next((t for t, _, m in messages if m == "READY=1"), None)
         assert ready_at is not None, f"no READY=1 in 28 s: {messages}"
         receive(ready_at + 3.0)
