@@ -2,8 +2,10 @@
 
 Every start resumes from a valid checkpoint (it says so on stderr; the first start has none yet),
 none reports a corrupt one, every checkpoint file left on disk verifies, and learning progress never
-goes backwards. Each run is killed a random 0-1.5 s after it resumed, wherever it happens to be
-(mid-tick, mid-checkpoint-write: a checkpoint is written every other tick here). CI runs
+goes backwards. Each run is killed a random 0-0.6 s after it resumed, wherever it happens to be
+(mid-tick, mid-checkpoint-write: a checkpoint is written every other tick here, every 0.1 s, so
+the 0.6 s span six checkpoint cycles and the moment of the kill falls anywhere in the cycle, as a
+longer span would; each run's start-up, ~1 s, is the rest of its time). CI runs
 ``HIL_KILL_TEST_N`` kills (default 10); the 50-kill acceptance run is ``HIL_KILL_TEST_N=50 pytest -s
 tests/hil/test_kill.py``. The random delay is the experiment's variable, not a wait for something.
 """
@@ -66,7 +68,7 @@ def test_sigkill_at_random_moments_never_loses_a_valid_checkpoint(tmp_path: Path
         else:
             assert running.wait(START_TIMEOUT_S), f"start {i} never said it resumed"
         try:
-            proc.wait(timeout=rng.uniform(0.0, 1.5))
+            proc.wait(timeout=rng.uniform(0.0, 0.6))
         except subprocess.TimeoutExpired:
             proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)

@@ -183,7 +183,9 @@ def run_cli(tmp_path: Path, *args: str, timeout_s: float = 60.0) -> subprocess.C
     )
 
 
-def test_bad_executors_are_one_line_and_exit_2(tmp_path: Path) -> None:
+def test_bad_executors_are_one_line_and_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # In a process of its own: in this one a Ray the tests share may be initialised, which the
+    # command would use instead of connecting.
     t0 = time.monotonic()
     proc = run_cli(tmp_path, *beam(tmp_path, "bl", "--executor", "ray:127.0.0.1:1"))
     assert time.monotonic() - t0 < 60.0
@@ -191,10 +193,11 @@ def test_bad_executors_are_one_line_and_exit_2(tmp_path: Path) -> None:
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "no Ray cluster at 127.0.0.1:1" in lines[0], proc.stderr
     assert not (tmp_path / "bl.jsonl").exists()  # refused before any results file
-    for bad in ("bogus", "local:0", "local:x", "ray:has space"):
-        proc = run_cli(tmp_path, *beam(tmp_path, "bl", "--executor", bad), timeout_s=30.0)
-        lines = proc.stderr.strip().splitlines()
-        assert proc.returncode == 2 and len(lines) == 1 and "--executor" in lines[0], (bad, proc.stderr)
+    capsys.readouterr()
+    for bad in ("bogus", "local:0", "local:x", "ray:has space"):  # refused as they are parsed
+        code = main(beam(tmp_path, "bl", "--executor", bad))
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and "--executor" in lines[0], (bad, lines)
 
 
 def test_seed_and_executor_specs() -> None:
