@@ -131,6 +131,15 @@ def test_every_tick_and_the_keys_arrive(tmp_path: Path, port: int) -> None:
                 lambda: daemon.telemetry.counters["queued"] == daemon.summary.get("ticks"), 5.0, "all ticks"
             )
             daemon.telemetry.close()  # drains the queue
+            # The last puts may still be on their way to the subscriber's session (seen once in a
+            # full run on 2 busy cores: 78 of 79): wait for the run's last tick, boundedly.
+            last = daemon.summary["ticks"] - 1
+
+            def arrived() -> bool:
+                with lock:
+                    return any(m["tick"] == last for m in got.get("hil/rigT/telemetry", []))
+
+            wait_for(arrived, 5.0, f"tick {last}'s telemetry")
             first = got["hil/rigT/telemetry"][0]["tick"]
             ticks = [m["tick"] for m in got["hil/rigT/telemetry"]]
             sub.undeclare()
