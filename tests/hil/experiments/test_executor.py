@@ -7,12 +7,10 @@ from __future__ import annotations
 
 import json
 import os
-import secrets
 import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -50,32 +48,6 @@ def per_seed(results: Path) -> dict[str, Any]:
     read = read_results(results)
     assert read.note is None
     return {k: untimed(r["result"]) for k, r in read.records.items()}
-
-
-@pytest.fixture(scope="module")
-def ray_token(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
-    """Ray's token authentication needs a token: one made for this module's own loopback Ray (never
-    the user's ~/.ray)."""
-    path = tmp_path_factory.mktemp("ray") / "auth_token"
-    path.write_text(secrets.token_hex(32))
-    path.chmod(0o600)
-    old = os.environ.get("RAY_AUTH_TOKEN_PATH")
-    os.environ["RAY_AUTH_TOKEN_PATH"] = str(path)
-    yield path
-    if old is None:
-        os.environ.pop("RAY_AUTH_TOKEN_PATH", None)
-    else:
-        os.environ["RAY_AUTH_TOKEN_PATH"] = old
-
-
-@pytest.fixture(scope="module")
-def local_ray(ray_token: Path) -> Iterator[None]:
-    """One real Ray for the module (2 CPUs, started in this process): ``--executor ray:`` uses it."""
-    import ray
-
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=100 * 2**20)
-    yield
-    ray.shutdown()
 
 
 @pytest.fixture(scope="module")
@@ -211,7 +183,9 @@ def run_cli(tmp_path: Path, *args: str, timeout_s: float = 60.0) -> subprocess.C
     )
 
 
-def test_bad_executors_are_one_line_and_exit_2(tmp_path: Path) -> None:
+def test_bad_executors_are_one_line_and_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # In a process of its own: in this one a Ray the tests share may be initialised, which the
+    # command would use instead of connecting.
     t0 = time.monotonic()
     proc = run_cli(tmp_path, *beam(tmp_path, "bl", "--executor", "ray:127.0.0.1:1"))
     assert time.monotonic() - t0 < 60.0
@@ -219,10 +193,11 @@ def test_bad_executors_are_one_line_and_exit_2(tmp_path: Path) -> None:
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "no Ray cluster at 127.0.0.1:1" in lines[0], proc.stderr
     assert not (tmp_path / "bl.jsonl").exists()  # refused before any results file
-    for bad in ("bogus", "local:0", "local:x", "ray:has space"):
-        proc = run_cli(tmp_path, *beam(tmp_path, "bl", "--executor", bad), timeout_s=30.0)
-        lines = proc.stderr.strip().splitlines()
-        assert proc.returncode == 2 and len(lines) == 1 and "--executor" in lines[0], (bad, proc.stderr)
+    capsys.readouterr()
+    for bad in ("bogus", "local:0", "local:x", "ray:has space"):  # refused as they are parsed
+        code = main(beam(tmp_path, "bl", "--executor", bad))
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and "--executor" in lines[0], (bad, lines)
 
 
 def test_seed_and_executor_specs() -> None:
