@@ -67,8 +67,8 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--core",
         choices=("fast", "reference"),
-        help="numerical core of the hot path: fast (compiled kernels, the default; HIL_CORE) or "
-        "reference (the original numpy/filterpy code; the same results)",
+        help="numerical core of the hot path: fast (the kernels compiled, the default; HIL_CORE) or "
+        "reference (the same kernels interpreted; the same results)",
     )
     limit = parser.add_mutually_exclusive_group()
     limit.add_argument("--ticks", type=positive_int, help="stop after N ticks")
