@@ -47,7 +47,7 @@ $(TOKEN):
 test: $(STAMP_TEST)
 	$(BIN)/ruff check .
 	$(BIN)/python -m mypy
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=25
 
 lint: $(STAMP_TEST)
 	$(BIN)/ruff check .
