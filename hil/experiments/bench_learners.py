@@ -6,8 +6,9 @@ a warm-up), and over ``repeats`` sweeps the median of the sweeps' medians (the m
 work moves single sweeps). Learners are built directly, not through a rig:
 
 * ``srv-boxes`` (seed 000, :mod:`learners.actor_critic`) and ``ase-ace`` (Barto, Sutton &
-  Anderson 1983, :mod:`learners.ase_ace`), dense (``trace_floor=0``, the reference) and sparse
-  (``trace_floor`` = the rig's :data:`hil.core.rig.SPARSE_TRACE_FLOOR`): 180 -> 20,000 boxes, the
+  Anderson 1983, :mod:`learners.ase_ace`), dense (``trace_floor=0``, the papers' bookkeeping) and
+  sparse (``trace_floor`` = the rig's :data:`hil.core.rig.SPARSE_TRACE_FLOOR`, the step compiled
+  where numba can compile, as the rig's fast core runs it): 180 -> 20,000 boxes, the
   four segment counts of the beam's grid grown together. Inputs: an Ornstein-Uhlenbeck wander
   over the beam's state ranges, a failure (reinforcement -1, episode ends) when the position
   leaves its range.
@@ -86,7 +87,7 @@ def _chain(states: Sequence[np.ndarray], rewards: Sequence[float], failures: Seq
     return [(states[k], float(rewards[k]), states[k + 1], bool(failures[k])) for k in range(len(states) - 1)]
 
 
-def _boxes(name: str, segments: tuple[int, ...], floor: float, seed: int, n: int) -> Built:
+def _boxes(name: str, segments: tuple[int, ...], floor: float, seed: int, n: int, fast: bool) -> Built:
     from learners.actor_critic import SRVBoxesActorCritic
     from learners.ase_ace import ASEACE
     from learners.base import Learner
@@ -95,9 +96,9 @@ def _boxes(name: str, segments: tuple[int, ...], floor: float, seed: int, n: int
     boxes = Boxes(BEAM_RANGES, segments)
     learner: Learner
     if name == "srv-boxes":
-        learner = SRVBoxesActorCritic(boxes, np.random.default_rng(seed), trace_floor=floor)
+        learner = SRVBoxesActorCritic(boxes, np.random.default_rng(seed), trace_floor=floor, fast=fast)
     else:
-        learner = ASEACE(boxes, np.random.default_rng(seed), trace_floor=floor)
+        learner = ASEACE(boxes, np.random.default_rng(seed), trace_floor=floor, fast=fast)
     rng = np.random.default_rng(seed + 1)
     half = np.array([hi for _, hi in BEAM_RANGES])
     states, failures = [np.zeros(4)], []
@@ -204,9 +205,11 @@ def slopes(sizes: Sequence[float], costs: Sequence[float]) -> dict[str, float | 
 def _builders(n_sizes: int, floor: float, seed: int, n: int) -> dict[str, list[Callable[[], Built]]]:
     out: dict[str, list[Callable[[], Built]]] = {}
     for name in ("srv-boxes", "ase-ace"):
+        # The sparse step compiled (the rig's fast core) where numba can compile here.
         for variant, fl in (("dense", 0.0), ("sparse", floor)):
             out[f"{name} {variant}"] = [
-                functools.partial(_boxes, name, s, fl, seed, n) for s in _pick(BOX_SEGMENTS, n_sizes)
+                functools.partial(_boxes, name, s, fl, seed, n, jit.available())
+                for s in _pick(BOX_SEGMENTS, n_sizes)
             ]
     # GARIC's kernels interpreted (the reference core's) and compiled (the fast core's, what the rig
     # builds by default; interpreted again where numba cannot compile).
