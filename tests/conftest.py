@@ -11,11 +11,12 @@ import pytest
 
 from hil.core import numerics  # reads HIL_CORE now: the test process keeps its core (fast by default)
 
-# The `hil` processes the tests start run the reference core unless a test asks for the fast one
-# (HIL_CORE=fast in its environment): each would otherwise spend ~1 s importing numba and loading
-# its kernels, in ~150 processes, for runs that are the same bit for bit under either core
-# (tests/hil/core/test_numerics.py and test_numerics_gripper.py check that, in this process, and
-# the in-process tests build the fast core).
+# The `hil` processes the tests start run the reference core (the same kernels, interpreted) unless
+# a test asks for the fast one (HIL_CORE=fast in its environment): each would otherwise spend
+# ~0.6 s importing numba and loading its kernels, in ~140 processes, most of them short real-time
+# runs, for runs that are the same bit for bit under either core (tests/hil/core/test_numerics.py,
+# test_numerics_gripper.py and test_cpu_settings.py check that; the in-process tests build the
+# fast core).
 os.environ.setdefault(numerics.ENV, "reference")
 
 ROOT = Path(__file__).resolve().parents[1]
