@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import platform
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -24,6 +25,10 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[3]
+# The settings name x86-64 code paths (numpy's AVX targets, OpenBLAS's Intel kernels).
+pytestmark = pytest.mark.skipif(
+    platform.machine() not in ("x86_64", "AMD64"), reason="the CPU-feature settings are x86-64's"
+)
 BEAM_TICKS = 2500
 GRIPPER_TICKS = 2000
 SEEDS = range(10)
